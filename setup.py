@@ -1,0 +1,56 @@
+"""One distribution, two packages: the ROS-free model (riav_core) and the rclpy layer (riav_ros).
+
+It installs with plain pip (no ROS installation needed: the rclpy wheels come from PyPI) and it is also an
+ordinary ament_python package, so ``colcon build`` on a ROS 2 Jazzy machine accepts it unchanged.
+"""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "riav_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    description="Live multi-view metric depth (RIAV-MVS) as a ROS 2 node",
+    packages=find_packages(include=["riav_core", "riav_core.*", "riav_ros", "riav_ros.*"]),
+    package_data={"riav_core": ["weights/*.pt"], "riav_ros": ["config/*.yaml", "config/*.xml"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+        ("share/" + PACKAGE, ["package.xml"]),
+        ("share/" + PACKAGE + "/config", glob("config/*.yaml") + glob("config/*.xml")),
+    ],
+    python_requires=">=3.10",
+    # torch is pinned in the setup command (`pip install torch==2.13.0` first) so pip never resolves a CUDA
+    # build on its own; this range is satisfied by that CPU wheel and by any CUDA build a GPU user brings.
+    install_requires=[
+        "torch>=2.2",
+        "numpy",
+        "opencv-python-headless",
+        "mcap>=1.1",
+        "pyyaml",
+    ],
+    extras_require={
+        "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
+        "test": [
+            "pytest",
+            "pytest-timeout",
+            "rosbags>=0.10",
+            "mcap-ros2-support",
+            "ros-jazzy-rclpy[fastrtps]",
+            "ros-jazzy-common-interfaces",
+        ],
+    },
+    zip_safe=False,
+    entry_points={
+        "console_scripts": [
+            "riav-depth-node = riav_ros.node:main",
+            "riav-replay = riav_ros.replay:main",
+            "riav-bag-play = riav_ros.bag_play:main",
+            "riav-make-demo-bag = riav_ros.demo:make_demo_bag_main",
+            "riav-demo = riav_ros.demo:main",
+            "riav-train = riav_core.train.cli:main",
+            "riav-eval = riav_core.evaluation.cli:main",
+        ],
+    },
+)
