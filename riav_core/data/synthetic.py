@@ -1,0 +1,975 @@
+"""Synthetic posed RGB-D sequences: procedural rooms rendered by analytic ray casting.
+
+Why: training and testing multi-view depth needs images whose depth and poses are known *exactly*. A room
+(floor, ceiling, four walls) filled with boxes, slanted boards, poles, wall panels and spheres is ray cast
+in torch (ray-plane / ray-box / ray-sphere, nearest hit), so the depth is the exact z-depth of the hit point.
+Textures are 3-D procedural functions of the hit point (world or object coordinates) and shading is
+Lambertian (view independent), so every view of a surface point has the same colour: the sequences are
+photometrically multi-view consistent, which is what plane sweeps and cost volumes assume.
+
+Conventions: world frame z up, floor at z = 0, room spanning [room_min, room_max] (metres). Poses are
+camera-to-world 4x4, camera axes OpenCV (x right, y down, z forward). Pixel (x, y) is the integer
+column/row index (pixel centres at integers). Depth is z-depth in metres, 0 where nothing was hit.
+
+Everything random is drawn from a ``torch.Generator`` on the CPU, so a seed gives the same scene and
+trajectory on any device; only rendering runs on ``device``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+# Upper bound on rays intersected at once; keeps the [rays, primitives, 3] temporaries at a few tens of MB.
+_RAY_CHUNK = 1 << 16
+_NO_HIT = float("inf")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """How procedural rooms are drawn. Ranges are (low, high), sampled uniformly; counts are inclusive."""
+
+    room_size_min_m: tuple[float, float, float] = (3.5, 3.5, 2.4)  # smallest room extent along x, y, z
+    room_size_max_m: tuple[float, float, float] = (8.0, 7.0, 3.2)  # largest room extent along x, y, z
+    num_boxes: tuple[int, int] = (3, 7)  # furniture-like boxes standing on the floor
+    stacked_box_prob: float = 0.3  # chance that a floor box carries a smaller box on top
+    box_size_m: tuple[float, float] = (0.3, 1.4)  # box edge lengths
+    num_slanted_planes: tuple[int, int] = (1, 3)  # thin boards tilted 20-70 degrees from vertical
+    num_poles: tuple[int, int] = (1, 4)  # thin vertical or horizontal bars (thin structures)
+    pole_width_m: tuple[float, float] = (0.03, 0.10)
+    num_wall_panels: tuple[int, int] = (1, 4)  # posters / pictures a few cm in front of a wall
+    num_spheres: tuple[int, int] = (1, 3)
+    sphere_radius_m: tuple[float, float] = (0.12, 0.5)
+    wall_object_bias: float = 0.6  # chance that a floor object is placed within 1 m of a wall
+    low_texture_prob: float = 0.15  # chance that a surface is nearly uniform (hard for matching)
+    noise_frequency_cpm: tuple[float, float] = (0.8, 6.0)  # base value-noise frequency, cycles per metre
+    ambient: tuple[float, float] = (0.2, 0.45)  # ambient light level
+    sun_intensity: tuple[float, float] = (0.25, 0.6)  # directional light
+    lamp_intensity: tuple[float, float] = (0.0, 0.6)  # point light under the ceiling
+    exposure: tuple[float, float] = (0.85, 1.15)  # global gain after normalising the light sum
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    """How camera paths move. Defaults describe a handheld scan; ``TrajectoryConfig.robot()`` a wheeled robot."""
+
+    speed_mps: tuple[float, float] = (0.15, 0.45)  # mean walking speed along the path
+    speed_variation: float = 0.35  # relative amplitude of low-frequency speed changes
+    height_m: tuple[float, float] = (1.0, 1.8)  # camera height above the floor
+    vertical_step_m: float = 0.15  # std of height change between waypoints (0 keeps the height fixed)
+    waypoint_step_m: tuple[float, float] = (0.5, 1.6)  # distance between successive waypoints
+    turn_std_deg: float = 60.0  # heading change between waypoints
+    wall_margin_m: float = 0.45  # minimum distance of the camera centre from walls, floor and ceiling
+    object_margin_m: float = 0.35  # minimum distance of the camera centre from any object
+    pause_rate_hz: float = 0.08  # expected number of pauses per second
+    pause_duration_s: tuple[float, float] = (0.5, 1.5)
+    gaze_hold_s: tuple[float, float] = (1.0, 3.5)  # how long one target is looked at
+    gaze_transition_s: tuple[float, float] = (0.4, 1.0)  # ordinary gaze change
+    fast_turn_prob: float = 0.2  # chance that a gaze change is a fast turn
+    fast_turn_s: tuple[float, float] = (0.12, 0.3)  # duration of a fast turn
+    min_target_distance_m: float = 1.0  # targets closer than this to the camera are not chosen
+    max_pitch_deg: float = 45.0  # the optical axis stays within this elevation from horizontal
+    jitter_deg: float = 1.2  # amplitude of hand tremor / body sway in yaw and pitch
+    roll_deg: float = 3.0  # amplitude of slow roll
+    shake_m: float = 0.004  # amplitude of positional tremor
+    max_attempts: int = 30  # path retries before accepting the clearest path found
+
+    @staticmethod
+    def robot() -> "TrajectoryConfig":
+        """A camera on a wheeled base: fixed low height, little pitch, no roll, almost no tremor."""
+        return TrajectoryConfig(
+            speed_mps=(0.2, 0.5),
+            speed_variation=0.2,
+            height_m=(0.3, 0.9),
+            vertical_step_m=0.0,
+            turn_std_deg=45.0,
+            max_pitch_deg=20.0,
+            jitter_deg=0.2,
+            roll_deg=0.0,
+            shake_m=0.0005,
+        )
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Corruptions of what a consumer is *given*; ground truth is always kept separately."""
+
+    pose_rotation_deg: float = 0.0  # std of a random rotation applied to each given pose (world frame)
+    pose_translation_m: float = 0.0  # std per axis of a random offset of each given camera centre
+    image_std: float = 0.0  # std of additive Gaussian pixel noise (images in [0, 1])
+
+
+# --------------------------------------------------------------------------------------------------------
+# Scene representation
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Materials:
+    """Per-surface texture parameters, [M, ...] tensors. Surfaces: 6 room faces, then boxes, then spheres."""
+
+    color_a: Tensor  # [M,3] albedo at pattern value 0
+    color_b: Tensor  # [M,3] albedo at pattern value 1
+    pattern_weights: Tensor  # [M,4] mix of (value noise, stripes, checkers, gradient)
+    noise_frequency: Tensor  # [M] cycles per metre of the coarsest noise octave
+    offset: Tensor  # [M,3] metres, decorrelates surfaces that share the noise table
+    stripe_direction: Tensor  # [M,3] unit
+    stripe_frequency: Tensor  # [M] cycles per metre
+    checker_size: Tensor  # [M] metres per cell
+    gradient_direction: Tensor  # [M,3] unit
+    gradient_frequency: Tensor  # [M] cycles per metre (low: a slow ramp)
+    phase: Tensor  # [M] radians
+    detail_amplitude: Tensor  # [M] relative albedo modulation by fine noise
+    detail_frequency: Tensor  # [M] cycles per metre
+
+
+@dataclass
+class Lighting:
+    """Ambient + directional sun + point lamp with inverse-square-like falloff (all view independent)."""
+
+    ambient: float
+    sun_direction: Tensor  # [3] unit, from surfaces towards the light
+    sun_intensity: float
+    lamp_position: Tensor  # [3] metres
+    lamp_intensity: float
+    lamp_falloff_m: float
+    exposure: float  # gain applied after dividing by the summed light levels
+
+
+@dataclass
+class Scene:
+    """A room with primitives, materials, light and a noise table; ``to(device)`` moves every tensor."""
+
+    room_min: Tensor  # [3] metres
+    room_max: Tensor  # [3] metres
+    box_center: Tensor  # [B,3] metres
+    box_rotation: Tensor  # [B,3,3] world_from_box
+    box_half_size: Tensor  # [B,3] metres
+    sphere_center: Tensor  # [S,3] metres
+    sphere_radius: Tensor  # [S] metres
+    materials: Materials
+    lighting: Lighting
+    permutation: Tensor  # [512] int64, doubled permutation of 0..255 for lattice hashing
+    lattice_values: Tensor  # [256] lattice values in [0, 1]
+    gaze_targets: Tensor  # [T,3] points on scene content the camera likes to look at
+    gaze_weights: Tensor  # [T] relative preference of each target
+
+    @property
+    def device(self) -> torch.device:
+        return self.room_min.device
+
+    @property
+    def num_boxes(self) -> int:
+        return int(self.box_center.shape[0])
+
+    def to(self, device: torch.device | str) -> "Scene":
+        """A copy with every tensor on ``device`` (the original is left untouched)."""
+
+        def moved(obj):
+            return type(obj)(**{k: v.to(device) if isinstance(v, Tensor) else v for k, v in vars(obj).items()})
+
+        copy = moved(self)
+        copy.materials = moved(self.materials)
+        copy.lighting = moved(self.lighting)
+        return copy
+
+
+@dataclass
+class SyntheticSequence:
+    """A rendered sequence. ``cam_to_world`` is the truth; ``cam_to_world_noisy`` is what a consumer gets."""
+
+    images: Tensor  # [N,3,H,W] RGB in [0, 1]
+    depths: Tensor  # [N,1,H,W] z-depth, metres, 0 = invalid
+    cam_to_world: Tensor  # [N,4,4]
+    cam_to_world_noisy: Tensor  # [N,4,4]
+    K: Tensor  # [3,3] pixels
+    fps: float
+    scene: Scene = field(repr=False)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Random helpers (CPU generator, float64)
+# --------------------------------------------------------------------------------------------------------
+
+
+def _uniform(g: torch.Generator, low: float, high: float, *shape: int) -> Tensor:
+    return low + (high - low) * torch.rand(shape or (1,), generator=g, dtype=torch.float64)
+
+
+def _scalar(g: torch.Generator, low: float, high: float) -> float:
+    return float(_uniform(g, low, high)[0])
+
+
+def _count(g: torch.Generator, bounds: tuple[int, int]) -> int:
+    return int(torch.randint(bounds[0], bounds[1] + 1, (1,), generator=g)[0])
+
+
+def _unit_vector(g: torch.Generator) -> Tensor:
+    v = torch.randn(3, generator=g, dtype=torch.float64)
+    return v / v.norm().clamp_min(1e-9)
+
+
+def _rotation_z(yaw: float) -> Tensor:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def _rotation_x(angle: float) -> Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]], dtype=torch.float64)
+
+
+def axis_angle_to_matrix(axis_angle: Tensor) -> Tensor:
+    """Rodrigues' formula, [...,3] radians -> [...,3,3]; used for pose noise and camera jitter."""
+    angle = axis_angle.norm(dim=-1, keepdim=True)
+    axis = axis_angle / angle.clamp_min(1e-12)
+    x, y, z = axis.unbind(-1)
+    zero = torch.zeros_like(x)
+    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(axis.shape[:-1] + (3, 3))
+    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device).expand_as(skew)
+    s = torch.sin(angle)[..., None]
+    c = torch.cos(angle)[..., None]
+    return eye + s * skew + (1.0 - c) * (skew @ skew)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Scene generation
+# --------------------------------------------------------------------------------------------------------
+
+
+def _random_material(g: torch.Generator, config: SceneConfig) -> dict[str, Tensor]:
+    """One surface's texture: a dominant pattern mixed with some value noise, or a near-uniform surface."""
+    low_texture = _scalar(g, 0.0, 1.0) < config.low_texture_prob
+    color_a = _uniform(g, 0.08, 0.92, 3)
+    if low_texture:
+        color_b = (color_a + 0.02 * torch.randn(3, generator=g, dtype=torch.float64)).clamp(0.0, 1.0)
+        weights = torch.tensor([1.0, 0.0, 0.0, 1.0], dtype=torch.float64)
+        detail = _scalar(g, 0.0, 0.01)
+    else:
+        color_b = _uniform(g, 0.05, 0.95, 3)
+        # Keep a visible luminance difference so textured surfaces really carry texture.
+        if (color_b.mean() - color_a.mean()).abs() < 0.15:
+            color_b = (1.0 - color_a).clamp(0.05, 0.95)
+        dominant = int(torch.multinomial(torch.tensor([0.5, 0.18, 0.17, 0.15]), 1, generator=g)[0])
+        weights = torch.full((4,), 0.0, dtype=torch.float64)
+        weights[dominant] = 1.0
+        weights[0] += _scalar(g, 0.15, 0.6)  # multi-scale noise on top of everything
+        detail = _scalar(g, 0.05, 0.25)
+    return dict(
+        color_a=color_a,
+        color_b=color_b,
+        pattern_weights=weights,
+        noise_frequency=_uniform(g, *config.noise_frequency_cpm, 1)[0],
+        offset=_uniform(g, -50.0, 50.0, 3),
+        stripe_direction=_unit_vector(g),
+        stripe_frequency=_uniform(g, 1.5, 8.0, 1)[0],
+        checker_size=_uniform(g, 0.05, 0.4, 1)[0],
+        gradient_direction=_unit_vector(g),
+        gradient_frequency=_uniform(g, 0.08, 0.35, 1)[0],
+        phase=_uniform(g, 0.0, 2.0 * math.pi, 1)[0],
+        detail_amplitude=torch.tensor(detail, dtype=torch.float64),
+        detail_frequency=_uniform(g, 12.0, 30.0, 1)[0],
+    )
+
+
+def _floor_position(g: torch.Generator, size: Tensor, radius: float, wall_bias: float) -> tuple[float, float]:
+    """x, y of a floor object: near a wall with probability ``wall_bias`` (keeps the middle free to walk)."""
+    lo_x, hi_x = radius, float(size[0]) - radius
+    lo_y, hi_y = radius, float(size[1]) - radius
+    if hi_x <= lo_x or hi_y <= lo_y:
+        return float(size[0]) / 2, float(size[1]) / 2
+    x, y = _scalar(g, lo_x, hi_x), _scalar(g, lo_y, hi_y)
+    if _scalar(g, 0.0, 1.0) < wall_bias:
+        band = 1.0
+        side = int(torch.randint(0, 4, (1,), generator=g)[0])
+        if side == 0:
+            x = _scalar(g, lo_x, min(hi_x, lo_x + band))
+        elif side == 1:
+            x = _scalar(g, max(lo_x, hi_x - band), hi_x)
+        elif side == 2:
+            y = _scalar(g, lo_y, min(hi_y, lo_y + band))
+        else:
+            y = _scalar(g, max(lo_y, hi_y - band), hi_y)
+    return x, y
+
+
+def make_scene(seed: int, config: SceneConfig = SceneConfig(), device: torch.device | str = "cpu") -> Scene:
+    """Draw a random room with content, materials and lighting, deterministic per ``seed``."""
+    g = torch.Generator().manual_seed(int(seed))
+    size = torch.stack([_uniform(g, lo, hi, 1)[0] for lo, hi in zip(config.room_size_min_m, config.room_size_max_m)])
+    centers, rotations, halves = [], [], []
+    targets, target_weights = [], []
+
+    def add_box(center: Tensor, rotation: Tensor, half: Tensor, gaze_weight: float) -> None:
+        centers.append(center)
+        rotations.append(rotation)
+        halves.append(half)
+        targets.append(center)
+        target_weights.append(gaze_weight)
+
+    # Furniture-like boxes on the floor, some with a smaller box on top.
+    for _ in range(_count(g, config.num_boxes)):
+        half = _uniform(g, *config.box_size_m, 3) / 2
+        yaw = _scalar(g, 0.0, math.pi)
+        x, y = _floor_position(g, size, float(half[:2].norm()), config.wall_object_bias)
+        add_box(torch.tensor([x, y, float(half[2])], dtype=torch.float64), _rotation_z(yaw), half, 1.0)
+        if _scalar(g, 0.0, 1.0) < config.stacked_box_prob:
+            top_half = half * _uniform(g, 0.3, 0.7, 3)
+            top_center = torch.tensor([x, y, float(2 * half[2] + top_half[2])], dtype=torch.float64)
+            add_box(top_center, _rotation_z(yaw + _scalar(g, -0.5, 0.5)), top_half, 1.0)
+
+    # Slanted boards: thin boxes with yaw and a tilt about their own horizontal axis.
+    for _ in range(_count(g, config.num_slanted_planes)):
+        half = torch.tensor([_scalar(g, 0.3, 1.0), _scalar(g, 0.01, 0.02), _scalar(g, 0.25, 0.75)], dtype=torch.float64)
+        rotation = _rotation_z(_scalar(g, 0.0, 2 * math.pi)) @ _rotation_x(math.radians(_scalar(g, 20.0, 70.0)))
+        x, y = _floor_position(g, size, float(half[0]), config.wall_object_bias)
+        z = _scalar(g, 0.4, max(0.5, float(size[2]) - 1.2))
+        add_box(torch.tensor([x, y, z], dtype=torch.float64), rotation, half, 1.0)
+
+    # Thin structures: floor-to-ceiling poles, short posts and horizontal bars.
+    for _ in range(_count(g, config.num_poles)):
+        width = _scalar(g, *config.pole_width_m) / 2
+        kind = _scalar(g, 0.0, 1.0)
+        x, y = _floor_position(g, size, 0.6, 0.3)
+        if kind < 0.45:
+            half = torch.tensor([width, width, float(size[2]) / 2], dtype=torch.float64)
+            center = torch.tensor([x, y, float(size[2]) / 2], dtype=torch.float64)
+        elif kind < 0.75:
+            height = _scalar(g, 0.8, 2.0)
+            half = torch.tensor([width, width, height / 2], dtype=torch.float64)
+            center = torch.tensor([x, y, height / 2], dtype=torch.float64)
+        else:
+            half = torch.tensor([_scalar(g, 0.5, 1.25), width, width], dtype=torch.float64)
+            center = torch.tensor([x, y, _scalar(g, 0.5, float(size[2]) - 0.3)], dtype=torch.float64)
+        add_box(center, _rotation_z(_scalar(g, 0.0, math.pi)), half, 0.5)
+
+    # Wall panels (posters, pictures): thin boxes just in front of a wall.
+    for _ in range(_count(g, config.num_wall_panels)):
+        side = int(torch.randint(0, 4, (1,), generator=g)[0])
+        half_w, half_h = _scalar(g, 0.2, 0.75), _scalar(g, 0.2, 0.6)
+        z = _scalar(g, half_h + 0.3, max(half_h + 0.35, float(size[2]) - half_h - 0.2))
+        gap = _scalar(g, 0.01, 0.06)
+        along_x = side < 2
+        extent = float(size[0] if along_x else size[1])
+        u = _scalar(g, min(half_w + 0.1, extent / 2), max(extent / 2, extent - half_w - 0.1))
+        if along_x:  # panel on the wall y = 0 or y = size_y
+            y = gap + 0.01 if side == 0 else float(size[1]) - gap - 0.01
+            center = torch.tensor([u, y, z], dtype=torch.float64)
+            half = torch.tensor([half_w, 0.01, half_h], dtype=torch.float64)
+        else:  # panel on the wall x = 0 or x = size_x
+            x = gap + 0.01 if side == 2 else float(size[0]) - gap - 0.01
+            center = torch.tensor([x, u, z], dtype=torch.float64)
+            half = torch.tensor([0.01, half_w, half_h], dtype=torch.float64)
+        add_box(center, torch.eye(3, dtype=torch.float64), half, 1.5)
+
+    # Spheres on the floor, on a box, or floating.
+    sphere_centers, sphere_radii = [], []
+    for _ in range(_count(g, config.num_spheres)):
+        radius = _scalar(g, *config.sphere_radius_m)
+        x, y = _floor_position(g, size, radius, config.wall_object_bias)
+        mode = _scalar(g, 0.0, 1.0)
+        if mode < 0.5:
+            z = radius
+        elif mode < 0.75 and centers:
+            k = int(torch.randint(0, len(centers), (1,), generator=g)[0])
+            x, y = float(centers[k][0]), float(centers[k][1])
+            z = float(centers[k][2] + halves[k][2]) + radius
+        else:
+            z = _scalar(g, radius + 0.4, max(radius + 0.5, float(size[2]) - radius - 0.3))
+        z = min(z, float(size[2]) - radius - 0.05)
+        sphere_centers.append(torch.tensor([x, y, z], dtype=torch.float64))
+        sphere_radii.append(radius)
+        targets.append(sphere_centers[-1])
+        target_weights.append(1.0)
+
+    # Gaze targets on the walls at eye-ish height, so the camera also looks at empty walls.
+    for _ in range(4):
+        side = int(torch.randint(0, 4, (1,), generator=g)[0])
+        p = torch.stack([_uniform(g, 0.0, float(size[i]), 1)[0] for i in range(2)] + [_uniform(g, 0.3, 2.0, 1)[0]])
+        wall_axis = side // 2  # 0: a wall x = const, 1: a wall y = const
+        p[wall_axis] = 0.0 if side % 2 == 0 else size[wall_axis]
+        targets.append(p)
+        target_weights.append(0.5)
+
+    num_surfaces = 6 + len(centers) + len(sphere_centers)
+    per_surface = [_random_material(g, config) for _ in range(num_surfaces)]
+    materials = Materials(**{k: torch.stack([m[k] for m in per_surface]).float() for k in per_surface[0]})
+
+    sun = torch.tensor([_scalar(g, -1.0, 1.0), _scalar(g, -1.0, 1.0), _scalar(g, 0.4, 1.5)], dtype=torch.float64)
+    lamp = torch.stack([_uniform(g, 0.2, 0.8, 1)[0] * size[0], _uniform(g, 0.2, 0.8, 1)[0] * size[1], size[2] - 0.2])
+    lighting = Lighting(
+        ambient=_scalar(g, *config.ambient),
+        sun_direction=(sun / sun.norm()).float(),
+        sun_intensity=_scalar(g, *config.sun_intensity),
+        lamp_position=lamp.float(),
+        lamp_intensity=_scalar(g, *config.lamp_intensity),
+        lamp_falloff_m=_scalar(g, 1.5, 4.0),
+        exposure=_scalar(g, *config.exposure),
+    )
+    permutation = torch.randperm(256, generator=g)
+    empty3 = torch.zeros(0, 3, dtype=torch.float64)
+    scene = Scene(
+        room_min=torch.zeros(3),
+        room_max=size.float(),
+        box_center=(torch.stack(centers) if centers else empty3).float(),
+        box_rotation=(torch.stack(rotations) if rotations else torch.zeros(0, 3, 3)).float(),
+        box_half_size=(torch.stack(halves) if halves else empty3).float(),
+        sphere_center=(torch.stack(sphere_centers) if sphere_centers else empty3).float(),
+        sphere_radius=torch.tensor(sphere_radii, dtype=torch.float32),
+        materials=materials,
+        lighting=lighting,
+        permutation=torch.cat([permutation, permutation]),
+        lattice_values=torch.rand(256, generator=g),
+        gaze_targets=torch.stack(targets).float(),
+        gaze_weights=torch.tensor(target_weights, dtype=torch.float32),
+    )
+    return scene.to(device)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Ray casting
+# --------------------------------------------------------------------------------------------------------
+
+
+def _intersect_room(origin: Tensor, direction: Tensor, room_min: Tensor, room_max: Tensor):
+    """Exit point of rays starting inside the room box. Returns t [R], inward normal [R,3], face id [R]."""
+    safe = torch.where(direction.abs() < 1e-12, torch.full_like(direction, 1e-12), direction)
+    bound = torch.where(direction > 0, room_max, room_min)
+    t_axis = (bound - origin) / safe
+    t_axis = torch.where(t_axis > 0, t_axis, torch.full_like(t_axis, _NO_HIT))
+    t, axis = t_axis.min(dim=-1)
+    positive = torch.gather(direction, 1, axis[:, None])[:, 0] > 0
+    normal = torch.zeros_like(direction)
+    normal.scatter_(1, axis[:, None], torch.where(positive, -1.0, 1.0)[:, None].to(direction.dtype))
+    face = 2 * axis + positive.long()  # 0/1: x = min/max, 2/3: y = min/max, 4: floor, 5: ceiling
+    return t, normal, face
+
+
+def _intersect_boxes(origin: Tensor, direction: Tensor, center: Tensor, rotation: Tensor, half: Tensor):
+    """Slab test against oriented boxes. Returns nearest t [R], outward normal [R,3], box id [R], local point [R,3]."""
+    num_rays = origin.shape[0]
+    if center.shape[0] == 0:
+        inf = torch.full((num_rays,), _NO_HIT, device=origin.device)
+        return inf, torch.zeros_like(origin), torch.zeros(num_rays, dtype=torch.long, device=origin.device), origin
+    # Row vectors: x_local = (x - c) @ R  (R is world_from_box).
+    local_origin = torch.einsum("rpj,pji->rpi", origin[:, None, :] - center[None], rotation)
+    local_direction = torch.einsum("rj,pji->rpi", direction, rotation)
+    safe = torch.where(local_direction.abs() < 1e-12, torch.full_like(local_direction, 1e-12), local_direction)
+    inverse = 1.0 / safe
+    t1 = (-half[None] - local_origin) * inverse
+    t2 = (half[None] - local_origin) * inverse
+    t_near, near_axis = torch.minimum(t1, t2).max(dim=-1)  # [R,P]
+    t_far = torch.maximum(t1, t2).min(dim=-1).values
+    hit = (t_near <= t_far) & (t_near > 1e-6)
+    t_near = torch.where(hit, t_near, torch.full_like(t_near, _NO_HIT))
+    t, box = t_near.min(dim=-1)
+    axis = near_axis.gather(1, box[:, None])[:, 0]
+    d_axis = local_direction[torch.arange(num_rays, device=origin.device), box, axis]
+    sign = torch.where(d_axis > 0, -1.0, 1.0).to(origin.dtype)
+    normal = rotation[box, :, axis] * sign[:, None]  # column `axis` of world_from_box
+    local_point = local_origin[torch.arange(num_rays, device=origin.device), box] + t[:, None].clamp(max=1e6) * (
+        local_direction[torch.arange(num_rays, device=origin.device), box]
+    )
+    return t, normal, box, local_point
+
+
+def _intersect_spheres(origin: Tensor, direction: Tensor, center: Tensor, radius: Tensor):
+    """Nearest entry into spheres (cameras never start inside one). Returns t [R], normal [R,3], sphere id [R]."""
+    num_rays = origin.shape[0]
+    if center.shape[0] == 0:
+        inf = torch.full((num_rays,), _NO_HIT, device=origin.device)
+        return inf, torch.zeros_like(origin), torch.zeros(num_rays, dtype=torch.long, device=origin.device)
+    offset = origin[:, None, :] - center[None]  # [R,S,3]
+    a = (direction * direction).sum(-1, keepdim=True)  # [R,1]
+    b = 2.0 * (offset * direction[:, None, :]).sum(-1)
+    c = (offset * offset).sum(-1) - radius[None] ** 2
+    discriminant = b * b - 4.0 * a * c
+    root = (-b - discriminant.clamp_min(0.0).sqrt()) / (2.0 * a)
+    hit = (discriminant >= 0) & (root > 1e-6)
+    t, sphere = torch.where(hit, root, torch.full_like(root, _NO_HIT)).min(dim=-1)
+    point = origin + t[:, None].clamp(max=1e6) * direction
+    normal = (point - center[sphere]) / radius[sphere][:, None]
+    return t, normal, sphere
+
+
+def _value_noise(point: Tensor, permutation: Tensor, values: Tensor) -> Tensor:
+    """Smooth 3-D value noise in [0, 1] with a period of 256 lattice cells. point [R,3] -> [R]."""
+    base = torch.floor(point)
+    frac = point - base
+    weight = frac * frac * (3.0 - 2.0 * frac)  # smoothstep: C1-continuous across cells
+    cell = base.long() & 255
+    ix, iy, iz = cell.unbind(-1)
+    wx, wy, wz = weight.unbind(-1)
+    corner = {}
+    for dx in (0, 1):
+        a = permutation[(ix + dx) & 255]
+        for dy in (0, 1):
+            b = permutation[a + ((iy + dy) & 255)]
+            for dz in (0, 1):
+                corner[dx, dy, dz] = values[permutation[b + ((iz + dz) & 255)]]
+
+    def lerp(p: Tensor, q: Tensor, w: Tensor) -> Tensor:
+        return p + (q - p) * w
+
+    x00 = lerp(corner[0, 0, 0], corner[1, 0, 0], wx)
+    x10 = lerp(corner[0, 1, 0], corner[1, 1, 0], wx)
+    x01 = lerp(corner[0, 0, 1], corner[1, 0, 1], wx)
+    x11 = lerp(corner[0, 1, 1], corner[1, 1, 1], wx)
+    return lerp(lerp(x00, x10, wy), lerp(x01, x11, wy), wz)
+
+
+def _fbm(point: Tensor, permutation: Tensor, values: Tensor, octaves: int) -> Tensor:
+    """Fractal sum of value noise (frequency x2, amplitude x0.5 per octave), stretched to roughly [0, 1]."""
+    total = torch.zeros(point.shape[0], device=point.device, dtype=point.dtype)
+    norm = 0.0
+    for k in range(octaves):
+        amplitude = 0.5**k
+        total = total + amplitude * _value_noise(point * (2.0**k) + 17.31 * k, permutation, values)
+        norm += amplitude
+    return (0.5 + 2.0 * (total / norm - 0.5)).clamp(0.0, 1.0)
+
+
+def _albedo(scene: Scene, texture_point: Tensor, surface: Tensor) -> Tensor:
+    """Procedural albedo [R,3] of hit points; a pure function of the texture point, hence view independent."""
+    m = scene.materials
+    p = texture_point + m.offset[surface]
+    two_pi = 2.0 * math.pi
+    noise = _fbm(p * m.noise_frequency[surface][:, None], scene.permutation, scene.lattice_values, 4)
+    stripe_arg = two_pi * m.stripe_frequency[surface] * (p * m.stripe_direction[surface]).sum(-1) + m.phase[surface]
+    stripes = 0.5 + 0.5 * torch.tanh(3.0 * torch.sin(stripe_arg))
+    # Offset coordinates: room faces lie exactly on z = 0 etc., where a cell boundary would flicker.
+    cells = torch.floor(p / m.checker_size[surface][:, None]).long().sum(-1)
+    checkers = (cells & 1).to(p.dtype)
+    gradient_arg = two_pi * m.gradient_frequency[surface] * (p * m.gradient_direction[surface]).sum(-1)
+    gradient = 0.5 + 0.5 * torch.sin(gradient_arg + m.phase[surface])
+    patterns = torch.stack([noise, stripes, checkers, gradient], dim=-1)
+    weights = m.pattern_weights[surface]
+    mix = (patterns * weights).sum(-1) / weights.sum(-1).clamp_min(1e-6)
+    color = m.color_a[surface] + (m.color_b[surface] - m.color_a[surface]) * mix[:, None]
+    detail = _value_noise(p * m.detail_frequency[surface][:, None], scene.permutation, scene.lattice_values)
+    return color * (1.0 + m.detail_amplitude[surface][:, None] * (2.0 * detail[:, None] - 1.0))
+
+
+def _shading(scene: Scene, point: Tensor, normal: Tensor) -> Tensor:
+    """Lambertian light level [R] from ambient + sun + lamp, normalised so a fully lit surface is ~exposure."""
+    light = scene.lighting
+    sun = (normal @ light.sun_direction).clamp_min(0.0)
+    to_lamp = light.lamp_position - point
+    distance = to_lamp.norm(dim=-1).clamp_min(1e-3)
+    lamp = ((normal * to_lamp).sum(-1) / distance).clamp_min(0.0) / (1.0 + (distance / light.lamp_falloff_m) ** 2)
+    level = light.ambient + light.sun_intensity * sun + light.lamp_intensity * lamp
+    return level * (light.exposure / (light.ambient + light.sun_intensity + 0.5 * light.lamp_intensity))
+
+
+def cast_rays(scene: Scene, origin: Tensor, direction: Tensor) -> tuple[Tensor, Tensor]:
+    """Nearest hit along rays o + t·d. Returns (t [R], rgb [R,3]); t = inf where nothing is hit.
+
+    With d = R_wc K⁻¹ (x, y, 1) the camera-frame z of d is 1, so t is the z-depth of the hit.
+    """
+    t_room, n_room, face = _intersect_room(origin, direction, scene.room_min, scene.room_max)
+    t_box, n_box, box, local = _intersect_boxes(
+        origin, direction, scene.box_center, scene.box_rotation, scene.box_half_size
+    )
+    t_sphere, n_sphere, sphere = _intersect_spheres(origin, direction, scene.sphere_center, scene.sphere_radius)
+    t_all = torch.stack([t_room, t_box, t_sphere], dim=-1)
+    t, kind = t_all.min(dim=-1)
+    kind = kind[:, None]
+    normal = torch.where(kind == 0, n_room, torch.where(kind == 1, n_box, n_sphere))
+    surface = torch.where(
+        kind[:, 0] == 0, face, torch.where(kind[:, 0] == 1, 6 + box, 6 + scene.num_boxes + sphere)
+    )
+    point = origin + t.clamp(max=1e6)[:, None] * direction
+    texture_point = torch.where(kind == 1, local, point)  # boxes are textured in their own frame
+    rgb = (_albedo(scene, texture_point, surface) * _shading(scene, point, normal)[:, None]).clamp(0.0, 1.0)
+    hit = torch.isfinite(t)
+    rgb = torch.where(hit[:, None], rgb, torch.zeros_like(rgb))
+    return t, rgb
+
+
+def pixel_rays(cam_to_world: Tensor, K: Tensor, height: int, width: int) -> tuple[Tensor, Tensor]:
+    """Per-pixel rays for [N,4,4] poses and [3,3] or [N,3,3] K: origins [N,H*W,3], directions [N,H*W,3] (z_cam = 1)."""
+    n = cam_to_world.shape[0]
+    device, dtype = cam_to_world.device, cam_to_world.dtype
+    K = K.to(device=device, dtype=dtype).expand(n, 3, 3)
+    ys, xs = torch.meshgrid(
+        torch.arange(height, device=device, dtype=dtype), torch.arange(width, device=device, dtype=dtype), indexing="ij"
+    )
+    pixels = torch.stack([xs, ys, torch.ones_like(xs)], dim=-1).reshape(1, -1, 3)  # [1,HW,3]
+    camera_dirs = pixels @ torch.linalg.inv(K).transpose(1, 2)  # [N,HW,3], z = 1
+    directions = camera_dirs @ cam_to_world[:, :3, :3].transpose(1, 2)
+    origins = cam_to_world[:, None, :3, 3].expand_as(directions)
+    return origins, directions
+
+
+def render(
+    scene: Scene, cam_to_world: Tensor, K: Tensor, height: int, width: int, chunk_rays: int = _RAY_CHUNK
+) -> dict[str, Tensor]:
+    """Render views at once. cam_to_world [N,4,4] (or [4,4]), K [3,3] or [N,3,3] pixels.
+
+    Returns dict(image=[N,3,H,W] in [0,1], depth=[N,1,H,W] z-depth metres, 0 where nothing was hit).
+    """
+    if cam_to_world.dim() == 2:
+        cam_to_world = cam_to_world[None]
+    cam_to_world = cam_to_world.to(device=scene.device, dtype=torch.float32)
+    n = cam_to_world.shape[0]
+    origins, directions = pixel_rays(cam_to_world, K, height, width)
+    origins, directions = origins.reshape(-1, 3), directions.reshape(-1, 3)
+    depth_parts, rgb_parts = [], []
+    for start in range(0, origins.shape[0], chunk_rays):
+        t, rgb = cast_rays(scene, origins[start : start + chunk_rays], directions[start : start + chunk_rays])
+        depth_parts.append(torch.where(torch.isfinite(t), t, torch.zeros_like(t)))
+        rgb_parts.append(rgb)
+    depth = torch.cat(depth_parts).reshape(n, 1, height, width)
+    image = torch.cat(rgb_parts).reshape(n, height, width, 3).permute(0, 3, 1, 2).contiguous()
+    return dict(image=image, depth=depth)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Camera trajectories
+# --------------------------------------------------------------------------------------------------------
+
+
+def clearance(scene: Scene, points: Tensor) -> tuple[Tensor, Tensor]:
+    """Distances (metres) of points [P,3] to the room boundary and to the nearest object (negative inside)."""
+    points = points.to(device=scene.device, dtype=torch.float64)
+    room_min, room_max = scene.room_min.double(), scene.room_max.double()
+    to_wall = torch.minimum(points - room_min, room_max - points).min(dim=-1).values
+    to_object = torch.full_like(to_wall, float("inf"))
+    if scene.num_boxes:
+        local = torch.einsum(
+            "pbj,bji->pbi",
+            points[:, None, :] - scene.box_center.double()[None],
+            scene.box_rotation.double(),
+        )
+        q = local.abs() - scene.box_half_size.double()[None]
+        box_distance = q.clamp_min(0.0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0.0)
+        to_object = torch.minimum(to_object, box_distance.min(dim=-1).values)
+    if scene.sphere_center.shape[0]:
+        sphere_distance = (points[:, None, :] - scene.sphere_center.double()[None]).norm(dim=-1)
+        sphere_distance = sphere_distance - scene.sphere_radius.double()[None]
+        to_object = torch.minimum(to_object, sphere_distance.min(dim=-1).values)
+    return to_wall, to_object
+
+
+def _free_margin(scene: Scene, points: Tensor, config: TrajectoryConfig, slack: float = 1.0) -> Tensor:
+    """How far (metres) points stay inside the allowed camera region; >= 0 means allowed."""
+    to_wall, to_object = clearance(scene, points)
+    return torch.minimum(to_wall - slack * config.wall_margin_m, to_object - slack * config.object_margin_m)
+
+
+def _height_range(scene: Scene, config: TrajectoryConfig) -> tuple[float, float]:
+    top = float(scene.room_max[2]) - config.wall_margin_m
+    low = max(config.height_m[0], config.wall_margin_m)
+    high = min(config.height_m[1], top)
+    return (low, max(low, high))
+
+
+def _sample_free_point(g: torch.Generator, scene: Scene, config: TrajectoryConfig, tries: int = 200) -> Tensor:
+    """A random camera centre in free space (the most clearance found if none satisfies the margins)."""
+    size = scene.room_max.double()
+    z_low, z_high = _height_range(scene, config)
+    candidates = torch.stack(
+        [
+            config.wall_margin_m + (size[0] - 2 * config.wall_margin_m) * torch.rand(tries, generator=g, dtype=torch.float64),
+            config.wall_margin_m + (size[1] - 2 * config.wall_margin_m) * torch.rand(tries, generator=g, dtype=torch.float64),
+            z_low + (z_high - z_low) * torch.rand(tries, generator=g, dtype=torch.float64),
+        ],
+        dim=-1,
+    )
+    margin = _free_margin(scene, candidates, config)
+    free = torch.nonzero(margin >= 0)[:, 0]
+    return candidates[free[0]] if free.numel() else candidates[margin.argmax()]
+
+
+def _waypoints(g: torch.Generator, scene: Scene, config: TrajectoryConfig, path_length_m: float) -> Tensor:
+    """A random walk of waypoints in free space whose straight segments are collision free."""
+    z_low, z_high = _height_range(scene, config)
+    points = [_sample_free_point(g, scene, config)]
+    heading = _scalar(g, 0.0, 2 * math.pi)
+    length = 0.0
+    steps = torch.linspace(0.0, 1.0, 16, dtype=torch.float64)[:, None]
+    while length < path_length_m and len(points) < 200:
+        current = points[-1]
+        for _ in range(40):
+            heading_try = heading + math.radians(config.turn_std_deg) * float(torch.randn(1, generator=g))
+            step = _scalar(g, *config.waypoint_step_m)
+            dz = config.vertical_step_m * float(torch.randn(1, generator=g))
+            candidate = current + torch.tensor(
+                [step * math.cos(heading_try), step * math.sin(heading_try), dz], dtype=torch.float64
+            )
+            candidate[2] = candidate[2].clamp(z_low, z_high)
+            segment = current[None] + steps * (candidate - current)[None]
+            if bool((_free_margin(scene, segment, config) >= 0).all()):
+                heading = heading_try
+                break
+        else:  # boxed in: walk back where we came from (always free), facing the other way
+            candidate = points[-2] if len(points) > 1 else _sample_free_point(g, scene, config)
+            heading += math.pi
+        length += float((candidate - current).norm())
+        points.append(candidate)
+    return torch.stack(points)
+
+
+def _bspline_path(control: Tensor, samples_per_segment: int = 256) -> tuple[Tensor, Tensor]:
+    """Dense samples [S,3] of a uniform cubic B-spline through clamped control points, and their arc length [S]."""
+    control = torch.cat([control[:1], control[:1], control, control[-1:], control[-1:]])
+    u = torch.linspace(0.0, 1.0, samples_per_segment + 1, dtype=torch.float64)[:-1]
+    basis = torch.stack(
+        [(1 - u) ** 3, 3 * u**3 - 6 * u**2 + 4, -3 * u**3 + 3 * u**2 + 3 * u + 1, u**3], dim=-1
+    ) / 6.0  # [U,4]
+    windows = control.unfold(0, 4, 1).transpose(1, 2)  # [segments,4,3]
+    dense = torch.einsum("uk,skc->suc", basis, windows).reshape(-1, 3)
+    dense = torch.cat([dense, control[-1:]])  # u = 1 of the last segment is the clamped end point
+    arc = torch.cat([torch.zeros(1, dtype=torch.float64), (dense[1:] - dense[:-1]).norm(dim=-1).cumsum(0)])
+    return dense, arc
+
+
+def _interpolate_path(dense: Tensor, arc: Tensor, distance: Tensor) -> Tensor:
+    """Points at arc-length positions ``distance`` [N] along a densely sampled path."""
+    distance = distance.clamp(0.0, float(arc[-1]))
+    upper = torch.searchsorted(arc, distance).clamp(1, arc.shape[0] - 1)
+    lower = upper - 1
+    span = (arc[upper] - arc[lower]).clamp_min(1e-12)
+    w = ((distance - arc[lower]) / span)[:, None]
+    return dense[lower] + w * (dense[upper] - dense[lower])
+
+
+def _smoothstep(x: Tensor) -> Tensor:
+    x = x.clamp(0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _sinusoids(g: torch.Generator, times: Tensor, amplitude: float, freq_hz: tuple[float, float], terms: int) -> Tensor:
+    """A smooth random signal: sum of ``terms`` sinusoids with random frequencies and phases, peak ~ amplitude."""
+    signal = torch.zeros_like(times)
+    for _ in range(terms):
+        f = _scalar(g, *freq_hz)
+        phase = _scalar(g, 0.0, 2 * math.pi)
+        signal = signal + torch.sin(2 * math.pi * f * times + phase)
+    return amplitude * signal / math.sqrt(terms)
+
+
+def _speed_profile(g: torch.Generator, times: Tensor, config: TrajectoryConfig) -> Tensor:
+    """Walking speed (m/s) over time: a random mean, low-frequency modulation, and smooth pauses."""
+    mean = _scalar(g, *config.speed_mps)
+    speed = mean * (1.0 + _sinusoids(g, times, config.speed_variation, (0.05, 0.4), 2)).clamp_min(0.05)
+    duration = float(times[-1]) if times.numel() else 0.0
+    num_pauses = int(torch.poisson(torch.tensor([config.pause_rate_hz * duration], dtype=torch.float64), generator=g)[0])
+    ramp = 0.3  # seconds to stop or start moving
+    for _ in range(num_pauses):
+        start = _scalar(g, 0.0, max(duration, 1e-6))
+        length = _scalar(g, *config.pause_duration_s)
+        # 1 inside [start, start + length], easing to 0 over `ramp` seconds on both sides.
+        stop_factor = _smoothstep((times - start) / ramp + 1.0) * _smoothstep((start + length - times) / ramp + 1.0)
+        speed = speed * (1.0 - stop_factor)
+    return speed
+
+
+def _gaze_directions(
+    g: torch.Generator, scene: Scene, positions: Tensor, times: Tensor, config: TrajectoryConfig
+) -> Tensor:
+    """Unit viewing directions [N,3]: hold a target, then turn (sometimes fast) to the next one."""
+    targets = scene.gaze_targets.double()
+    weights = scene.gaze_weights.double()
+    duration = float(times[-1]) + 1.0
+    chosen, switch_times, turn_lengths = [], [], []
+    clock = 0.0
+    while True:
+        index = int(times.sub(clock).abs().argmin())
+        distance = (targets - positions[index]).norm(dim=-1)
+        allowed = weights * (distance >= config.min_target_distance_m)
+        if chosen:
+            allowed[chosen[-1]] = 0.0
+        if allowed.sum() <= 0:
+            allowed = weights * (distance >= distance.max() * 0.5)
+        chosen.append(int(torch.multinomial(allowed, 1, generator=g)[0]))
+        clock += _scalar(g, *config.gaze_hold_s)
+        if clock > duration:
+            break
+        fast = _scalar(g, 0.0, 1.0) < config.fast_turn_prob
+        turn = _scalar(g, *(config.fast_turn_s if fast else config.gaze_transition_s))
+        switch_times.append(clock)
+        turn_lengths.append(turn)
+        clock += turn
+
+    def towards(target_index: int) -> Tensor:
+        d = targets[target_index][None] - positions
+        return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+
+    direction = towards(chosen[0])
+    for k, (start, turn) in enumerate(zip(switch_times, turn_lengths)):
+        w = _smoothstep((times - start) / turn)[:, None]
+        nxt = towards(chosen[k + 1])
+        # Spherical interpolation keeps the turn rate even across the turn.
+        cos = (direction * nxt).sum(-1, keepdim=True).clamp(-1.0, 1.0)
+        angle = torch.acos(cos)
+        sin = torch.sin(angle)
+        slerp = (torch.sin((1 - w) * angle) * direction + torch.sin(w * angle) * nxt) / sin.clamp_min(1e-9)
+        linear = (1 - w) * direction + w * nxt
+        direction = torch.where(sin > 1e-4, slerp, linear)
+        direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    # Limit elevation so the camera mostly looks at content, not straight at floor or ceiling.
+    max_z = math.sin(math.radians(config.max_pitch_deg))
+    horizontal = direction[:, :2]
+    horizontal_norm = horizontal.norm(dim=-1, keepdim=True)
+    horizontal = torch.where(horizontal_norm > 1e-6, horizontal, torch.tensor([1.0, 0.0], dtype=horizontal.dtype))
+    horizontal = horizontal / horizontal.norm(dim=-1, keepdim=True)
+    z = direction[:, 2:].clamp(-max_z, max_z)
+    return torch.cat([horizontal * (1 - z * z).sqrt(), z], dim=-1)
+
+
+def _look_rotation(forward: Tensor) -> Tensor:
+    """World_from_camera rotations [N,3,3] with optical axis ``forward`` and image rows pointing down (z up)."""
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=forward.dtype).expand_as(forward)
+    right = torch.linalg.cross(forward, up)
+    right = right / right.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    down = torch.linalg.cross(forward, right)
+    return torch.stack([right, down, forward], dim=-1)
+
+
+def make_trajectory(
+    scene: Scene,
+    num_frames: int,
+    seed: int,
+    fps: float = 30.0,
+    config: TrajectoryConfig = TrajectoryConfig(),
+) -> Tensor:
+    """Camera-to-world poses [N,4,4] (float32, on the scene's device) of a smooth path inside the room.
+
+    The centre follows a cubic B-spline through random collision-free waypoints, at a speed that varies slowly
+    and sometimes stops; the optical axis tracks gaze targets on scene content with smooth (sometimes fast)
+    turns; hand tremor adds small rotations and translations. Deterministic per ``seed``.
+    """
+    g = torch.Generator().manual_seed(int(seed))
+    device = scene.device
+    scene = scene.to("cpu")  # path planning runs on the CPU in float64
+    times = torch.arange(num_frames, dtype=torch.float64) / fps
+    # Integrate the speed on a grid finer than the frames so pauses and ramps are resolved.
+    fine_times = torch.arange(max(num_frames, 1) * 4, dtype=torch.float64) / (fps * 4)
+    speed = _speed_profile(g, fine_times, config)
+    travelled_fine = torch.cat([torch.zeros(1, dtype=torch.float64), (0.5 * (speed[1:] + speed[:-1]) / (fps * 4)).cumsum(0)])
+    travelled = travelled_fine[::4][:num_frames]
+    needed = float(travelled[-1]) if num_frames else 0.0
+
+    best, best_margin = None, -float("inf")
+    for _ in range(config.max_attempts):
+        control = _waypoints(g, scene, config, 1.5 * needed + 1.0)
+        dense, arc = _bspline_path(control)
+        if float(arc[-1]) < needed:
+            continue
+        positions = _interpolate_path(dense, arc, travelled)
+        margin = float(_free_margin(scene, positions, config, slack=0.7).min())
+        if margin > best_margin:
+            best, best_margin = positions, margin
+        if margin >= 0:
+            break
+    if best is None:  # path too short every time (tiny room): fall back to standing still and looking around
+        best = _sample_free_point(g, scene, config)[None].expand(num_frames, 3).clone()
+    positions = best
+
+    forward = _gaze_directions(g, scene, positions, times, config)
+    rotation = _look_rotation(forward)
+    jitter = torch.stack(
+        [
+            _sinusoids(g, times, math.radians(config.jitter_deg), (0.3, 2.0), 3),  # pitch (about camera x)
+            _sinusoids(g, times, math.radians(config.jitter_deg), (0.3, 2.0), 3),  # yaw (about camera y)
+            _sinusoids(g, times, math.radians(config.roll_deg), (0.05, 0.5), 2),  # roll (about optical axis)
+        ],
+        dim=-1,
+    )
+    rotation = rotation @ axis_angle_to_matrix(jitter)
+    shake = torch.stack([_sinusoids(g, times, config.shake_m, (0.8, 3.0), 2) for _ in range(3)], dim=-1)
+    pose = torch.eye(4, dtype=torch.float64).repeat(num_frames, 1, 1)
+    pose[:, :3, :3] = rotation
+    pose[:, :3, 3] = positions + shake
+    return pose.to(device=device, dtype=torch.float32)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Sequences
+# --------------------------------------------------------------------------------------------------------
+
+
+def default_intrinsics(height: int, width: int, fov_x_deg: float = 58.0) -> Tensor:
+    """Square-pixel pinhole K [3,3] with the principal point at the image centre ((W-1)/2, (H-1)/2).
+
+    58 degrees horizontally gives fx ~ 289 px at 320 wide, close to ScanNet's colour camera at that size.
+    """
+    focal = (width / 2.0) / math.tan(math.radians(fov_x_deg) / 2.0)
+    return torch.tensor(
+        [[focal, 0.0, (width - 1) / 2.0], [0.0, focal, (height - 1) / 2.0], [0.0, 0.0, 1.0]], dtype=torch.float32
+    )
+
+
+def perturb_poses(cam_to_world: Tensor, rotation_deg: float, translation_m: float, seed: int) -> Tensor:
+    """Independent per-frame pose errors: R' = exp(w) R, c' = c + e, w ~ N(0, σ_R²), e ~ N(0, σ_t²) per axis."""
+    g = torch.Generator().manual_seed(int(seed))
+    n = cam_to_world.shape[0]
+    rotvec = torch.randn(n, 3, generator=g, dtype=torch.float64) * math.radians(rotation_deg)
+    offset = torch.randn(n, 3, generator=g, dtype=torch.float64) * translation_m
+    noisy = cam_to_world.detach().cpu().double().clone()
+    noisy[:, :3, :3] = axis_angle_to_matrix(rotvec) @ noisy[:, :3, :3]
+    noisy[:, :3, 3] += offset
+    return noisy.to(device=cam_to_world.device, dtype=cam_to_world.dtype)
+
+
+def _derived_seed(seed: int, stream: int) -> int:
+    """Independent, reproducible seeds for the scene, trajectory and noise streams of one sequence seed."""
+    return (int(seed) * 1_000_003 + stream * 7_919) % (2**63 - 1)
+
+
+def make_sequence(
+    seed: int,
+    num_frames: int,
+    height: int = 256,
+    width: int = 320,
+    fps: float = 30.0,
+    K: Tensor | None = None,
+    scene_config: SceneConfig = SceneConfig(),
+    trajectory_config: TrajectoryConfig = TrajectoryConfig(),
+    noise: NoiseConfig = NoiseConfig(),
+    device: torch.device | str = "cpu",
+    views_per_batch: int = 8,
+    frame_indices: Sequence[int] | None = None,
+) -> SyntheticSequence:
+    """Scene + trajectory + rendering in one call, deterministic per ``seed``.
+
+    ``frame_indices`` renders only those frames of the ``num_frames``-long trajectory (poses are returned
+    for those frames too), which keeps training-sample generation cheap.
+    """
+    scene = make_scene(_derived_seed(seed, 1), scene_config, device)
+    cam_to_world = make_trajectory(scene, num_frames, _derived_seed(seed, 2), fps, trajectory_config)
+    if frame_indices is not None:
+        cam_to_world = cam_to_world[torch.as_tensor(list(frame_indices), dtype=torch.long, device=cam_to_world.device)]
+    K = default_intrinsics(height, width) if K is None else K.to(torch.float32)
+    K = K.to(scene.device)
+    images, depths = [], []
+    for start in range(0, cam_to_world.shape[0], views_per_batch):
+        frames = render(scene, cam_to_world[start : start + views_per_batch], K, height, width)
+        images.append(frames["image"])
+        depths.append(frames["depth"])
+    images_t = torch.cat(images)
+    if noise.image_std > 0:
+        g = torch.Generator().manual_seed(_derived_seed(seed, 3))
+        pixel_noise = torch.randn(images_t.shape, generator=g) * noise.image_std
+        images_t = (images_t + pixel_noise.to(images_t.device)).clamp(0.0, 1.0)
+    noisy = cam_to_world
+    if noise.pose_rotation_deg > 0 or noise.pose_translation_m > 0:
+        noisy = perturb_poses(cam_to_world, noise.pose_rotation_deg, noise.pose_translation_m, _derived_seed(seed, 4))
+    return SyntheticSequence(
+        images=images_t,
+        depths=torch.cat(depths),
+        cam_to_world=cam_to_world,
+        cam_to_world_noisy=noisy.clone(),
+        K=K,
+        fps=fps,
+        scene=scene,
+    )

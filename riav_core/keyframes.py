@@ -1,0 +1,544 @@
+"""Keyframe and measurement-frame selection for a live camera stream (the DeepVideoMVS rules).
+
+RIAV-MVS is evaluated with the DeepVideoMVS keyframe buffer ("key" protocol): a 30 Hz stream is thinned to
+frames that moved enough, and each new keyframe is predicted from the older buffered keyframes whose baseline
+is closest to the optimum. This module re-implements those rules in pure NumPy so that a ROS node and an
+offline replay make exactly the same choices as the reference (see KEYFRAME_FACTS.md, sections 2 to 6).
+
+Conventions
+- Poses are 4x4 **camera-to-world** matrices (T_world_camera, the optical frame's pose in the map/world frame),
+  in metres. Passing world-to-camera extrinsics silently changes the translation measure. Translations must be
+  metric (not up-to-scale SLAM) because every threshold is metric; for other units, scale the thresholds.
+- A pose is invalid when any element is NaN or +/-inf (the reference's "pose not available").
+- Measures: rotation measure = sqrt(2 (1 - min(3, tr R) / 3)) = ||R - I||_F / sqrt(3) (dimensionless,
+  ~0.8165 * angle in radians), translation measure = distance between the camera centres (metres),
+  combined = sqrt(t^2 + R^2) (metres and the dimensionless measure added without weighting, as upstream).
+
+Decision codes (`KeyframeDecision`; 0 to 5 are the reference `KeyframeBuffer.try_new_keyframe` return codes):
+    0 FIRST          valid pose, empty buffer: stored as the first keyframe, no prediction
+    1 KEYFRAME       combined distance to the last keyframe >= threshold: stored, predict depth for it
+    2 SKIPPED        valid pose too close to the last keyframe: dropped (SimpleBuffer: not polled)
+    3 TRACKING_LOST  invalid pose that made tracking lost: buffer cleared, reset recurrent state
+    4 STILL_LOST     invalid pose, tracking lost and buffer already empty: nothing
+    5 INVALID        invalid pose, not (yet) lost: nothing, buffer kept
+    6 RESTARTED      (optional rules only) valid pose after a pose jump or a too-long silence: buffer cleared,
+                     frame stored as the new first keyframe, no prediction, reset recurrent state
+    7 KEYFRAME_NO_PREDICTION  (optional rules only) stored as a keyframe, but fewer than
+                     `min_measurement_frames` usable measurement frames: do not predict
+
+Decisions the reference leaves open (KEYFRAME_FACTS.md section 12) and what this module does by default:
+- Measurement order (12.1): the selected *set* is always the reference's (same `np.argpartition` call on
+  bit-identical penalties, ties included); it is then sorted by penalty, best first
+  (`measurement_order="penalty"`). `"reference"` keeps argpartition order, reproducing upstream index files.
+- Pose jumps (12.2): no special handling (`jump_reset_distance=None`, `max_measurement_penalty=None`).
+- Tracking-loss timeout (12.3/12.4): frames, cleared on the 31st consecutive invalid pose
+  (`tracking_lost_frames=30`); a time rule `tracking_lost_timeout_s` (seconds without a valid pose, also
+  covering a silent topic) is off by default.
+- First prediction after a (re)start (12.7/12.8): predicted with 1 measurement frame
+  (`min_measurement_frames=1`); 2 reproduces RIAV's "key" rows, which all have exactly 2 sources.
+- Buffer contents (12.11): any payload (images, cached features, frame indices).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from collections import deque
+from typing import Any, Literal, NamedTuple, Sequence
+
+import numpy as np
+
+# Reference defaults (dvmvs/config.py::Config and dvmvs/keyframe_buffer.py).
+DEFAULT_BUFFER_SIZE = 30                # keyframes
+DEFAULT_KEYFRAME_POSE_DISTANCE = 0.1    # combined measure (metres (+) dimensionless)
+DEFAULT_OPTIMAL_T_SCORE = 0.15          # metres
+DEFAULT_OPTIMAL_R_SCORE = 0.0           # dimensionless rotation measure
+DEFAULT_SHORT_BASELINE_WEIGHT = 5.0     # penalty weight when the baseline is shorter than optimal
+DEFAULT_PENALTY_EXPONENT = 2.0          # the reference's "degree"
+DEFAULT_TRACKING_LOST_FRAMES = 30       # cleared when the consecutive invalid count exceeds this (31st)
+
+MeasurementOrder = Literal["penalty", "reference"]
+
+
+class KeyframeDecision(enum.IntEnum):
+    """What `try_new_keyframe` did with a frame; 0-5 are numbered as the reference's return codes."""
+
+    FIRST = 0
+    KEYFRAME = 1
+    SKIPPED = 2
+    TRACKING_LOST = 3
+    STILL_LOST = 4
+    INVALID = 5
+    RESTARTED = 6
+    KEYFRAME_NO_PREDICTION = 7
+
+    @property
+    def predicts(self) -> bool:
+        """True only when depth should be predicted for this frame (the reference's code 1)."""
+        return self is KeyframeDecision.KEYFRAME
+
+    @property
+    def resets_state(self) -> bool:
+        """True when the buffer was cleared, so recurrent state (LSTM, previous depth/pose) must be reset."""
+        return self in (KeyframeDecision.TRACKING_LOST, KeyframeDecision.RESTARTED)
+
+    @property
+    def stored(self) -> bool:
+        """True when the frame's payload was added to the buffer."""
+        return self in (KeyframeDecision.FIRST, KeyframeDecision.KEYFRAME, KeyframeDecision.RESTARTED,
+                        KeyframeDecision.KEYFRAME_NO_PREDICTION)
+
+
+# The reference SimpleBuffer numbers its codes differently (KEYFRAME_FACTS.md section 6).
+SIMPLE_BUFFER_REFERENCE_CODES: dict[KeyframeDecision, int] = {
+    KeyframeDecision.FIRST: 0,
+    KeyframeDecision.KEYFRAME: 1,
+    KeyframeDecision.TRACKING_LOST: 2,
+    KeyframeDecision.STILL_LOST: 3,
+    KeyframeDecision.INVALID: 4,
+}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Measures
+
+
+def is_pose_valid(cam_to_world: np.ndarray) -> bool:
+    """A pose is usable unless some element is NaN or +/-inf (ScanNet marks lost tracking with -inf matrices)."""
+    return bool(np.isfinite(cam_to_world).all())
+
+
+def _as_pose(cam_to_world: np.ndarray) -> np.ndarray:
+    """Private float64 copy of a 4x4 pose, so a caller reusing its array cannot change the buffer."""
+    pose = np.array(cam_to_world, dtype=np.float64, copy=True)
+    if pose.shape != (4, 4):
+        raise ValueError(f"expected a 4x4 camera-to-world matrix, got shape {pose.shape}")
+    return pose
+
+
+def _measures(reference: np.ndarray, measurement: np.ndarray) -> tuple[np.float64, np.float64, np.float64]:
+    """(combined, rotation, translation) with the reference's exact operation order (bit-identical values)."""
+    relative = np.dot(np.linalg.inv(reference), measurement)
+    rotation_measure = np.sqrt(2.0 * (1.0 - min(3.0, np.trace(relative[:3, :3])) / 3.0))
+    translation_measure = np.linalg.norm(relative[:3, 3])
+    combined = np.sqrt(translation_measure ** 2 + rotation_measure ** 2)
+    return combined, rotation_measure, translation_measure
+
+
+def pose_distance(reference_cam_to_world: np.ndarray,
+                  measurement_cam_to_world: np.ndarray) -> tuple[float, float, float]:
+    """DeepVideoMVS pose distance between two camera-to-world poses: (combined, rotation, translation).
+
+    rotation = sqrt(2 (1 - min(3, tr R_rel) / 3)) (dimensionless; 7.02 deg -> 0.100), translation = ||t_rel||
+    in metres (the distance between the camera centres), combined = sqrt(translation^2 + rotation^2), where
+    T_rel = inv(reference) @ measurement. Symmetric in its arguments; invariant to the choice of world frame.
+    """
+    combined, rotation_measure, translation_measure = _measures(
+        np.asarray(reference_cam_to_world, dtype=np.float64), np.asarray(measurement_cam_to_world, dtype=np.float64))
+    return float(combined), float(rotation_measure), float(translation_measure)
+
+
+def measurement_penalty(rotation_measure: float, translation_measure: float,
+                        optimal_t_score: float = DEFAULT_OPTIMAL_T_SCORE,
+                        optimal_R_score: float = DEFAULT_OPTIMAL_R_SCORE,
+                        short_baseline_weight: float = DEFAULT_SHORT_BASELINE_WEIGHT,
+                        exponent: float = DEFAULT_PENALTY_EXPONENT) -> float:
+    """Cost of using a frame as a measurement frame: |R - R_opt|^e + w |t - t_opt|^e (lower is better).
+
+    w = `short_baseline_weight` (5) when the baseline is shorter than `optimal_t_score` (metres), else 1:
+    a short baseline gives a poorly conditioned cost volume, so it costs more than a long one.
+    """
+    return float(_penalty(np.float64(rotation_measure), np.float64(translation_measure), optimal_t_score,
+                          optimal_R_score, short_baseline_weight, exponent))
+
+
+def _penalty(rotation_measure: np.float64, translation_measure: np.float64, optimal_t_score: float,
+             optimal_R_score: float, short_baseline_weight: float, exponent: float) -> np.float64:
+    """The reference `calculate_penalty`, same operations in the same order."""
+    rotation_penalty = np.abs(rotation_measure - optimal_R_score) ** exponent
+    t_diff = translation_measure - optimal_t_score
+    if t_diff < 0.0:
+        translation_penalty = short_baseline_weight * (np.abs(t_diff) ** exponent)
+    else:
+        translation_penalty = np.abs(t_diff) ** exponent
+    return rotation_penalty + translation_penalty
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Configuration
+
+
+@dataclasses.dataclass(frozen=True)
+class KeyframeConfig:
+    """Every constant of the keyframe buffer; the defaults reproduce DeepVideoMVS exactly."""
+
+    buffer_size: int = DEFAULT_BUFFER_SIZE
+    """Keyframes kept (FIFO: a new keyframe evicts the oldest). Candidates per prediction = buffer_size - 1."""
+    keyframe_pose_distance: float = DEFAULT_KEYFRAME_POSE_DISTANCE
+    """A frame becomes a keyframe when its combined measure to the last keyframe is >= this (~0.1 m or ~7 deg)."""
+    optimal_t_score: float = DEFAULT_OPTIMAL_T_SCORE
+    """Preferred camera-centre distance between reference and measurement frame, metres."""
+    optimal_R_score: float = DEFAULT_OPTIMAL_R_SCORE
+    """Preferred rotation measure (dimensionless); 0 makes any rotation a cost."""
+    short_baseline_weight: float = DEFAULT_SHORT_BASELINE_WEIGHT
+    """Penalty weight for baselines shorter than `optimal_t_score` (1 for longer ones)."""
+    penalty_exponent: float = DEFAULT_PENALTY_EXPONENT
+    """Exponent of both penalty terms."""
+    tracking_lost_frames: int | None = DEFAULT_TRACKING_LOST_FRAMES
+    """Tracking is lost when more than this many consecutive polled poses are invalid (frames; the reference's
+    "over a second" at 30 Hz). None disables the frame rule."""
+    tracking_lost_timeout_s: float | None = None
+    """Optional time rule, seconds: tracking is lost when no valid pose arrived for more than this long. Checked
+    on invalid poses (clears the buffer: TRACKING_LOST) and on the next valid pose after a silent gap
+    (RESTARTED). 1.0 is the reference's intent for topics that are not 30 Hz. Needs `stamp` on every call."""
+    jump_reset_distance: float | None = None
+    """Optional: a valid pose whose combined measure to the last keyframe exceeds this (relocalisation, loop
+    closure) restarts the buffer (RESTARTED) instead of being predicted from far-away frames. Must be larger
+    than `keyframe_pose_distance`; 0.5 is a reasonable value for a walking robot."""
+    max_measurement_penalty: float | None = None
+    """Optional: buffered keyframes with a larger penalty are never used as measurement frames."""
+    min_measurement_frames: int = 1
+    """A new keyframe is only predicted (KEYFRAME) with at least this many usable measurement frames, otherwise
+    it is stored without prediction (KEYFRAME_NO_PREDICTION). 2 reproduces RIAV's "key" evaluation rows."""
+    measurement_order: MeasurementOrder = "penalty"
+    """"penalty": best first (ties: older first). "reference": np.argpartition order, as upstream index files."""
+
+    def __post_init__(self) -> None:
+        if self.buffer_size < 1:
+            raise ValueError(f"buffer_size must be >= 1, got {self.buffer_size}")
+        if not self.keyframe_pose_distance >= 0.0:
+            raise ValueError(f"keyframe_pose_distance must be >= 0, got {self.keyframe_pose_distance}")
+        if not (self.optimal_t_score >= 0.0 and self.optimal_R_score >= 0.0):
+            raise ValueError("optimal_t_score and optimal_R_score must be >= 0")
+        if not (self.short_baseline_weight > 0.0 and self.penalty_exponent > 0.0):
+            raise ValueError("short_baseline_weight and penalty_exponent must be > 0")
+        if self.tracking_lost_frames is not None and self.tracking_lost_frames < 0:
+            raise ValueError(f"tracking_lost_frames must be >= 0 or None, got {self.tracking_lost_frames}")
+        if self.tracking_lost_timeout_s is not None and not self.tracking_lost_timeout_s > 0.0:
+            raise ValueError(f"tracking_lost_timeout_s must be > 0 or None, got {self.tracking_lost_timeout_s}")
+        if self.jump_reset_distance is not None and not self.jump_reset_distance > self.keyframe_pose_distance:
+            raise ValueError("jump_reset_distance must exceed keyframe_pose_distance (every keyframe would reset)")
+        if self.max_measurement_penalty is not None and not self.max_measurement_penalty >= 0.0:
+            raise ValueError(f"max_measurement_penalty must be >= 0 or None, got {self.max_measurement_penalty}")
+        if not 1 <= self.min_measurement_frames <= max(self.buffer_size - 1, 1):
+            raise ValueError(f"min_measurement_frames must be in [1, buffer_size - 1], got {self.min_measurement_frames}")
+        if self.measurement_order not in ("penalty", "reference"):
+            raise ValueError(f"measurement_order must be 'penalty' or 'reference', got {self.measurement_order!r}")
+
+
+class _LossClock:
+    """Consecutive-invalid-pose bookkeeping shared by both buffers (frame rule and optional time rule)."""
+
+    def __init__(self, frames_limit: int | None, timeout_s: float | None) -> None:
+        self.frames_limit = frames_limit
+        self.timeout_s = timeout_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.invalid_count = 0
+        self.last_valid_stamp: float | None = None
+        self.first_invalid_stamp: float | None = None
+
+    def _checked_stamp(self, stamp: float | None) -> float | None:
+        if self.timeout_s is None:
+            return None if stamp is None else float(stamp)
+        if stamp is None or not math.isfinite(stamp):
+            raise ValueError("tracking_lost_timeout_s is set: pass a finite `stamp` (seconds) with every frame")
+        return float(stamp)
+
+    def on_valid(self, stamp: float | None) -> bool:
+        """Record a valid pose; True when it arrives more than the timeout after the previous valid pose."""
+        stamp = self._checked_stamp(stamp)
+        gap = (self.timeout_s is not None and self.last_valid_stamp is not None
+               and stamp - self.last_valid_stamp > self.timeout_s)
+        self.invalid_count = 0
+        self.first_invalid_stamp = None
+        self.last_valid_stamp = stamp
+        return gap
+
+    def on_invalid(self, stamp: float | None) -> bool:
+        """Record an invalid pose; True when tracking is (still) lost. The counter is not reset by a clear."""
+        stamp = self._checked_stamp(stamp)
+        self.invalid_count += 1
+        if self.first_invalid_stamp is None:
+            self.first_invalid_stamp = stamp
+        lost = self.frames_limit is not None and self.invalid_count > self.frames_limit
+        if self.timeout_s is not None:
+            origin = self.last_valid_stamp if self.last_valid_stamp is not None else self.first_invalid_stamp
+            lost = lost or stamp - origin > self.timeout_s
+        return lost
+
+
+class _Entry(NamedTuple):
+    cam_to_world: np.ndarray
+    frame: Any
+
+
+class Measurement(NamedTuple):
+    """A chosen measurement frame with the numbers behind the choice (for diagnostics)."""
+
+    frame: Any
+    cam_to_world: np.ndarray
+    penalty: float
+    rotation_measure: float
+    translation_measure: float
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Keyframe buffer
+
+
+class KeyframeBuffer:
+    """Online DeepVideoMVS keyframe buffer: call `try_new_keyframe` for every frame, in order.
+
+    After a KEYFRAME decision, `get_best_measurement_frames(n)` gives the payloads of the n buffered keyframes
+    (excluding the newest one, the reference) with the lowest penalty. Constructor arguments are the
+    `KeyframeConfig` fields (first four positional, in the reference's order); `from_config` takes the object.
+    """
+
+    def __init__(self, buffer_size: int = DEFAULT_BUFFER_SIZE,
+                 keyframe_pose_distance: float = DEFAULT_KEYFRAME_POSE_DISTANCE,
+                 optimal_t_score: float = DEFAULT_OPTIMAL_T_SCORE,
+                 optimal_R_score: float = DEFAULT_OPTIMAL_R_SCORE,
+                 **options: Any) -> None:
+        self._config = KeyframeConfig(buffer_size=buffer_size, keyframe_pose_distance=keyframe_pose_distance,
+                                      optimal_t_score=optimal_t_score, optimal_R_score=optimal_R_score, **options)
+        self._entries: deque[_Entry] = deque(maxlen=self._config.buffer_size)
+        self._clock = _LossClock(self._config.tracking_lost_frames, self._config.tracking_lost_timeout_s)
+        self.tracking_lost_count = 0
+        """Lifetime number of TRACKING_LOST clears (kept by `reset`)."""
+        self.restart_count = 0
+        """Lifetime number of RESTARTED clears (kept by `reset`)."""
+
+    @classmethod
+    def from_config(cls, config: KeyframeConfig) -> KeyframeBuffer:
+        return cls(**dataclasses.asdict(config))
+
+    @property
+    def config(self) -> KeyframeConfig:
+        return self._config
+
+    @property
+    def invalid_count(self) -> int:
+        """Consecutive invalid poses polled since the last valid one (not reset by a tracking-lost clear)."""
+        return self._clock.invalid_count
+
+    @property
+    def frames(self) -> tuple[Any, ...]:
+        """Payloads of the buffered keyframes, oldest first."""
+        return tuple(entry.frame for entry in self._entries)
+
+    @property
+    def last_keyframe_pose(self) -> np.ndarray | None:
+        """Camera-to-world pose of the newest keyframe (the reference after a KEYFRAME), or None when empty."""
+        return self._entries[-1].cam_to_world.copy() if self._entries else None
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def reset(self) -> None:
+        """Forget all keyframes and the invalid-pose history (e.g. a bag restart); the next frame is FIRST."""
+        self._entries.clear()
+        self._clock.reset()
+
+    def try_new_keyframe(self, cam_to_world: np.ndarray, frame: Any = None,
+                         stamp: float | None = None) -> KeyframeDecision:
+        """Offer the next frame of the stream. `stamp` (seconds) is needed only by `tracking_lost_timeout_s`."""
+        cfg = self._config
+        pose = _as_pose(cam_to_world)
+        if not is_pose_valid(pose):
+            if self._clock.on_invalid(stamp):
+                if self._entries:
+                    self._entries.clear()
+                    self.tracking_lost_count += 1
+                    return KeyframeDecision.TRACKING_LOST
+                return KeyframeDecision.STILL_LOST
+            return KeyframeDecision.INVALID
+
+        silent_too_long = self._clock.on_valid(stamp)
+        if not self._entries:
+            self._entries.append(_Entry(pose, frame))
+            return KeyframeDecision.FIRST
+        # Upstream passes the new pose first; keep the order so the value is bit-identical.
+        combined = _measures(pose, self._entries[-1].cam_to_world)[0]
+        if silent_too_long or (cfg.jump_reset_distance is not None and combined > cfg.jump_reset_distance):
+            self._entries.clear()
+            self._entries.append(_Entry(pose, frame))
+            self.restart_count += 1
+            return KeyframeDecision.RESTARTED
+        if not combined >= cfg.keyframe_pose_distance:
+            return KeyframeDecision.SKIPPED
+        self._entries.append(_Entry(pose, frame))
+        if len(self._candidates()) < cfg.min_measurement_frames:
+            return KeyframeDecision.KEYFRAME_NO_PREDICTION
+        return KeyframeDecision.KEYFRAME
+
+    def _candidates(self) -> list[tuple[int, np.float64, np.float64, np.float64]]:
+        """(buffer position, penalty, rotation, translation) of every usable measurement frame, oldest first."""
+        cfg = self._config
+        if len(self._entries) < 2:
+            return []
+        entries = list(self._entries)
+        reference = entries[-1].cam_to_world
+        candidates = []
+        for position, entry in enumerate(entries[:-1]):
+            _, rotation_measure, translation_measure = _measures(reference, entry.cam_to_world)
+            penalty = _penalty(rotation_measure, translation_measure, cfg.optimal_t_score, cfg.optimal_R_score,
+                               cfg.short_baseline_weight, cfg.penalty_exponent)
+            if cfg.max_measurement_penalty is None or penalty <= cfg.max_measurement_penalty:
+                candidates.append((position, penalty, rotation_measure, translation_measure))
+        return candidates
+
+    def get_best_measurements(self, n: int) -> list[Measurement]:
+        """The min(n, candidates) lowest-penalty measurement frames for the newest keyframe, with their numbers.
+
+        The set is exactly the reference's `np.argpartition(penalties, n - 1)[:n]`; the order follows
+        `measurement_order`. Past keyframes only; the newest keyframe is the reference and never a candidate.
+        """
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        candidates = self._candidates()
+        n_eff = min(int(n), len(candidates))
+        if n_eff == 0:
+            return []
+        penalties = np.array([candidate[1] for candidate in candidates], dtype=np.float64)
+        chosen = [int(k) for k in np.argpartition(penalties, n_eff - 1)[:n_eff]]
+        if self._config.measurement_order == "penalty":
+            chosen.sort(key=lambda k: (penalties[k], k))
+        entries = list(self._entries)
+        result = []
+        for k in chosen:
+            position, penalty, rotation_measure, translation_measure = candidates[k]
+            entry = entries[position]
+            result.append(Measurement(entry.frame, entry.cam_to_world.copy(), float(penalty),
+                                      float(rotation_measure), float(translation_measure)))
+        return result
+
+    def get_best_measurement_frames(self, n: int) -> list[Any]:
+        """Payloads of `get_best_measurements(n)`: best (lowest penalty) first with the default order."""
+        return [measurement.frame for measurement in self.get_best_measurements(n)]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Simple (fixed-stride) buffer
+
+
+class SimpleBuffer:
+    """Causal DeepVideoMVS "simple<k>" selection: reference every `n_skip`-th frame, measurement frames are the
+    previous `n_measurement_frames` references (t-k, t-2k, ...). No geometry test; for comparisons only.
+
+    Upstream keeps the stride in its simulation loop; here the buffer is fed every frame and skips itself:
+    after a stored frame the next n_skip - 1 frames are SKIPPED without being looked at (their poses do not
+    count as invalid), after an invalid pose the very next frame is polled, so the grid shifts as upstream.
+    Returns `KeyframeDecision`s; `SIMPLE_BUFFER_REFERENCE_CODES` maps them to the reference's numbering.
+    """
+
+    def __init__(self, n_measurement_frames: int = 2, n_skip: int = 10, *,
+                 tracking_lost_frames: int | None = DEFAULT_TRACKING_LOST_FRAMES,
+                 min_measurement_frames: int = 1) -> None:
+        if n_measurement_frames < 1 or n_skip < 1:
+            raise ValueError("n_measurement_frames and n_skip must be >= 1")
+        if not 1 <= min_measurement_frames <= n_measurement_frames:
+            raise ValueError("min_measurement_frames must be in [1, n_measurement_frames]")
+        if tracking_lost_frames is not None and tracking_lost_frames < 0:
+            raise ValueError("tracking_lost_frames must be >= 0 or None")
+        self.n_measurement_frames = n_measurement_frames
+        self.n_skip = n_skip
+        self.min_measurement_frames = min_measurement_frames
+        self._entries: deque[_Entry] = deque(maxlen=n_measurement_frames + 1)
+        self._clock = _LossClock(tracking_lost_frames, None)
+        self._frames_to_skip = 0
+        self.tracking_lost_count = 0
+
+    @property
+    def invalid_count(self) -> int:
+        """Consecutive invalid poses among the polled frames."""
+        return self._clock.invalid_count
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def reset(self) -> None:
+        """Forget everything; the next frame is polled and becomes FIRST if its pose is valid."""
+        self._entries.clear()
+        self._clock.reset()
+        self._frames_to_skip = 0
+
+    def try_new_keyframe(self, cam_to_world: np.ndarray, frame: Any = None,
+                         stamp: float | None = None) -> KeyframeDecision:
+        """Offer the next frame of the stream (`stamp` is accepted for interface parity and ignored)."""
+        pose = _as_pose(cam_to_world)
+        if self._frames_to_skip > 0:
+            self._frames_to_skip -= 1
+            return KeyframeDecision.SKIPPED
+        if not is_pose_valid(pose):
+            if self._clock.on_invalid(None):
+                if self._entries:
+                    self._entries.clear()
+                    self.tracking_lost_count += 1
+                    return KeyframeDecision.TRACKING_LOST
+                return KeyframeDecision.STILL_LOST
+            return KeyframeDecision.INVALID
+        self._clock.on_valid(None)
+        was_empty = not self._entries
+        self._entries.append(_Entry(pose, frame))
+        self._frames_to_skip = self.n_skip - 1
+        if was_empty:
+            return KeyframeDecision.FIRST
+        if len(self._entries) - 1 < self.min_measurement_frames:
+            return KeyframeDecision.KEYFRAME_NO_PREDICTION
+        return KeyframeDecision.KEYFRAME
+
+    def get_measurement_frames(self) -> list[Any]:
+        """All stored frames except the newest, oldest first (the reference's order)."""
+        return [entry.frame for entry in list(self._entries)[:-1]]
+
+    def get_best_measurement_frames(self, n: int) -> list[Any]:
+        """The newest min(n, available) measurement frames, oldest first (interface parity with KeyframeBuffer)."""
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        frames = self.get_measurement_frames()
+        return frames[len(frames) - min(n, len(frames)):]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Offline helpers
+
+
+def _as_trajectory(cam_to_world: np.ndarray, stamps: Sequence[float] | None) -> np.ndarray:
+    poses = np.asarray(cam_to_world, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"expected [N, 4, 4] camera-to-world poses, got shape {poses.shape}")
+    if stamps is not None and len(stamps) != len(poses):
+        raise ValueError(f"got {len(stamps)} stamps for {len(poses)} poses")
+    return poses
+
+
+def simulate(cam_to_world: np.ndarray, n_measurement_frames: int = 2, *,
+             stamps: Sequence[float] | None = None, **params: Any) -> list[tuple[int, list[int]]]:
+    """Replay a trajectory through `KeyframeBuffer(**params)`: one (reference index, measurement indices) per
+    prediction, i.e. the rows of a DeepVideoMVS "keyframe" index file (TRACKING LOST lines omitted).
+
+    Invalid poses are NaN (or inf) matrices and keep their index. `stamps` (seconds, one per frame) are only
+    needed with `tracking_lost_timeout_s`.
+    """
+    poses = _as_trajectory(cam_to_world, stamps)
+    buffer = KeyframeBuffer(**params)
+    predictions: list[tuple[int, list[int]]] = []
+    for index, pose in enumerate(poses):
+        stamp = None if stamps is None else float(stamps[index])
+        if buffer.try_new_keyframe(pose, frame=index, stamp=stamp).predicts:
+            predictions.append((index, [int(k) for k in buffer.get_best_measurement_frames(n_measurement_frames)]))
+    return predictions
+
+
+def simulate_simple(cam_to_world: np.ndarray, n_skip: int = 10, n_measurement_frames: int = 2,
+                    **params: Any) -> list[tuple[int, list[int]]]:
+    """Replay a trajectory through `SimpleBuffer`: the rows of a DeepVideoMVS "simple<n_skip>" index file."""
+    poses = _as_trajectory(cam_to_world, None)
+    buffer = SimpleBuffer(n_measurement_frames, n_skip, **params)
+    predictions: list[tuple[int, list[int]]] = []
+    for index, pose in enumerate(poses):
+        if buffer.try_new_keyframe(pose, frame=index).predicts:
+            predictions.append((index, [int(k) for k in buffer.get_measurement_frames()]))
+    return predictions

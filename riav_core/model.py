@@ -1,0 +1,151 @@
+"""RIAV-MVS: the whole model behind a robot-friendly call.
+
+    out = model(images, intrinsics, cam_to_world, iters=12, depth_range=(0.25, 20.0))
+
+images [B,N,3,H,W] in [0,1] (view 0 is the reference), intrinsics [B,N,3,3] pixels at the input resolution,
+cam_to_world [B,N,4,4] in OpenCV optical axes. Returns `depth` [B,1,H,W] metres and, with the pose net,
+`confidence` and the corrected relative poses.
+
+Inference order (pose variants), as the authors run it: depth pass 1 with the given poses; warp each source
+image into the reference with that depth; the pose net predicts ΔT_j; depth pass 2 with T_j' = ΔT_j · T_j.
+Pass 2 reuses the pose-independent encoding of pass 1 (the authors recompute it; the numbers are identical).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import ModelConfig, variant_config
+from .depth_net import DepthNet, DepthPass, UPSAMPLE
+from .geometry import inverse_depth_bins, relative_poses, scale_intrinsics, warp_with_depth
+from .pose_net import PoseDecoder, PoseEncoder, residual_pose
+
+SIZE_MULTIPLE = 32
+
+
+class RIAVMVS(nn.Module):
+    """The three released variants (`base`, `pose`, `full`) with the official state-dict layout."""
+
+    def __init__(self, config: ModelConfig | None = None):
+        super().__init__()
+        self.config = config or variant_config("full")
+        if self.config.use_pose_net:
+            self.pose_encoder = PoseEncoder()
+            self.pose = PoseDecoder()
+        self.depth = DepthNet(self.config)
+        self._bins_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    @property
+    def variant(self) -> str:
+        return self.config.variant
+
+    @property
+    def has_confidence(self) -> bool:
+        """Only the full variant returns a confidence map (the authors' choice)."""
+        return self.config.variant == "full"
+
+    # ----------------------------------------------------------------------------------------------------------
+    def bins(self, depth_range: tuple[float, float], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Coarse and fine inverse-depth planes for a depth range, cached per (range, device)."""
+        key = (float(depth_range[0]), float(depth_range[1]), str(device))
+        if key not in self._bins_cache:
+            lo, hi = key[:2]
+            self._bins_cache[key] = (inverse_depth_bins(lo, hi, self.config.num_bins, device),
+                                     inverse_depth_bins(lo, hi, self.config.num_fine_bins, device))
+        return self._bins_cache[key]
+
+    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
+                iters: int | None = None, depth_range: tuple[float, float] | None = None,
+                return_iterations: bool = False, pose_input_depth: torch.Tensor | None = None,
+                keep_debug: bool = False) -> dict[str, torch.Tensor | list[torch.Tensor]]:
+        """Depth of view 0 from N ≥ 2 posed views.
+
+        iters: GRU iterations per depth pass (default: the config's). depth_range: (min, max) metres of the
+        planes (default: the range the checkpoint was trained with). return_iterations: also return
+        `depth_iters`, the initial depth plus the depth after every iteration of the returned pass (this is
+        also what training uses). pose_input_depth: warp the pose-net input with this depth [B,1,H,W]
+        instead of the pass-1 prediction (the authors' training does so with ground truth 40% of the time).
+        """
+        iters = self.config.default_iters if iters is None else int(iters)
+        depth_range = (self.config.min_depth, self.config.max_depth) if depth_range is None else depth_range
+        validate_inputs(images, intrinsics, cam_to_world, iters, depth_range)
+        b, n, _, h, w = images.shape
+        bins, fine_bins = self.bins(depth_range, images.device)
+        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
+        T = relative_poses(cam_to_world)                                              # [B,V,4,4]
+        all_iters = return_iterations or self.training
+        encoding = self.depth.encode(images, keep_debug)
+        out: dict[str, torch.Tensor | list[torch.Tensor]] = {"relative_pose": T}
+
+        if self.config.use_pose_net:
+            first = self.depth.refine(encoding, T, K_quarter, bins, fine_bins, iters, all_iters)
+            warp_depth = first.depth.detach() if pose_input_depth is None else pose_input_depth
+            residuals, warped = [], []
+            for j in range(n - 1):
+                src_warped = warp_with_depth(images[:, j + 1], warp_depth, T[:, j], intrinsics[:, j + 1],
+                                             intrinsics[:, 0])
+                delta, axis_angle, translation = residual_pose(self.pose_encoder, self.pose, images[:, 0],
+                                                               src_warped)
+                residuals.append((delta, axis_angle, translation))
+                warped.append(src_warped)
+            delta_T = torch.stack([r[0] for r in residuals], 1)                      # [B,V,4,4]
+            T_corrected = delta_T @ T
+            final = self.depth.refine(encoding, T_corrected, K_quarter, bins, fine_bins, iters, all_iters,
+                                      with_confidence=self.has_confidence)
+            out.update(residual_pose=delta_T, relative_pose_corrected=T_corrected,
+                       residual_axis_angle=torch.stack([r[1] for r in residuals], 1),
+                       residual_translation=torch.stack([r[2] for r in residuals], 1),
+                       depth_pass1=first.depth, warped_sources=torch.stack(warped, 1))
+            if return_iterations:
+                out["depth_iters_pass1"] = first.depth_iters
+            if keep_debug:
+                out.update(_pass_debug(first, "pass1"))
+        else:
+            final = self.depth.refine(encoding, T, K_quarter, bins, fine_bins, iters, all_iters)
+
+        out["depth"] = final.depth
+        out["softargmin_depth"] = final.softargmin_depth
+        if final.confidence_raw is not None:
+            out["confidence"] = torch.sigmoid(final.confidence_raw)
+            out["confidence_raw"] = final.confidence_raw
+        if return_iterations:
+            out["depth_iters"] = final.depth_iters
+        if keep_debug:
+            out.update(encoding.debug)
+            out.update(_pass_debug(final, "pass2" if self.config.use_pose_net else "pass1"))
+            out["hidden_init"] = encoding.hidden
+            out["index_up_iters"] = final.index_up_iters
+        return out
+
+
+def _pass_debug(result: DepthPass, name: str) -> dict[str, torch.Tensor | list[torch.Tensor]]:
+    return {f"cost_volume_{name}": result.cost_volume, f"index_iters_{name}": result.index_iters}
+
+
+def validate_inputs(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, iters: int,
+                    depth_range: tuple[float, float]) -> None:
+    """Clear errors instead of silent garbage: shapes, sizes, finiteness, ranges."""
+    if images.dim() != 5 or images.shape[2] != 3:
+        raise ValueError(f"images must be [B,N,3,H,W], got {tuple(images.shape)}")
+    b, n, _, h, w = images.shape
+    if n < 2:
+        raise ValueError(f"need a reference and at least one source view (N >= 2), got N={n}")
+    if h % SIZE_MULTIPLE or w % SIZE_MULTIPLE:
+        raise ValueError(f"image height and width must be multiples of {SIZE_MULTIPLE}, got {h}x{w}")
+    if tuple(intrinsics.shape) != (b, n, 3, 3):
+        raise ValueError(f"intrinsics must be [B,N,3,3] = {(b, n, 3, 3)}, got {tuple(intrinsics.shape)}")
+    if tuple(cam_to_world.shape) != (b, n, 4, 4):
+        raise ValueError(f"cam_to_world must be [B,N,4,4] = {(b, n, 4, 4)}, got {tuple(cam_to_world.shape)}")
+    if not torch.isfinite(intrinsics).all():
+        raise ValueError("intrinsics contain NaN or inf")
+    if not torch.isfinite(cam_to_world).all():
+        raise ValueError("cam_to_world contains NaN or inf")
+    if (intrinsics[..., 0, 0] <= 0).any() or (intrinsics[..., 1, 1] <= 0).any():
+        raise ValueError("focal lengths must be positive")
+    if not torch.isfinite(images).all():
+        raise ValueError("images contain NaN or inf")
+    if iters < 1:
+        raise ValueError(f"iters must be >= 1, got {iters}")
+    lo, hi = depth_range
+    if not (0 < lo < hi) or not all(map(lambda v: v == v and v != float("inf"), (lo, hi))):
+        raise ValueError(f"depth_range must satisfy 0 < min < max < inf, got {depth_range}")
