@@ -46,8 +46,8 @@ class ContextEncoder(nn.Module):
 
     def __init__(self, hidden_dim: int = 128):
         super().__init__()
+        self.norm1 = nn.BatchNorm2d(64)   # registered before conv1, as upstream (state-dict order)
         self.conv1 = nn.Conv2d(3, 64, 7, stride=1, padding=3)
-        self.norm1 = nn.BatchNorm2d(64)
         self.relu1 = nn.ReLU(inplace=True)
         self.layer1 = _layer(64, 64, 1)      # full resolution
         self.layer2 = _layer(64, 96, 2)      # 1/2

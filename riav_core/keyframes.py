@@ -221,7 +221,8 @@ class KeyframeConfig:
         if self.max_measurement_penalty is not None and not self.max_measurement_penalty >= 0.0:
             raise ValueError(f"max_measurement_penalty must be >= 0 or None, got {self.max_measurement_penalty}")
         if not 1 <= self.min_measurement_frames <= max(self.buffer_size - 1, 1):
-            raise ValueError(f"min_measurement_frames must be in [1, buffer_size - 1], got {self.min_measurement_frames}")
+            raise ValueError(f"min_measurement_frames must be in [1, buffer_size - 1], "
+                             f"got {self.min_measurement_frames}")
         if self.measurement_order not in ("penalty", "reference"):
             raise ValueError(f"measurement_order must be 'penalty' or 'reference', got {self.measurement_order!r}")
 

@@ -74,10 +74,10 @@ class UpdateBlock(nn.Module):
     def __init__(self, hidden_dim: int = 128, corr_channels: int = 36, upsample_factor: int = 4):
         super().__init__()
         self.encoder = MotionEncoder(corr_channels)
+        self.flow_head = IndexHead(hidden_dim, 256)            # registration order = official state-dict order
         self.gru08 = ConvGRU(hidden_dim, 128 + hidden_dim)     # [motion, interp(h16)]
         self.gru16 = ConvGRU(hidden_dim, hidden_dim * 2)       # [pool2x(h08), interp(h32)]
         self.gru32 = ConvGRU(hidden_dim, hidden_dim)           # [pool2x(h16)]
-        self.flow_head = IndexHead(hidden_dim, 256)
         self.mask = nn.Sequential(nn.Conv2d(hidden_dim, 256, 3, padding=1), nn.ReLU(inplace=True),
                                   nn.Conv2d(256, upsample_factor ** 2 * 9, 1))
 

@@ -68,14 +68,15 @@ class TrajectoryConfig:
     waypoint_step_m: tuple[float, float] = (0.5, 1.6)  # distance between successive waypoints
     turn_std_deg: float = 60.0  # heading change between waypoints
     wall_margin_m: float = 0.45  # minimum distance of the camera centre from walls, floor and ceiling
-    object_margin_m: float = 0.35  # minimum distance of the camera centre from any object
+    object_margin_m: float = 0.5  # minimum distance of the camera centre from any object
     pause_rate_hz: float = 0.08  # expected number of pauses per second
     pause_duration_s: tuple[float, float] = (0.5, 1.5)
     gaze_hold_s: tuple[float, float] = (1.0, 3.5)  # how long one target is looked at
-    gaze_transition_s: tuple[float, float] = (0.4, 1.0)  # ordinary gaze change
+    gaze_transition_s: tuple[float, float] = (0.6, 1.5)  # ordinary gaze change
     fast_turn_prob: float = 0.2  # chance that a gaze change is a fast turn
-    fast_turn_s: tuple[float, float] = (0.12, 0.3)  # duration of a fast turn
-    min_target_distance_m: float = 1.0  # targets closer than this to the camera are not chosen
+    fast_turn_s: tuple[float, float] = (0.25, 0.5)  # duration of a fast turn (a few hundred deg/s)
+    min_target_distance_m: float = 1.5  # targets closer than this (horizontally) are not chosen
+    preferred_target_distance_m: float = 3.0  # nearer targets are chosen proportionally less often
     max_pitch_deg: float = 45.0  # the optical axis stays within this elevation from horizontal
     jitter_deg: float = 1.2  # amplitude of hand tremor / body sway in yaw and pitch
     roll_deg: float = 3.0  # amplitude of slow roll
@@ -248,13 +249,19 @@ def axis_angle_to_matrix(axis_angle: Tensor) -> Tensor:
 def _random_material(g: torch.Generator, config: SceneConfig) -> dict[str, Tensor]:
     """One surface's texture: a dominant pattern mixed with some value noise, or a near-uniform surface."""
     low_texture = _scalar(g, 0.0, 1.0) < config.low_texture_prob
-    color_a = _uniform(g, 0.08, 0.92, 3)
+
+    def color() -> Tensor:  # a grey level plus a tint of random saturation (indoor colours are muted)
+        grey = _scalar(g, 0.1, 0.9)
+        tint = _uniform(g, 0.0, 1.0, 3) - 0.5
+        return (grey + _scalar(g, 0.1, 0.9) * tint).clamp(0.03, 0.97)
+
+    color_a = color()
     if low_texture:
         color_b = (color_a + 0.02 * torch.randn(3, generator=g, dtype=torch.float64)).clamp(0.0, 1.0)
         weights = torch.tensor([1.0, 0.0, 0.0, 1.0], dtype=torch.float64)
         detail = _scalar(g, 0.0, 0.01)
     else:
-        color_b = _uniform(g, 0.05, 0.95, 3)
+        color_b = color()
         # Keep a visible luminance difference so textured surfaces really carry texture.
         if (color_b.mean() - color_a.mean()).abs() < 0.15:
             color_b = (1.0 - color_a).clamp(0.05, 0.95)
@@ -455,29 +462,35 @@ def _intersect_room(origin: Tensor, direction: Tensor, room_min: Tensor, room_ma
 
 def _intersect_boxes(origin: Tensor, direction: Tensor, center: Tensor, rotation: Tensor, half: Tensor):
     """Slab test against oriented boxes. Returns nearest t [R], outward normal [R,3], box id [R], local point [R,3]."""
-    num_rays = origin.shape[0]
-    if center.shape[0] == 0:
+    num_rays, num_boxes = origin.shape[0], center.shape[0]
+    if num_boxes == 0:
         inf = torch.full((num_rays,), _NO_HIT, device=origin.device)
         return inf, torch.zeros_like(origin), torch.zeros(num_rays, dtype=torch.long, device=origin.device), origin
-    # Row vectors: x_local = (x - c) @ R  (R is world_from_box).
-    local_origin = torch.einsum("rpj,pji->rpi", origin[:, None, :] - center[None], rotation)
-    local_direction = torch.einsum("rj,pji->rpi", direction, rotation)
-    safe = torch.where(local_direction.abs() < 1e-12, torch.full_like(local_direction, 1e-12), local_direction)
-    inverse = 1.0 / safe
-    t1 = (-half[None] - local_origin) * inverse
-    t2 = (half[None] - local_origin) * inverse
-    t_near, near_axis = torch.minimum(t1, t2).max(dim=-1)  # [R,P]
-    t_far = torch.maximum(t1, t2).min(dim=-1).values
+    # Row vectors: x_local = (x - c) @ R with R = world_from_box; one GEMM for all boxes at once.
+    flat_rotation = rotation.permute(1, 0, 2).reshape(3, num_boxes * 3)  # [3, P*3]
+    center_local = (center[:, None, :] @ rotation)[:, 0].reshape(-1)  # [P*3]
+    local_origin = (origin @ flat_rotation - center_local).view(num_rays, num_boxes, 3)
+    local_direction = (direction @ flat_rotation).view(num_rays, num_boxes, 3)
+    # A zero direction component gives +-inf, which the slab test handles; NaN (origin exactly on a slab
+    # plane) compares false and reads as a miss.
+    inverse = 1.0 / local_direction
+    t1 = (-half - local_origin) * inverse
+    t2 = (half - local_origin) * inverse
+    t_near = torch.minimum(t1, t2).amax(dim=-1)  # [R,P]
+    t_far = torch.maximum(t1, t2).amin(dim=-1)
     hit = (t_near <= t_far) & (t_near > 1e-6)
-    t_near = torch.where(hit, t_near, torch.full_like(t_near, _NO_HIT))
-    t, box = t_near.min(dim=-1)
-    axis = near_axis.gather(1, box[:, None])[:, 0]
-    d_axis = local_direction[torch.arange(num_rays, device=origin.device), box, axis]
+    t, box = torch.where(hit, t_near, torch.full_like(t_near, _NO_HIT)).min(dim=-1)
+    # Normal and local hit point only for the chosen box: the entry face is the axis of the largest t_min.
+    rays = torch.arange(num_rays, device=origin.device)
+    chosen_origin, chosen_direction = local_origin[rays, box], local_direction[rays, box]  # [R,3]
+    chosen_inverse = inverse[rays, box]
+    chosen_half = half[box]
+    entry = torch.minimum((-chosen_half - chosen_origin) * chosen_inverse, (chosen_half - chosen_origin) * chosen_inverse)
+    axis = entry.argmax(dim=-1)
+    d_axis = chosen_direction.gather(1, axis[:, None])[:, 0]
     sign = torch.where(d_axis > 0, -1.0, 1.0).to(origin.dtype)
     normal = rotation[box, :, axis] * sign[:, None]  # column `axis` of world_from_box
-    local_point = local_origin[torch.arange(num_rays, device=origin.device), box] + t[:, None].clamp(max=1e6) * (
-        local_direction[torch.arange(num_rays, device=origin.device), box]
-    )
+    local_point = chosen_origin + t[:, None].clamp(max=1e6) * chosen_direction
     return t, normal, box, local_point
 
 
@@ -542,7 +555,7 @@ def _albedo(scene: Scene, texture_point: Tensor, surface: Tensor) -> Tensor:
     m = scene.materials
     p = texture_point + m.offset[surface]
     two_pi = 2.0 * math.pi
-    noise = _fbm(p * m.noise_frequency[surface][:, None], scene.permutation, scene.lattice_values, 4)
+    noise = _fbm(p * m.noise_frequency[surface][:, None], scene.permutation, scene.lattice_values, 3)
     stripe_arg = two_pi * m.stripe_frequency[surface] * (p * m.stripe_direction[surface]).sum(-1) + m.phase[surface]
     stripes = 0.5 + 0.5 * torch.tanh(3.0 * torch.sin(stripe_arg))
     # Offset coordinates: room faces lie exactly on z = 0 etc., where a cell boundary would flicker.
@@ -780,22 +793,29 @@ def _gaze_directions(
     targets = scene.gaze_targets.double()
     weights = scene.gaze_weights.double()
     duration = float(times[-1]) + 1.0
+    # Horizontal distance of every target from every camera centre [T,N]: a target passed closely (or
+    # right below the camera) would whip the view around, so targets must stay far for their whole use.
+    horizontal = (targets[:, None, :2] - positions[None, :, :2]).norm(dim=-1)
     chosen, switch_times, turn_lengths = [], [], []
     clock = 0.0
     while True:
-        index = int(times.sub(clock).abs().argmin())
-        distance = (targets - positions[index]).norm(dim=-1)
-        allowed = weights * (distance >= config.min_target_distance_m)
-        if chosen:
-            allowed[chosen[-1]] = 0.0
-        if allowed.sum() <= 0:
-            allowed = weights * (distance >= distance.max() * 0.5)
-        chosen.append(int(torch.multinomial(allowed, 1, generator=g)[0]))
-        clock += _scalar(g, *config.gaze_hold_s)
-        if clock > duration:
-            break
+        hold = _scalar(g, *config.gaze_hold_s)
         fast = _scalar(g, 0.0, 1.0) < config.fast_turn_prob
         turn = _scalar(g, *(config.fast_turn_s if fast else config.gaze_transition_s))
+        # Frames during which this target is (partly) looked at: its own turn-in, the hold, the turn-out.
+        previous_turn = turn_lengths[-1] if turn_lengths else 0.0
+        window = (times >= clock - previous_turn) & (times <= clock + hold + turn)
+        closest = horizontal[:, window].min(dim=-1).values if bool(window.any()) else horizontal[:, 0]
+        preference = (closest / config.preferred_target_distance_m).clamp(max=1.0)
+        allowed = weights * preference * (closest >= config.min_target_distance_m)
+        if chosen:
+            allowed[chosen[-1]] = 0.0
+        if allowed.sum() <= 0:  # nothing far enough: take the farthest targets
+            allowed = weights * (closest >= closest.max() * 0.8)
+        chosen.append(int(torch.multinomial(allowed, 1, generator=g)[0]))
+        clock += hold
+        if clock > duration:
+            break
         switch_times.append(clock)
         turn_lengths.append(turn)
         clock += turn
