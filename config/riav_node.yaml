@@ -1,0 +1,43 @@
+# riav-depth-node parameters: the defaults of riav_ros/params.py::NodeParams (test_params.py checks they agree).
+#   riav-depth-node --ros-args --params-file config/riav_node.yaml [-p name:=value ...]   (later -p wins)
+# The wildcard key applies to the node whatever its name or namespace (-r __ns:=/robot, -r __node:=...).
+# Floating-point parameters must be written with a decimal point (ROS refuses an integer for a double).
+/**:
+  ros__parameters:
+    # model (read-only after start-up)
+    checkpoint: ""                # empty = the project's default weights
+    device: cpu                   # cpu, cuda, cuda:N, mps
+    inference_width: 320          # pixels, multiple of 32
+    inference_height: 256
+    # inference (changeable at runtime; applied to the next prediction)
+    gru_iters: 12                 # 1..64
+    min_depth: 0.25               # metres
+    max_depth: 20.0
+    # keyframes (DeepVideoMVS rules)
+    keyframe_buffer_size: 30      # read-only
+    keyframe_pose_distance: 0.1
+    optimal_t_score: 0.15         # metres
+    optimal_R_score: 0.0
+    tracking_lost_timeout: 1.0    # seconds without a usable pose -> keyframe buffer restarts; 0 = off
+    n_measurement_frames: 2
+    # synchronisation
+    max_pose_gap: 0.1             # seconds between the two poses bracketing an image
+    max_time_jump: 5.0            # seconds; larger forward jumps (and any backwards jump) reset the buffers
+    pose_buffer_size: 400         # read-only
+    pose_msg_type: PoseStamped    # read-only: PoseStamped or Odometry
+    camera_from_pose_frame: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]   # x y z qx qy qz qw of the optical frame in the pose frame
+    # QoS (read-only)
+    input_reliability: best_effort   # best_effort (matches every camera driver) or reliable
+    input_queue_depth: 5
+    output_queue_depth: 2
+    # outputs (runtime)
+    output_resolution: model      # model or camera
+    publish_depth: true
+    publish_points: true
+    publish_confidence: true      # only full-variant models have a confidence head
+    points_stride: 1
+    points_min_depth: 0.0
+    points_max_depth: 10.0
+    # diagnostics
+    diagnostics_period: 1.0       # read-only, seconds
+    stale_input_timeout: 2.0

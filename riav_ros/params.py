@@ -1,0 +1,218 @@
+"""Every parameter of the depth node in one typed, documented dataclass.
+
+``NodeParams`` is the single source of truth: the node declares its ROS parameters (type, range,
+description, read-only flag) from ``NodeParams.specs()``, validates every change through
+``NodeParams.with_changes`` and hands the resulting immutable object to the pipeline. The replay tool and
+the tests build the same object directly. ``config/riav_node.yaml`` mirrors the defaults.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS"]
+
+# Output streams of the pipeline, keyed by their (relative) topic names.
+OUTPUT_KEYS = ("depth", "depth/camera_info", "points", "confidence")
+
+
+class ParamError(ValueError):
+    """A parameter value or combination that the node refuses; the message is the reason shown to the caller."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """Metadata of one parameter, enough to build a rcl_interfaces ParameterDescriptor."""
+
+    name: str
+    default: Any
+    description: str
+    runtime: bool  # False: read-only after start-up
+    min: float | None = None
+    max: float | None = None
+    step: float | None = None  # integer parameters only
+    choices: tuple[str, ...] | None = None
+
+    @property
+    def constraints(self) -> str:
+        """Human-readable constraint text for ParameterDescriptor.additional_constraints."""
+        parts = []
+        if self.min is not None:
+            parts.append(f"range [{self.min}, {self.max}]" + (f" step {self.step}" if self.step else ""))
+        if self.choices:
+            parts.append("one of " + ", ".join(self.choices))
+        if not self.runtime:
+            parts.append("read-only after start-up")
+        return "; ".join(parts)
+
+
+def _p(default: Any, description: str, *, runtime: bool = False, min: float | None = None,
+       max: float | None = None, step: float | None = None, choices: tuple[str, ...] | None = None) -> Any:
+    meta = {"description": description, "runtime": runtime, "min": min, "max": max, "step": step,
+            "choices": choices}
+    if isinstance(default, list):
+        return field(default_factory=lambda: tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+_DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
+
+
+@dataclass(frozen=True)
+class NodeParams:
+    """Parameters of riav-depth-node; names are the ROS parameter names, units in the descriptions."""
+
+    # -- model -------------------------------------------------------------------------------------
+    checkpoint: str = _p("", "Model checkpoint path; empty = the project's default weights")
+    device: str = _p("cpu", "Torch device for inference (cpu, cuda, cuda:N, mps)")
+    inference_width: int = _p(320, "Model input width in pixels (images are resized to it; multiple of 32)",
+                              min=32, max=2048, step=32)
+    inference_height: int = _p(256, "Model input height in pixels (multiple of 32)", min=32, max=2048, step=32)
+    gru_iters: int = _p(12, "GRU refinement iterations per prediction (applied to the next prediction)",
+                        runtime=True, min=1, max=64, step=1)
+    min_depth: float = _p(0.25, "Nearest depth hypothesis in metres (model depth range)", runtime=True,
+                          min=0.01, max=100.0)
+    max_depth: float = _p(20.0, "Farthest depth hypothesis in metres (model depth range)", runtime=True,
+                          min=0.1, max=1000.0)
+    # -- keyframes (DeepVideoMVS rules) ------------------------------------------------------------
+    keyframe_buffer_size: int = _p(30, "Keyframes kept for measurement-frame selection", min=2, max=200, step=1)
+    keyframe_pose_distance: float = _p(0.1, "Combined pose distance from the last keyframe that makes a new "
+                                       "keyframe (metres + rotation measure)", runtime=True, min=0.0, max=10.0)
+    optimal_t_score: float = _p(0.15, "Preferred baseline to measurement frames in metres", runtime=True,
+                                min=0.0, max=10.0)
+    optimal_R_score: float = _p(0.0, "Preferred rotation measure to measurement frames", runtime=True,
+                                min=0.0, max=2.0)
+    tracking_lost_timeout: float = _p(1.0, "Seconds without a usable pose after which the keyframe buffer "
+                                      "restarts (0 disables)", runtime=True, min=0.0, max=3600.0)
+    n_measurement_frames: int = _p(2, "Measurement frames per prediction (fewer right after a (re)start)",
+                                   runtime=True, min=1, max=8, step=1)
+    # -- synchronisation ---------------------------------------------------------------------------
+    max_pose_gap: float = _p(0.1, "Largest time between the two poses bracketing an image, seconds",
+                             runtime=True, min=0.001, max=10.0)
+    max_time_jump: float = _p(5.0, "A forward stamp jump larger than this (seconds) resets the buffers, "
+                              "as does any backwards jump", runtime=True, min=0.1, max=86400.0)
+    pose_buffer_size: int = _p(400, "Poses kept for interpolation", min=2, max=100000, step=1)
+    pose_msg_type: str = _p("PoseStamped", "Message type on the pose topic", choices=("PoseStamped", "Odometry"))
+    camera_from_pose_frame: tuple = _p([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+                                       "Static pose of the camera optical frame in the frame the pose topic "
+                                       "describes, [x y z qx qy qz qw] (identity: the pose is the optical frame)",
+                                       runtime=True)
+    # -- QoS ---------------------------------------------------------------------------------------
+    input_reliability: str = _p("best_effort", "Reliability of the input subscriptions",
+                                choices=("best_effort", "reliable"))
+    input_queue_depth: int = _p(5, "Keep-last depth of the input subscriptions", min=1, max=1000, step=1)
+    output_queue_depth: int = _p(2, "Keep-last depth of the (reliable) output publishers", min=1, max=100, step=1)
+    # -- outputs -----------------------------------------------------------------------------------
+    output_resolution: str = _p("model", "Resolution of depth/points/confidence: model input size, or "
+                                "upsampled back to the camera's", runtime=True, choices=("model", "camera"))
+    publish_depth: bool = _p(True, "Publish depth and depth/camera_info", runtime=True)
+    publish_points: bool = _p(True, "Publish the coloured point cloud", runtime=True)
+    publish_confidence: bool = _p(True, "Publish confidence (full-variant models only)", runtime=True)
+    points_stride: int = _p(1, "Keep every N-th pixel in both directions in the point cloud (organised)",
+                            runtime=True, min=1, max=64, step=1)
+    points_min_depth: float = _p(0.0, "Points nearer than this (metres) are NaN", runtime=True, min=0.0, max=1000.0)
+    points_max_depth: float = _p(10.0, "Points farther than this (metres) are NaN", runtime=True,
+                                 min=0.01, max=1000.0)
+    # -- diagnostics -------------------------------------------------------------------------------
+    diagnostics_period: float = _p(1.0, "Seconds between /diagnostics messages", min=0.05, max=60.0)
+    stale_input_timeout: float = _p(2.0, "Seconds without data on an input before diagnostics warn",
+                                    runtime=True, min=0.1, max=3600.0)
+
+    # -- metadata ----------------------------------------------------------------------------------
+
+    @classmethod
+    def specs(cls) -> list[ParamSpec]:
+        """One ParamSpec per field, in declaration order."""
+        out = []
+        for f in dataclasses.fields(cls):
+            default = f.default if f.default is not dataclasses.MISSING else list(f.default_factory())
+            out.append(ParamSpec(name=f.name, default=default, **f.metadata))
+        return out
+
+    @classmethod
+    def spec(cls, name: str) -> ParamSpec:
+        for s in cls.specs():
+            if s.name == name:
+                return s
+        raise ParamError(f"unknown parameter {name!r}")
+
+    @classmethod
+    def names(cls) -> list[str]:
+        return [f.name for f in dataclasses.fields(cls)]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain values (tuples as lists), as they appear in a parameters file."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "NodeParams":
+        """Defaults overridden by ``values`` (every key must be a parameter), validated."""
+        return cls().with_changes(values, allow_read_only=True)
+
+    # -- validation --------------------------------------------------------------------------------
+
+    def with_changes(self, changes: dict[str, Any], *, allow_read_only: bool = False) -> "NodeParams":
+        """A validated copy with ``changes`` applied; raises ParamError with the reason otherwise.
+
+        Read-only parameters are refused unless ``allow_read_only`` (start-up). Integers are accepted for
+        floating-point parameters; everything else must have the declared type.
+        """
+        coerced: dict[str, Any] = {}
+        for name, value in changes.items():
+            spec = self.spec(name)
+            if not spec.runtime and not allow_read_only and value != getattr(self, name):
+                raise ParamError(f"{name} is read-only after start-up")
+            coerced[name] = _coerce(spec, value)
+        candidate = dataclasses.replace(self, **coerced)
+        candidate.validate()
+        return candidate
+
+    def validate(self) -> None:
+        """Check ranges, choices and the rules that span several parameters."""
+        for spec in self.specs():
+            value = getattr(self, spec.name)
+            if spec.min is not None and not (spec.min <= value <= spec.max):
+                raise ParamError(f"{spec.name}={value} is outside [{spec.min}, {spec.max}]")
+            if spec.step and isinstance(value, int) and (value - spec.min) % spec.step:
+                raise ParamError(f"{spec.name}={value} must be a multiple of {int(spec.step)}")
+            if spec.choices and value not in spec.choices:
+                raise ParamError(f"{spec.name}={value!r} must be one of {', '.join(spec.choices)}")
+        if not _DEVICE.match(self.device):
+            raise ParamError(f"device={self.device!r} must be cpu, cuda, cuda:N or mps")
+        if self.min_depth >= self.max_depth:
+            raise ParamError(f"min_depth ({self.min_depth}) must be smaller than max_depth ({self.max_depth})")
+        if self.points_min_depth >= self.points_max_depth:
+            raise ParamError(f"points_min_depth ({self.points_min_depth}) must be smaller than "
+                             f"points_max_depth ({self.points_max_depth})")
+        values = self.camera_from_pose_frame
+        if len(values) != 7 or not all(math.isfinite(v) for v in values):
+            raise ParamError("camera_from_pose_frame must be 7 finite numbers [x y z qx qy qz qw]")
+        norm = math.sqrt(sum(v * v for v in values[3:]))
+        if abs(norm - 1.0) > 1e-2:
+            raise ParamError(f"camera_from_pose_frame quaternion has norm {norm:.4f}; it must be a unit quaternion")
+
+
+def _coerce(spec: ParamSpec, value: Any) -> Any:
+    """Value converted to the type of the spec's default, or ParamError naming both types."""
+    default = spec.default
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+    else:  # float array
+        try:
+            value = tuple(float(v) for v in value)
+            ok = True
+        except (TypeError, ValueError):
+            ok = False
+    if not ok:
+        raise ParamError(f"{spec.name} expects {type(default).__name__}, got {type(value).__name__} {value!r}")
+    return value
