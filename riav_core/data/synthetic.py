@@ -88,6 +88,8 @@ class TrajectoryConfig:
         """A camera on a wheeled base: fixed low height, little pitch, no roll, almost no tremor."""
         return TrajectoryConfig(
             speed_mps=(0.2, 0.5),
+            fast_turn_prob=0.1,
+            fast_turn_s=(0.5, 1.0),
             speed_variation=0.2,
             height_m=(0.3, 0.9),
             vertical_step_m=0.0,
@@ -946,6 +948,22 @@ def _derived_seed(seed: int, stream: int) -> int:
     return (int(seed) * 1_000_003 + stream * 7_919) % (2**63 - 1)
 
 
+def sequence_poses(
+    seed: int,
+    num_frames: int,
+    fps: float = 30.0,
+    scene_config: SceneConfig = SceneConfig(),
+    trajectory_config: TrajectoryConfig = TrajectoryConfig(),
+    device: torch.device | str = "cpu",
+) -> tuple[Scene, Tensor]:
+    """The scene and true camera-to-world poses [N,4,4] of sequence ``seed``, without rendering anything.
+
+    Lets a training sampler choose frames from the trajectory first and render only those.
+    """
+    scene = make_scene(_derived_seed(seed, 1), scene_config, device)
+    return scene, make_trajectory(scene, num_frames, _derived_seed(seed, 2), fps, trajectory_config)
+
+
 def make_sequence(
     seed: int,
     num_frames: int,
@@ -962,13 +980,17 @@ def make_sequence(
 ) -> SyntheticSequence:
     """Scene + trajectory + rendering in one call, deterministic per ``seed``.
 
-    ``frame_indices`` renders only those frames of the ``num_frames``-long trajectory (poses are returned
-    for those frames too), which keeps training-sample generation cheap.
+    ``frame_indices`` renders only those frames of the ``num_frames``-long trajectory (and returns only their
+    poses). Pose and pixel noise are drawn per frame index, so a frame looks the same whichever subset it
+    is rendered in.
     """
-    scene = make_scene(_derived_seed(seed, 1), scene_config, device)
-    cam_to_world = make_trajectory(scene, num_frames, _derived_seed(seed, 2), fps, trajectory_config)
-    if frame_indices is not None:
-        cam_to_world = cam_to_world[torch.as_tensor(list(frame_indices), dtype=torch.long, device=cam_to_world.device)]
+    scene, cam_to_world = sequence_poses(seed, num_frames, fps, scene_config, trajectory_config, device)
+    noisy = cam_to_world
+    if noise.pose_rotation_deg > 0 or noise.pose_translation_m > 0:
+        noisy = perturb_poses(cam_to_world, noise.pose_rotation_deg, noise.pose_translation_m, _derived_seed(seed, 4))
+    indices = list(range(num_frames)) if frame_indices is None else [int(i) for i in frame_indices]
+    index_tensor = torch.as_tensor(indices, dtype=torch.long, device=cam_to_world.device)
+    cam_to_world, noisy = cam_to_world[index_tensor], noisy[index_tensor]
     K = default_intrinsics(height, width) if K is None else K.to(torch.float32)
     K = K.to(scene.device)
     images, depths = [], []
@@ -978,12 +1000,13 @@ def make_sequence(
         depths.append(frames["depth"])
     images_t = torch.cat(images)
     if noise.image_std > 0:
-        g = torch.Generator().manual_seed(_derived_seed(seed, 3))
-        pixel_noise = torch.randn(images_t.shape, generator=g) * noise.image_std
-        images_t = (images_t + pixel_noise.to(images_t.device)).clamp(0.0, 1.0)
-    noisy = cam_to_world
-    if noise.pose_rotation_deg > 0 or noise.pose_translation_m > 0:
-        noisy = perturb_poses(cam_to_world, noise.pose_rotation_deg, noise.pose_translation_m, _derived_seed(seed, 4))
+        pixel_noise = torch.stack(
+            [
+                torch.randn(images_t.shape[1:], generator=torch.Generator().manual_seed(_derived_seed(seed, 1000 + i)))
+                for i in indices
+            ]
+        )
+        images_t = (images_t + noise.image_std * pixel_noise.to(images_t.device)).clamp(0.0, 1.0)
     return SyntheticSequence(
         images=images_t,
         depths=torch.cat(depths),
