@@ -130,7 +130,7 @@ class PoseBuffer:
         if i > 0 and abs(stamps[i - 1] - stamp) <= _SAME_STAMP_S:
             return self._poses[i - 1].copy()
         t0, t1 = stamps[i - 1], stamps[i]
-        if t1 - t0 > max_gap:
+        if t1 - t0 > max_gap + _SAME_STAMP_S:
             raise PoseLookupError("pose_gap", f"bracketing poses are {t1 - t0:.3f} s apart (max_pose_gap {max_gap} s)")
         return interpolate_pose(self._poses[i - 1], self._poses[i], (stamp - t0) / (t1 - t0))
 

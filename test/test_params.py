@@ -1,0 +1,91 @@
+"""NodeParams: defaults, validation, runtime flags, the parameters file and the ROS descriptors built from it."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+from rcl_interfaces.msg import ParameterType
+
+from riav_ros.node import _descriptor
+from riav_ros.params import NodeParams, ParamError
+
+CONFIG = Path(__file__).resolve().parents[1] / "config" / "riav_node.yaml"
+
+
+def test_defaults_are_valid_and_documented():
+    NodeParams().validate()
+    for spec in NodeParams.specs():
+        assert spec.description, spec.name
+        if spec.min is not None:
+            assert spec.min <= spec.default <= spec.max, spec.name
+
+
+def test_params_file_mirrors_the_defaults_under_the_wildcard_key():
+    doc = yaml.safe_load(CONFIG.read_text())
+    assert list(doc) == ["/**"]
+    values = doc["/**"]["ros__parameters"]
+    assert values == NodeParams().as_dict()
+    for name, value in values.items():  # a double written as an integer would be refused by rclpy
+        assert type(value) is type(NodeParams.spec(name).default), name
+
+
+def test_runtime_flags_match_the_issue():
+    runtime = {s.name for s in NodeParams.specs() if s.runtime}
+    assert {"gru_iters", "min_depth", "max_depth", "keyframe_pose_distance", "optimal_t_score",
+            "optimal_R_score", "n_measurement_frames", "publish_depth", "publish_points",
+            "publish_confidence"} <= runtime
+    assert not {"checkpoint", "device", "inference_width", "inference_height"} & runtime
+
+
+@pytest.mark.parametrize("changes, match", [
+    ({"gru_iters": 0}, "gru_iters=0 is outside"),
+    ({"gru_iters": 65}, "outside"),
+    ({"gru_iters": 2.5}, "expects int"),
+    ({"gru_iters": True}, "expects int"),
+    ({"min_depth": 5.0, "max_depth": 4.0}, "min_depth .* must be smaller than max_depth"),
+    ({"points_min_depth": 3.0, "points_max_depth": 2.0}, "points_min_depth"),
+    ({"output_resolution": "half"}, "must be one of model, camera"),
+    ({"publish_points": 1}, "expects bool"),
+    ({"camera_from_pose_frame": [0.0, 0.0, 0.0]}, "7 finite numbers"),
+    ({"camera_from_pose_frame": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0]}, "unit quaternion"),
+    ({"no_such_parameter": 1}, "unknown parameter"),
+    ({"checkpoint": "/other.pt"}, "read-only"),
+    ({"inference_width": 352}, "read-only"),
+])
+def test_invalid_changes_are_refused_with_a_reason(changes, match):
+    with pytest.raises(ParamError, match=match):
+        NodeParams().with_changes(changes)
+
+
+def test_start_up_values_are_validated_too():
+    with pytest.raises(ParamError, match="multiple of 32"):
+        NodeParams.from_dict({"inference_width": 100})
+    with pytest.raises(ParamError, match="device"):
+        NodeParams.from_dict({"device": "gpu"})
+    params = NodeParams.from_dict({"inference_width": 96, "inference_height": 64, "device": "cuda:1"})
+    assert (params.inference_width, params.inference_height, params.device) == (96, 64, "cuda:1")
+
+
+def test_valid_changes_return_a_new_object_and_coerce_ints_to_floats():
+    base = NodeParams()
+    changed = base.with_changes({"gru_iters": 3, "max_depth": 8, "camera_from_pose_frame": [0, 0, 1, 0, 0, 0, 1]})
+    assert (changed.gru_iters, changed.max_depth) == (3, 8.0) and isinstance(changed.max_depth, float)
+    assert changed.camera_from_pose_frame == (0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    assert base.gru_iters == 12  # immutable
+    assert base.with_changes({"checkpoint": ""}) == base  # re-setting a read-only value to itself is harmless
+
+
+def test_ros_descriptors_carry_type_range_and_read_only():
+    by_name = {s.name: _descriptor(s) for s in NodeParams.specs()}
+    gru = by_name["gru_iters"]
+    assert gru.type == ParameterType.PARAMETER_INTEGER and not gru.read_only
+    assert (gru.integer_range[0].from_value, gru.integer_range[0].to_value, gru.integer_range[0].step) == (1, 64, 1)
+    width = by_name["inference_width"]
+    assert width.read_only and width.integer_range[0].step == 32
+    depth = by_name["max_depth"]
+    assert depth.type == ParameterType.PARAMETER_DOUBLE and depth.floating_point_range[0].to_value == 1000.0
+    assert by_name["checkpoint"].read_only and by_name["checkpoint"].type == ParameterType.PARAMETER_STRING
+    assert by_name["publish_points"].type == ParameterType.PARAMETER_BOOL
+    assert by_name["camera_from_pose_frame"].type == ParameterType.PARAMETER_DOUBLE_ARRAY
+    assert "one of model, camera" in by_name["output_resolution"].additional_constraints
