@@ -24,3 +24,109 @@ def golden_dir() -> Path:
     if not (GOLDEN_DIR / "parity_full_dev.pt").exists():
         pytest.skip(f"parity fixture not found in {GOLDEN_DIR} (set RIAV_GOLDEN_DIR)")
     return GOLDEN_DIR
+
+
+# -- riav_ros: a tiny real model and a synthetic posed camera stream (pipeline and node tests) -----------------
+
+TINY_INFERENCE_SIZE = (96, 64)  # (width, height): the smallest multiple-of-32 size that exercises every path
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """A randomly initialised base-variant model saved in the project checkpoint format."""
+    import torch
+
+    import riav_core
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("riav_model") / "tiny_base.pt"
+    riav_core.save_checkpoint(riav_core.build_model("base"), path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tiny_checkpoint):
+    """The tiny checkpoint loaded back (what the node does with `checkpoint:=...`)."""
+    import riav_core
+
+    return riav_core.load_model(str(tiny_checkpoint))
+
+
+class SyntheticStream:
+    """A camera sliding sideways in front of a textured wall 2 m away: images, camera_info and poses.
+
+    Frame i is at stamp ``t0 + i * dt`` and the camera centre at x = i * step metres (optical frame = world
+    axes), so with the default 0.12 m step every frame after the first is a DeepVideoMVS keyframe.
+    """
+
+    width, height = 160, 128
+    fx = fy = 120.0
+    wall_depth = 2.0
+
+    def __init__(self, t0: float = 1000.0, dt: float = 0.1, step: float = 0.12, frame_id: str = "cam_optical",
+                 seed: int = 0) -> None:
+        import numpy as np
+
+        self.t0, self.dt, self.step, self.frame_id = t0, dt, step, frame_id
+        rng = np.random.default_rng(seed)
+        coarse = rng.integers(0, 256, size=(self.height // 8 + 1, 400, 3), dtype=np.uint8)
+        self._texture = np.repeat(np.repeat(coarse, 8, axis=0), 8, axis=1)[: self.height]
+        self.K = np.array([[self.fx, 0, (self.width - 1) / 2], [0, self.fy, (self.height - 1) / 2], [0, 0, 1.0]])
+
+    def stamp(self, i: int) -> float:
+        return self.t0 + i * self.dt
+
+    def cam_to_world(self, i: float):
+        import numpy as np
+
+        T = np.eye(4)
+        T[0, 3] = i * self.step
+        return T
+
+    def image(self, i: int, encoding: str = "rgb8"):
+        import numpy as np
+
+        from riav_ros import conversions as cv
+
+        shift = int(round(self.fx * i * self.step / self.wall_depth))
+        rgb = np.ascontiguousarray(np.roll(self._texture, -shift, axis=1)[:, : self.width])
+        pixels = {"rgb8": rgb, "bgr8": rgb[..., ::-1], "mono8": rgb[..., 1]}[encoding]
+        msg = cv.numpy_to_image(pixels, encoding)
+        msg.header.stamp = cv.seconds_to_stamp(self.stamp(i))
+        msg.header.frame_id = self.frame_id
+        return msg
+
+    def camera_info(self, i: int = 0, d=(), model: str = "plumb_bob", width: int | None = None):
+        import array
+
+        from sensor_msgs.msg import CameraInfo
+
+        from riav_ros import conversions as cv
+
+        msg = CameraInfo(width=width or self.width, height=self.height, distortion_model=model)
+        msg.header.stamp = cv.seconds_to_stamp(self.stamp(i))
+        msg.header.frame_id = self.frame_id
+        msg.k = self.K.reshape(9).copy()
+        msg.d = array.array("d", d)
+        return msg
+
+    def pose(self, i: float, T=None):
+        from geometry_msgs.msg import PoseStamped
+
+        from riav_ros import conversions as cv
+
+        T = self.cam_to_world(i) if T is None else T
+        msg = PoseStamped()
+        msg.header.stamp = cv.seconds_to_stamp(self.t0 + i * self.dt)
+        msg.header.frame_id = "map"
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in T[:3, 3])
+        q = cv.matrix_to_quaternion(T[:3, :3])
+        o = msg.pose.orientation
+        o.x, o.y, o.z, o.w = (float(v) for v in q)
+        return msg
+
+
+@pytest.fixture
+def synthetic_stream():
+    """Factory for SyntheticStream(t0=..., dt=..., step=...)."""
+    return SyntheticStream

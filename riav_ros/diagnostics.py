@@ -1,0 +1,99 @@
+"""PipelineStats -> diagnostic_msgs/DiagnosticArray for /diagnostics (what rqt_robot_monitor shows).
+
+Two statuses per report: ``<node>: inputs`` (rates, counts, ages; WARN when an input is stale) and
+``<node>: inference`` (keyframes, predictions, latency, drops by reason, model and device; WARN when
+something was dropped since the previous report). Values are strings, as DiagnosticStatus requires;
+keys are stable so tests and dashboards can read them.
+"""
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+from riav_ros.pipeline import INPUT_NAMES, StatsSnapshot
+
+__all__ = ["DiagnosticsBuilder", "values_of"]
+
+
+def _fmt(value: float) -> str:
+    return "nan" if isinstance(value, float) and math.isnan(value) else (
+        f"{value:.3f}" if isinstance(value, float) else str(value))
+
+
+def values_of(status: DiagnosticStatus) -> dict[str, str]:
+    """A status' key/value list as a dict (for tests and tools)."""
+    return {kv.key: kv.value for kv in status.values}
+
+
+class DiagnosticsBuilder:
+    """Builds one DiagnosticArray per call; remembers the previous drop counts to report new drops."""
+
+    def __init__(self, node_name: str, hardware_id: str = "riav_depth_node") -> None:
+        self.node_name = node_name
+        self.hardware_id = hardware_id
+        self._previous_drops: dict[str, int] = {}
+
+    def build(self, stats: StatsSnapshot, *, stamp: Time, model_info: Mapping[str, str],
+              stale_timeout: float, uptime_s: float) -> DiagnosticArray:
+        array = DiagnosticArray()
+        array.header.stamp = stamp
+        array.status = [self._inputs(stats, stale_timeout, uptime_s), self._inference(stats, model_info)]
+        return array
+
+    def _inputs(self, stats: StatsSnapshot, stale_timeout: float, uptime_s: float) -> DiagnosticStatus:
+        values, stale = [], []
+        for name in INPUT_NAMES:
+            age = stats.input_ages_s[name]
+            # Never received counts as stale only once the node has been up for the timeout.
+            if age > stale_timeout and (math.isfinite(age) or uptime_s > stale_timeout):
+                stale.append(name)
+            values += [KeyValue(key=f"{name} rate (Hz)", value=_fmt(stats.input_rates_hz[name])),
+                       KeyValue(key=f"{name} received", value=str(stats.input_counts[name])),
+                       KeyValue(key=f"{name} age (s)", value="never" if math.isinf(age) else _fmt(age))]
+        if stale:
+            level = DiagnosticStatus.WARN
+            message = f"stale input: no {', '.join(stale)} for more than {stale_timeout:g} s"
+        else:
+            level, message = DiagnosticStatus.OK, "receiving image, camera_info and pose"
+        values.append(KeyValue(key="stale inputs", value=",".join(stale)))
+        return DiagnosticStatus(level=level, name=f"{self.node_name}: inputs", message=message,
+                                hardware_id=self.hardware_id, values=values)
+
+    def _inference(self, stats: StatsSnapshot, model_info: Mapping[str, str]) -> DiagnosticStatus:
+        new_drops = {reason: count - self._previous_drops.get(reason, 0) for reason, count in stats.drops.items()
+                     if count > self._previous_drops.get(reason, 0)}
+        self._previous_drops = dict(stats.drops)
+        keyframes = sum(stats.decisions.get(name, 0) for name in
+                        ("FIRST", "KEYFRAME", "RESTARTED", "KEYFRAME_NO_PREDICTION"))
+        e2e_median, e2e_p95 = stats.end_to_end_ms
+        model_median, model_p95 = stats.model_ms
+        values = [KeyValue(key=key, value=str(value)) for key, value in model_info.items()]
+        values += [
+            KeyValue(key="synced frames", value=str(stats.synced_frames)),
+            KeyValue(key="keyframes", value=str(keyframes)),
+            KeyValue(key="predictions", value=str(stats.predictions)),
+            KeyValue(key="skipped (no subscribers)", value=str(stats.skipped_no_subscribers)),
+            KeyValue(key="buffer resets", value=str(stats.resets)),
+            KeyValue(key="end-to-end latency median (ms)", value=_fmt(e2e_median)),
+            KeyValue(key="end-to-end latency p95 (ms)", value=_fmt(e2e_p95)),
+            KeyValue(key="model latency median (ms)", value=_fmt(model_median)),
+            KeyValue(key="model latency p95 (ms)", value=_fmt(model_p95)),
+        ]
+        values += [KeyValue(key=f"decision {name}", value=str(n)) for name, n in sorted(stats.decisions.items())]
+        values += [KeyValue(key=f"published {key}", value=str(n)) for key, n in sorted(stats.outputs.items())]
+        values += [KeyValue(key=f"drops {reason}", value=str(n)) for reason, n in sorted(stats.drops.items())]
+        values.append(KeyValue(key="drops total", value=str(sum(stats.drops.values()))))
+        values += [KeyValue(key=f"last prediction {key}", value=_fmt(value))
+                   for key, value in sorted(stats.last_prediction.items())]
+        if new_drops:
+            level = DiagnosticStatus.WARN
+            message = "dropped since last report: " + ", ".join(f"{r}={n}" for r, n in sorted(new_drops.items()))
+        else:
+            level = DiagnosticStatus.OK
+            message = (f"{stats.predictions} predictions, end-to-end median {_fmt(e2e_median)} ms"
+                       if stats.predictions else "no prediction yet")
+        return DiagnosticStatus(level=level, name=f"{self.node_name}: inference", message=message,
+                                hardware_id=self.hardware_id, values=values)

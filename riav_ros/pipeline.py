@@ -1,0 +1,511 @@
+"""DepthPipeline: ROS messages in, depth/points/camera_info messages out, shared by the live node and replay.
+
+    pipeline = DepthPipeline(NodeParams(...), sink=lambda key, msg: ..., model=riav_core.build_model("base"))
+    pipeline.on_camera_info(info); pipeline.on_pose(pose); pipeline.on_image(image)
+    pipeline.process_pending()        # offline / replay: run the queued prediction now, in input order
+
+Flow: FrameSynchronizer (image + camera_info + interpolated pose) -> KeyframeBuffer (DeepVideoMVS rules;
+only KEYFRAME decisions are predicted) -> a latest-wins job slot of one -> the model -> output messages
+handed to ``sink(key, msg)`` with key in OUTPUT_KEYS, every message stamped with the reference image's header.
+
+The live node runs the slot from a worker thread (``start_worker``) so ROS callbacks never wait for the
+model: a keyframe that arrives while the previous job is still queued replaces it and is counted as an
+``inference_busy`` drop. Replay calls ``process_pending()`` after every input message instead, which
+gives one prediction per keyframe, deterministically. Only the outputs in ``wanted_outputs`` (the node
+sets it from subscriber counts) and enabled by the ``publish_*`` parameters are computed; when none is
+wanted the model does not run at all.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import traceback
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+import cv2
+import numpy as np
+import torch
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import Header
+
+from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
+from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
+                                  scale_intrinsics, transform_from_xyz_quat)
+from riav_ros.params import OUTPUT_KEYS, NodeParams
+from riav_ros.sync import FrameSynchronizer, SyncedFrame
+
+__all__ = ["DepthPipeline", "PipelineStats", "StatsSnapshot", "Keyframe", "Undistorter", "load_model_for"]
+
+Sink = Callable[[str, Any], None]
+_MODEL_OUTPUTS = frozenset({"depth", "points", "confidence"})  # depth/camera_info alone needs no model run
+INPUT_NAMES = ("image", "camera_info", "pose")
+
+
+# ------------------------------------------------------------------------------------------- statistics
+
+class _Window:
+    """The last ``size`` samples of a duration, summarised as median and p95 in milliseconds."""
+
+    def __init__(self, size: int = 200) -> None:
+        self.samples: deque[float] = deque(maxlen=size)
+
+    def add(self, seconds: float) -> None:
+        self.samples.append(seconds)
+
+    def summary(self) -> tuple[float, float]:
+        if not self.samples:
+            return math.nan, math.nan
+        ms = np.asarray(self.samples) * 1e3
+        return float(np.median(ms)), float(np.percentile(ms, 95))
+
+
+@dataclass(frozen=True)
+class StatsSnapshot:
+    """A consistent copy of PipelineStats at one instant: plain values, safe to read from any thread."""
+
+    now: float
+    input_counts: dict[str, int]
+    input_rates_hz: dict[str, float]
+    input_ages_s: dict[str, float]  # seconds since the last message (inf: never received)
+    synced_frames: int
+    decisions: dict[str, int]  # KeyframeDecision name -> count
+    predictions: int
+    outputs: dict[str, int]
+    skipped_no_subscribers: int
+    drops: dict[str, int]
+    resets: int
+    end_to_end_ms: tuple[float, float]  # (median, p95)
+    model_ms: tuple[float, float]
+    last_prediction: dict[str, Any]
+
+
+class PipelineStats:
+    """Counters and latency windows for diagnostics, updated from the executor and the worker thread."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self._clock = clock
+        self._lock = threading.Lock()
+        self.start_time = clock()
+        self._input_counts: Counter[str] = Counter()
+        self._input_times: dict[str, deque[float]] = {name: deque(maxlen=100) for name in INPUT_NAMES}
+        self._synced = 0
+        self._decisions: Counter[str] = Counter()
+        self._predictions = 0
+        self._outputs: Counter[str] = Counter()
+        self._skipped = 0
+        self._drops: Counter[str] = Counter()
+        self._resets = 0
+        self._end_to_end = _Window()
+        self._model = _Window()
+        self._last_prediction: dict[str, Any] = {}
+
+    def input(self, name: str) -> None:
+        with self._lock:
+            self._input_counts[name] += 1
+            self._input_times[name].append(self._clock())
+
+    def drop(self, reason: str) -> None:
+        with self._lock:
+            self._drops[reason] += 1
+
+    def synced(self) -> None:
+        with self._lock:
+            self._synced += 1
+
+    def decision(self, decision: KeyframeDecision) -> None:
+        with self._lock:
+            self._decisions[decision.name] += 1
+
+    def reset(self) -> None:
+        with self._lock:
+            self._resets += 1
+
+    def skipped(self) -> None:
+        with self._lock:
+            self._skipped += 1
+
+    def output(self, key: str) -> None:
+        with self._lock:
+            self._outputs[key] += 1
+
+    def prediction(self, *, end_to_end_s: float, model_s: float, **details: Any) -> None:
+        with self._lock:
+            self._predictions += 1
+            self._end_to_end.add(end_to_end_s)
+            self._model.add(model_s)
+            self._last_prediction = dict(details, model_ms=model_s * 1e3, end_to_end_ms=end_to_end_s * 1e3)
+
+    def snapshot(self) -> StatsSnapshot:
+        with self._lock:
+            now = self._clock()
+            rates, ages = {}, {}
+            for name, times in self._input_times.items():
+                recent = [t for t in times if now - t <= 5.0]
+                span = recent[-1] - recent[0] if len(recent) > 1 else 0.0
+                rates[name] = (len(recent) - 1) / span if span > 0 else 0.0
+                ages[name] = now - times[-1] if times else math.inf
+            return StatsSnapshot(
+                now=now, input_counts={n: self._input_counts[n] for n in INPUT_NAMES}, input_rates_hz=rates,
+                input_ages_s=ages, synced_frames=self._synced, decisions=dict(self._decisions),
+                predictions=self._predictions, outputs=dict(self._outputs), skipped_no_subscribers=self._skipped,
+                drops=dict(self._drops), resets=self._resets, end_to_end_ms=self._end_to_end.summary(),
+                model_ms=self._model.summary(), last_prediction=dict(self._last_prediction))
+
+
+# ------------------------------------------------------------------------------------ image preparation
+
+class UnsupportedDistortion(ValueError):
+    """camera_info has non-zero coefficients of a model OpenCV cannot undistort here."""
+
+
+class Undistorter:
+    """Removes lens distortion with OpenCV, keeping K (the output is an ideal pinhole image with the same K).
+
+    Remap tables are cached per camera, so the cost per frame is one cv2.remap.
+    """
+
+    PINHOLE_MODELS = frozenset({"plumb_bob", "rational_polynomial"})
+    FISHEYE_MODELS = frozenset({"equidistant", "fisheye"})
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._maps: tuple[np.ndarray, np.ndarray] | None = None
+
+    @classmethod
+    def supports(cls, camera: CameraModel) -> bool:
+        return not camera.has_distortion or camera.distortion_model in cls.PINHOLE_MODELS | cls.FISHEYE_MODELS
+
+    def __call__(self, rgb: np.ndarray, camera: CameraModel) -> np.ndarray:
+        if not camera.has_distortion:
+            return rgb
+        if not self.supports(camera):
+            raise UnsupportedDistortion(f"distortion model {camera.distortion_model!r} with non-zero D")
+        height, width = rgb.shape[:2]
+        key = (camera.distortion_model, tuple(camera.D), tuple(camera.K.ravel()), width, height)
+        if key != self._key:
+            if camera.distortion_model in self.FISHEYE_MODELS:
+                self._maps = cv2.fisheye.initUndistortRectifyMap(camera.K, camera.D[:4], np.eye(3), camera.K,
+                                                                 (width, height), cv2.CV_32FC1)
+            else:
+                self._maps = cv2.initUndistortRectifyMap(camera.K, camera.D, None, camera.K, (width, height),
+                                                         cv2.CV_32FC1)
+            self._key = key
+        return cv2.remap(rgb, self._maps[0], self._maps[1], interpolation=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT)
+
+
+@dataclass
+class Keyframe:
+    """Buffer payload of one synced frame; the image fields are filled only once it is stored as a keyframe."""
+
+    header: Header
+    stamp: float
+    cam_to_world: np.ndarray
+    receipt_time: float
+    frame: SyncedFrame | None  # released after preparation
+    rgb: np.ndarray | None = None  # (H, W, 3) uint8, undistorted, camera resolution
+    K: np.ndarray | None = None  # camera-resolution intrinsics (of the undistorted image)
+    rgb_small: np.ndarray | None = None  # (h, w, 3) uint8 at inference resolution
+    K_small: np.ndarray | None = None
+    tensor: torch.Tensor | None = None  # (3, h, w) float32 in [0, 1]
+
+
+@dataclass
+class _Job:
+    reference: Keyframe
+    measurements: list[Keyframe] = field(default_factory=list)
+
+
+class _Throttled:
+    """Per-reason log throttling: the first message of a kind goes out at once, repeats once per period."""
+
+    def __init__(self, logger: Any, period_s: float = 5.0, clock: Callable[[], float] = time.monotonic) -> None:
+        self._logger = logger
+        self._period = period_s
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._suppressed: Counter[str] = Counter()
+
+    def __call__(self, level: str, key: str, text: str) -> None:
+        now = self._clock()
+        if now - self._last.get(key, -math.inf) < self._period:
+            self._suppressed[key] += 1
+            return
+        self._last[key] = now
+        repeats = self._suppressed.pop(key, 0)
+        if repeats:
+            text += f" ({repeats} more since the last report)"
+        getattr(self._logger, level)(text)
+
+
+def load_model_for(params: NodeParams) -> Any:
+    """The model named by the parameters: ``checkpoint`` (empty = packaged default weights) on ``device``."""
+    import riav_core
+
+    return riav_core.load_model(params.checkpoint or None, device=params.device)
+
+
+# -------------------------------------------------------------------------------------------- pipeline
+
+class DepthPipeline:
+    """Sync -> keyframes -> model -> output messages; see the module docstring for the threading model."""
+
+    def __init__(self, params: NodeParams, sink: Sink, model: Any | None = None, *, logger: Any | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        params.validate()
+        self._params = params
+        self._sink = sink
+        self._clock = clock
+        self._log = _Throttled(logger or logging.getLogger("riav_ros.pipeline"), clock=clock)
+        self.stats = PipelineStats(clock)
+        self.model = model if model is not None else load_model_for(params)
+        self.device = torch.device(params.device)
+        self.wanted_outputs: frozenset[str] = frozenset(OUTPUT_KEYS)
+        self._undistort = Undistorter()
+        self._sync = FrameSynchronizer(
+            max_pose_gap=params.max_pose_gap, max_time_jump=params.max_time_jump,
+            pose_buffer_size=params.pose_buffer_size, pose_from_camera=self._pose_from_camera(params),
+            on_drop=self._on_sync_drop, on_reset=self._on_sync_reset)
+        self.keyframes = self._make_keyframe_buffer(params)
+        self._slot: _Job | None = None
+        self._slot_cond = threading.Condition()
+        self._worker: threading.Thread | None = None
+        self._stopping = False
+
+    # -- configuration -----------------------------------------------------------------------------
+
+    @property
+    def params(self) -> NodeParams:
+        return self._params
+
+    @property
+    def model_info(self) -> dict[str, str]:
+        """Static facts for diagnostics."""
+        return {"model_variant": str(getattr(self.model, "variant", "unknown")),
+                "checkpoint": self._params.checkpoint or "(default weights)", "device": str(self.device),
+                "inference_size": f"{self._params.inference_width}x{self._params.inference_height}"}
+
+    @staticmethod
+    def _pose_from_camera(params: NodeParams) -> np.ndarray | None:
+        T = transform_from_xyz_quat(params.camera_from_pose_frame)
+        return None if np.allclose(T, np.eye(4)) else T
+
+    @staticmethod
+    def _make_keyframe_buffer(params: NodeParams) -> KeyframeBuffer:
+        return KeyframeBuffer(
+            buffer_size=params.keyframe_buffer_size, keyframe_pose_distance=params.keyframe_pose_distance,
+            optimal_t_score=params.optimal_t_score, optimal_R_score=params.optimal_R_score,
+            tracking_lost_timeout_s=params.tracking_lost_timeout or None)
+
+    def update_params(self, params: NodeParams) -> None:
+        """Apply runtime-changeable parameters; the next prediction uses them (read-only ones must not differ)."""
+        params.validate()
+        old, self._params = self._params, params
+        self._sync.max_pose_gap = params.max_pose_gap
+        self._sync.max_time_jump = params.max_time_jump
+        self._sync.pose_from_camera = self._pose_from_camera(params)
+        keyframe_fields = ("keyframe_pose_distance", "optimal_t_score", "optimal_R_score", "tracking_lost_timeout")
+        if any(getattr(old, name) != getattr(params, name) for name in keyframe_fields):
+            self._rebuild_keyframe_buffer(params)
+
+    def _rebuild_keyframe_buffer(self, params: NodeParams) -> None:
+        """New thresholds: re-offer the stored keyframes, oldest first, so history survives the change."""
+        kept = self.keyframes.frames
+        self.keyframes = self._make_keyframe_buffer(params)
+        for keyframe in kept:
+            self.keyframes.try_new_keyframe(keyframe.cam_to_world, keyframe, keyframe.stamp)
+
+    # -- inputs (executor thread) ------------------------------------------------------------------
+
+    def on_camera_info(self, msg: CameraInfo) -> None:
+        self.stats.input("camera_info")
+        self._sync.add_camera_info(msg)
+
+    def on_pose(self, msg: Any) -> None:
+        """PoseStamped or Odometry of the pose frame (see camera_from_pose_frame) in the world frame."""
+        self.stats.input("pose")
+        self._handle_synced(self._sync.add_pose(msg))
+
+    def on_image(self, msg: Image, receipt_time: float | None = None) -> None:
+        """``receipt_time`` (this pipeline's clock) defaults to now; it is the start of the end-to-end latency."""
+        self.stats.input("image")
+        now = self._clock() if receipt_time is None else receipt_time
+        self._handle_synced(self._sync.add_image(msg, now))
+
+    def reset(self, reason: str) -> None:
+        """Forget poses, pending images and keyframes (e.g. the replay tool starting another bag)."""
+        self._sync.reset(reason)
+
+    def _on_sync_drop(self, reason: str, detail: str) -> None:
+        self.stats.drop(reason)
+        self._log("warning", reason, f"dropped input ({reason}): {detail}")
+
+    def _on_sync_reset(self, reason: str) -> None:
+        self.stats.reset()
+        self.keyframes.reset()
+        self._log("warning", "time_jump", f"{reason}: pose, image and keyframe buffers were reset")
+
+    def _handle_synced(self, frames: Iterable[SyncedFrame]) -> None:
+        for frame in frames:
+            self.stats.synced()
+            if not Undistorter.supports(frame.camera):
+                self.stats.drop("unsupported_distortion")
+                self._log("warning", "unsupported_distortion",
+                          f"camera_info distortion model {frame.camera.distortion_model!r} has non-zero "
+                          f"coefficients and is not supported (use plumb_bob, rational_polynomial or "
+                          f"equidistant, or rectified images): frame dropped")
+                continue
+            keyframe = Keyframe(frame.header, frame.stamp, frame.cam_to_world, frame.receipt_time, frame)
+            decision = self.keyframes.try_new_keyframe(frame.cam_to_world, keyframe, frame.stamp)
+            self.stats.decision(decision)
+            if not decision.stored:
+                continue
+            try:
+                self._prepare(keyframe)
+            except Exception as err:  # a frame OpenCV cannot process must not stop the stream
+                self.stats.drop("preprocess_error")
+                self._log("error", "preprocess_error", f"could not prepare frame at {frame.stamp:.3f} s: {err}")
+                self.keyframes.reset()  # the unprepared payload must never become a measurement frame
+                continue
+            if decision is KeyframeDecision.KEYFRAME:
+                measurements = self.keyframes.get_best_measurement_frames(self._params.n_measurement_frames)
+                self._submit(_Job(keyframe, measurements))
+
+    def _prepare(self, keyframe: Keyframe) -> None:
+        """Undistort, resize to the inference size and scale K; done once per keyframe, reused as measurement."""
+        frame, params = keyframe.frame, self._params
+        rgb = self._undistort(frame.rgb, frame.camera)
+        height, width = rgb.shape[:2]
+        size = (params.inference_width, params.inference_height)
+        shrink = size[0] < width and size[1] < height
+        small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        keyframe.rgb, keyframe.K = rgb, frame.camera.K
+        keyframe.rgb_small = small
+        keyframe.K_small = scale_intrinsics(frame.camera.K, (width, height), size)
+        keyframe.tensor = torch.from_numpy(small).permute(2, 0, 1).to(torch.float32).div_(255.0)
+        keyframe.frame = None
+
+    # -- the job slot ------------------------------------------------------------------------------
+
+    def _submit(self, job: _Job) -> None:
+        with self._slot_cond:
+            if self._slot is not None:
+                self.stats.drop("inference_busy")
+            self._slot = job
+            self._slot_cond.notify()
+
+    def _take(self) -> _Job | None:
+        with self._slot_cond:
+            job, self._slot = self._slot, None
+            return job
+
+    def process_pending(self) -> int:
+        """Run the queued prediction, if any, in the calling thread; returns how many ran (0 or 1)."""
+        job = self._take()
+        if job is None:
+            return 0
+        self._run(job)
+        return 1
+
+    def start_worker(self) -> None:
+        """Run predictions on a background thread from now on (live node)."""
+        if self._worker is not None:
+            return
+        self._stopping = False
+        self._worker = threading.Thread(target=self._worker_loop, name="riav-inference", daemon=True)
+        self._worker.start()
+
+    def stop_worker(self, timeout: float = 10.0) -> None:
+        """Stop the worker after its current prediction; the queued job, if any, is discarded."""
+        if self._worker is None:
+            return
+        with self._slot_cond:
+            self._stopping = True
+            self._slot_cond.notify_all()
+        self._worker.join(timeout)
+        self._worker = None
+
+    def _worker_loop(self) -> None:
+        while True:
+            with self._slot_cond:
+                while self._slot is None and not self._stopping:
+                    self._slot_cond.wait()
+                if self._stopping:
+                    return
+                job, self._slot = self._slot, None
+            self._run(job)
+
+    # -- prediction and outputs (worker thread, or the caller of process_pending) ------------------------
+
+    def _enabled_outputs(self, params: NodeParams) -> set[str]:
+        enabled = {"depth": params.publish_depth, "depth/camera_info": params.publish_depth,
+                   "points": params.publish_points,
+                   "confidence": params.publish_confidence and bool(getattr(self.model, "has_confidence", False))}
+        return {key for key in self.wanted_outputs if enabled.get(key, False)}
+
+    def _run(self, job: _Job) -> None:
+        params = self._params  # read once: a parameter change applies from the next prediction
+        outputs = self._enabled_outputs(params)
+        reference = job.reference
+        if not outputs & _MODEL_OUTPUTS:
+            self.stats.skipped()
+            return
+        try:
+            started = self._clock()
+            depth, confidence = self._predict(job, params)
+            model_s = self._clock() - started
+            self._publish(reference, depth, confidence, outputs, params)
+        except Exception as err:  # one bad frame (or a model bug on odd input) must not stop the node
+            self.stats.drop("model_error")
+            self._log("error", "model_error", f"prediction for the image at {reference.stamp:.3f} s failed: "
+                      f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=3)}")
+            return
+        self.stats.prediction(end_to_end_s=self._clock() - reference.receipt_time, model_s=model_s,
+                              stamp=f"{reference.header.stamp.sec}.{reference.header.stamp.nanosec:09d}",
+                              gru_iters=params.gru_iters,
+                              n_measurement_frames=len(job.measurements))
+
+    def _predict(self, job: _Job, params: NodeParams) -> tuple[np.ndarray, np.ndarray | None]:
+        views = [job.reference, *job.measurements]
+        images = torch.stack([v.tensor for v in views])[None].to(self.device)  # [1, N, 3, h, w]
+        intrinsics = torch.from_numpy(np.stack([v.K_small for v in views])[None]).to(self.device, torch.float32)
+        poses = torch.from_numpy(np.stack([v.cam_to_world for v in views])[None]).to(self.device, torch.float32)
+        with torch.inference_mode():
+            out = self.model(images, intrinsics, poses, iters=params.gru_iters,
+                             depth_range=(params.min_depth, params.max_depth))
+        depth = out["depth"][0, 0].float().cpu().numpy()
+        confidence = out.get("confidence")
+        if confidence is not None:
+            confidence = confidence[0, 0].float().cpu().numpy()
+        return depth, confidence
+
+    def _publish(self, reference: Keyframe, depth: np.ndarray, confidence: np.ndarray | None, outputs: set[str],
+                 params: NodeParams) -> None:
+        if params.output_resolution == "camera":
+            height, width = reference.rgb.shape[:2]
+            depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_LINEAR)
+            if confidence is not None:
+                confidence = cv2.resize(confidence, (width, height), interpolation=cv2.INTER_LINEAR)
+            K, rgb = reference.K, reference.rgb
+        else:
+            K, rgb = reference.K_small, reference.rgb_small
+        depth = np.where(np.isfinite(depth) & (depth > 0.0), depth, np.float32(np.nan)).astype(np.float32)
+        header = reference.header
+        if "depth" in outputs:
+            self._emit("depth", depth_to_image(depth, header))
+        if "depth/camera_info" in outputs:
+            self._emit("depth/camera_info", make_camera_info(header, K, depth.shape[1], depth.shape[0]))
+        if "points" in outputs:
+            self._emit("points", depth_to_pointcloud(depth, K, header, rgb, stride=params.points_stride,
+                                                     min_depth=params.points_min_depth,
+                                                     max_depth=params.points_max_depth))
+        if "confidence" in outputs and confidence is not None:
+            self._emit("confidence", depth_to_image(confidence, header))
+
+    def _emit(self, key: str, msg: Any) -> None:
+        self._sink(key, msg)
+        self.stats.output(key)
