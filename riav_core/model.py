@@ -78,7 +78,10 @@ class RIAVMVS(nn.Module):
         out: dict[str, torch.Tensor | list[torch.Tensor]] = {"relative_pose": T}
 
         if self.config.use_pose_net:
-            first = self.depth.refine(encoding, T, K_quarter, bins, fine_bins, iters, all_iters)
+            # Pass 1 only provides the (detached) depth that warps the pose-net input, so it needs no graph even
+            # in training: the gradients are exactly those of the authors' version, at a fraction of the memory.
+            with torch.no_grad():
+                first = self.depth.refine(encoding, T, K_quarter, bins, fine_bins, iters, return_iterations)
             warp_depth = first.depth.detach() if pose_input_depth is None else pose_input_depth
             residuals, warped = [], []
             for j in range(n - 1):

@@ -1,0 +1,278 @@
+"""The training loop: AdamW, gradient clipping, step schedule, colour augmentation, checkpoint + resume,
+CSV log and preview images; CPU, CUDA (optional autocast) and torchrun (DistributedDataParallel).
+
+State lives in `out_dir`: `last.pt` (everything needed to resume), `model.pt` (the project's inference
+checkpoint, float16), `log.csv`, `previews/step_XXXXXX.png`.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from ..checkpoint import build_model, load_model, save_checkpoint
+from ..model import RIAVMVS
+from .augment import color_augment, scale_augment
+from .losses import LossConfig, total_loss
+
+TRAIN_STATE_FORMAT = "riav_ros.train_state/1"
+
+
+@dataclass
+class TrainConfig:
+    """Every training knob in one place (YAML keys have the same names)."""
+
+    variant: str = "full"
+    height: int = 128                      #: training resolution, pixels (multiple of 32)
+    width: int = 160
+    num_views: int = 3                     #: reference + sources per sample
+    batch_size: int = 1
+    iters: int = 4                         #: GRU iterations per depth pass during training
+    steps: int = 4000
+    lr: float = 1e-4
+    weight_decay: float = 5e-5
+    grad_clip: float = 1.0
+    #: Step schedule: the learning rate halves at these fractions of `steps` (the paper: epochs 4, 8, 15 of 20).
+    lr_milestones: tuple[float, ...] = (0.2, 0.4, 0.75)
+    lr_factor: float = 0.5
+    warmup_steps: int = 0
+    min_depth: float = 0.25
+    max_depth: float = 20.0
+    #: Data: "synthetic" or a folder of scenes in the DeepVideoMVS export layout.
+    data: str = "synthetic"
+    synthetic_seed_offset: int = 0         #: training seeds are offset + sample index (the benchmark uses 10**6+)
+    synthetic_frames: int = 120            #: trajectory length a sample's views are drawn from
+    pose_noise_rotation_deg: float = 0.0   #: noise on the *given* poses (what the pose net learns to fix)
+    pose_noise_translation_m: float = 0.0
+    gt_pose_input_prob: float = 0.4        #: warp the pose-net input with ground truth this often (else pass 1)
+    color_augment: bool = True
+    scale_augment: bool = True
+    clamp_prediction: bool = False         #: see LossConfig.clamp_prediction
+    amp: str = "none"                      #: "none", "bf16" or "fp16" autocast
+    device: str = "auto"
+    num_threads: int = 0                   #: torch CPU threads (0 = torch default)
+    num_workers: int = 0
+    out_dir: str = "runs/train"
+    init_checkpoint: str = ""              #: start from these weights (project or official format)
+    resume: bool = True                    #: continue from out_dir/last.pt when it exists
+    checkpoint_every: int = 100
+    log_every: int = 10
+    preview_every: int = 250
+    seed: int = 0
+    max_minutes: float = 0.0               #: stop (after checkpointing) when this wall time is used; 0 = no limit
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - set(names))
+        if unknown:
+            raise ValueError(f"unknown training options: {unknown}")
+        typed = {}
+        for key, value in values.items():
+            default = names[key].default
+            typed[key] = tuple(value) if isinstance(default, tuple) else value
+        return cls(**typed)
+
+
+def learning_rate(config: TrainConfig, step: int) -> float:
+    """Linear warm-up, then a step schedule (×lr_factor at each milestone fraction of the run)."""
+    scale = 1.0
+    if config.warmup_steps and step < config.warmup_steps:
+        scale = (step + 1) / config.warmup_steps
+    passed = sum(step >= m * config.steps for m in config.lr_milestones)
+    return config.lr * scale * config.lr_factor ** passed
+
+
+def build_dataset(config: TrainConfig) -> Dataset:
+    from ..data import datasets
+
+    if config.data == "synthetic":
+        return datasets.SyntheticDataset(
+            length=max(config.steps * config.batch_size, 1), height=config.height, width=config.width,
+            num_views=config.num_views, seed_offset=config.synthetic_seed_offset,
+            num_frames=config.synthetic_frames, pose_noise_rotation_deg=config.pose_noise_rotation_deg,
+            pose_noise_translation_m=config.pose_noise_translation_m)
+    return datasets.SceneFolderDataset(config.data, height=config.height, width=config.width,
+                                       num_views=config.num_views)
+
+
+def _device(config: TrainConfig) -> torch.device:
+    if config.device == "auto":
+        if dist.is_initialized() and torch.cuda.is_available():
+            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(config.device)
+
+
+def _batches(loader: DataLoader, sampler: DistributedSampler | None) -> Iterator[dict]:
+    epoch = 0
+    while True:
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        yield from loader
+        epoch += 1
+
+
+class Trainer:
+    """One training run; `run()` trains until `config.steps` (resuming where `last.pt` left off)."""
+
+    def __init__(self, config: TrainConfig, dataset: Dataset | None = None):
+        self.config = config
+        self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+        if self.distributed and not dist.is_initialized():
+            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        self.rank = dist.get_rank() if self.distributed else 0
+        if config.num_threads:
+            torch.set_num_threads(config.num_threads)
+        self.device = _device(config)
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
+        torch.manual_seed(config.seed + self.rank)
+        random.seed(config.seed + self.rank)
+        self.out_dir = Path(config.out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.dataset = dataset if dataset is not None else build_dataset(config)
+
+        if config.init_checkpoint:
+            self.model: RIAVMVS = load_model(config.init_checkpoint, variant=config.variant)
+        else:
+            self.model = build_model(config.variant, min_depth=config.min_depth, max_depth=config.max_depth,
+                                     train_height=config.height, train_width=config.width,
+                                     default_iters=max(config.iters, 12))
+        self.model.to(self.device).train()
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        self.step = 0
+        self.history: list[dict[str, float]] = []
+        self._resume()
+        self.net = (DistributedDataParallel(self.model, device_ids=[self.device.index] if self.device.type == "cuda"
+                                            else None, find_unused_parameters=True)
+                    if self.distributed else self.model)
+        self.loss_config = LossConfig(clamp_prediction=config.clamp_prediction)
+
+    # ---------------------------------------------------------------------------------------------------------
+    def _resume(self) -> None:
+        path = self.out_dir / "last.pt"
+        if not (self.config.resume and path.exists()):
+            return
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if state.get("format") != TRAIN_STATE_FORMAT:
+            raise ValueError(f"{path} is not a training state ({state.get('format')})")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
+        torch.set_rng_state(state["torch_rng"])
+        random.setstate(state["python_rng"])
+
+    def save(self) -> None:
+        if self.rank != 0:
+            return
+        state = {"format": TRAIN_STATE_FORMAT, "model": self.model.state_dict(),
+                 "optimizer": self.optimizer.state_dict(), "step": self.step,
+                 "train_config": dataclasses.asdict(self.config), "torch_rng": torch.get_rng_state(),
+                 "python_rng": random.getstate()}
+        tmp = self.out_dir / "last.pt.tmp"
+        torch.save(state, tmp)
+        os.replace(tmp, self.out_dir / "last.pt")       # never leave a half-written resume file
+        save_checkpoint(self.model, self.out_dir / "model.pt",
+                        metadata={"steps": self.step, "train_config": dataclasses.asdict(self.config)})
+
+    # ---------------------------------------------------------------------------------------------------------
+    def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        cfg = self.config
+        batch = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in batch.items()}
+        if cfg.scale_augment:
+            batch = scale_augment(batch, (cfg.min_depth, cfg.max_depth))
+        images = color_augment(batch["images"]) if cfg.color_augment else batch["images"]
+        pose_input_depth = None
+        if self.model.config.use_pose_net and random.random() < cfg.gt_pose_input_prob:
+            pose_input_depth = batch["depth"]
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(cfg, self.step)
+        amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
+        with torch.autocast(self.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+            out = self.net(images, batch["intrinsics"], batch["cam_to_world_given"], iters=cfg.iters,
+                           depth_range=(cfg.min_depth, cfg.max_depth), pose_input_depth=pose_input_depth)
+        loss, parts = total_loss(out, batch, (cfg.min_depth, cfg.max_depth), cfg.iters, self.loss_config)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        if torch.isfinite(grad_norm):
+            self.optimizer.step()
+        else:
+            parts["skipped_nonfinite"] = 1.0
+        self.step += 1
+        final = out["depth"].detach()
+        gt = batch["depth"]
+        valid = (gt >= cfg.min_depth) & (gt <= cfg.max_depth)
+        abs_rel = ((final - gt).abs() / gt.clamp(min=1e-6))[valid].mean().item() if valid.any() else float("nan")
+        self._last = (batch, final)
+        return {"loss": float(loss.detach()), **parts, "grad_norm": float(grad_norm), "abs_rel": abs_rel,
+                "lr": self.optimizer.param_groups[0]["lr"]}
+
+    def run(self) -> list[dict[str, float]]:
+        cfg = self.config
+        sampler = DistributedSampler(self.dataset, shuffle=True, seed=cfg.seed) if self.distributed else None
+        loader = DataLoader(self.dataset, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
+                            num_workers=cfg.num_workers, drop_last=True,
+                            generator=torch.Generator().manual_seed(cfg.seed + self.step))
+        log_path = self.out_dir / "log.csv"
+        writer = None
+        start = time.monotonic()
+        window: list[dict[str, float]] = []
+        batches = _batches(loader, sampler)
+        try:
+            while self.step < cfg.steps:
+                tick = time.monotonic()
+                row = self.train_step(next(batches))
+                row["seconds"] = time.monotonic() - tick
+                row["step"] = self.step
+                window.append(row)
+                self.history.append(row)
+                if self.rank == 0 and (self.step % cfg.log_every == 0 or self.step == cfg.steps):
+                    writer = self._log(log_path, window, writer)
+                    window = []
+                if self.step % cfg.checkpoint_every == 0:
+                    self.save()
+                if self.rank == 0 and cfg.preview_every and self.step % cfg.preview_every == 0:
+                    self._preview()
+                if cfg.max_minutes and time.monotonic() - start > 60 * cfg.max_minutes:
+                    break
+        finally:
+            self.save()
+            if writer is not None:
+                writer[1].close()
+        return self.history
+
+    def _log(self, path: Path, window: list[dict[str, float]], writer):
+        keys = ["step", "loss", "sequence", "softargmin", "photometric", "abs_rel", "grad_norm", "lr", "seconds"]
+        mean = {k: float(np.nanmean([r.get(k, float("nan")) for r in window])) for k in keys}
+        mean["step"] = window[-1]["step"]
+        if writer is None:
+            new = not path.exists()
+            handle = path.open("a", newline="")
+            writer = (csv.DictWriter(handle, fieldnames=keys), handle)
+            if new:
+                writer[0].writeheader()
+        writer[0].writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in mean.items()})
+        writer[1].flush()
+        print(" ".join(f"{k}={mean[k]:.4g}" for k in keys if not math.isnan(mean[k])), flush=True)
+        return writer
+
+    def _preview(self) -> None:
+        from ..evaluation.preview import save_preview
+
+        batch, depth = self._last
+        save_preview(self.out_dir / "previews" / f"step_{self.step:06d}.png", batch["images"][0, 0],
+                     batch["depth"][0, 0], depth[0, 0], (self.config.min_depth, self.config.max_depth))
