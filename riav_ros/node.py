@@ -1,0 +1,169 @@
+"""riav-depth-node: the live ROS 2 node, a thin shell around DepthPipeline.
+
+This module only translates between ROS and the pipeline: parameters (declared from NodeParams, changes
+validated through it), QoS, subscriptions, publishers, the inference worker thread, the diagnostics timer
+and a clean shutdown on SIGINT/SIGTERM (exit code 0).
+
+    riav-depth-node --ros-args --params-file config/riav_node.yaml -p gru_iters:=8 \\
+        -r image:=/camera/color/image_raw -r camera_info:=/camera/color/camera_info -r pose:=/slam/camera_pose
+"""
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any
+
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
+                                SetParametersResult)
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+from riav_ros.diagnostics import DiagnosticsBuilder
+from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError, ParamSpec
+from riav_ros.pipeline import DepthPipeline
+
+__all__ = ["DepthNode", "main", "NODE_NAME"]
+
+NODE_NAME = "riav_depth_node"
+_OUTPUT_TYPES = {"depth": Image, "depth/camera_info": CameraInfo, "points": PointCloud2, "confidence": Image}
+_POSE_TYPES = {"PoseStamped": PoseStamped, "Odometry": Odometry}
+
+
+def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
+    """ParameterDescriptor (type, range, read-only flag, description) from the NodeParams metadata."""
+    default = spec.default
+    if isinstance(default, bool):
+        ptype = ParameterType.PARAMETER_BOOL
+    elif isinstance(default, int):
+        ptype = ParameterType.PARAMETER_INTEGER
+    elif isinstance(default, float):
+        ptype = ParameterType.PARAMETER_DOUBLE
+    elif isinstance(default, str):
+        ptype = ParameterType.PARAMETER_STRING
+    else:
+        ptype = ParameterType.PARAMETER_DOUBLE_ARRAY
+    descriptor = ParameterDescriptor(name=spec.name, type=ptype, description=spec.description,
+                                     additional_constraints=spec.constraints, read_only=not spec.runtime)
+    if spec.min is not None and ptype == ParameterType.PARAMETER_INTEGER:
+        descriptor.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max),
+                                                 step=int(spec.step or 1))]
+    elif spec.min is not None and ptype == ParameterType.PARAMETER_DOUBLE:
+        descriptor.floating_point_range = [FloatingPointRange(from_value=float(spec.min), to_value=float(spec.max),
+                                                              step=0.0)]
+    return descriptor
+
+
+class DepthNode(Node):
+    """Subscribes image/camera_info/pose, publishes depth, depth/camera_info, points, confidence, /diagnostics.
+
+    ``model`` (optional) injects an already built model; otherwise ``checkpoint``/``device`` are loaded.
+    Other keyword arguments go to rclpy's Node (context, parameter_overrides, namespace, ...).
+    """
+
+    def __init__(self, *, model: Any | None = None, node_name: str = NODE_NAME, **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        for spec in NodeParams.specs():
+            self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        params = NodeParams.from_dict({name: self.get_parameter(name).value for name in NodeParams.names()})
+        self._started = time.monotonic()
+        self.pipeline = DepthPipeline(params, self._publish_output, model=model, logger=self.get_logger())
+
+        output_qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                                depth=params.output_queue_depth, durability=DurabilityPolicy.VOLATILE)
+        self._publishers_by_key = {key: self.create_publisher(_OUTPUT_TYPES[key], key, output_qos)
+                                   for key in OUTPUT_KEYS}
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diagnostics = DiagnosticsBuilder(self.get_fully_qualified_name())
+
+        reliability = (ReliabilityPolicy.BEST_EFFORT if params.input_reliability == "best_effort"
+                       else ReliabilityPolicy.RELIABLE)
+        input_qos = QoSProfile(reliability=reliability, history=HistoryPolicy.KEEP_LAST,
+                               depth=params.input_queue_depth, durability=DurabilityPolicy.VOLATILE)
+        self.create_subscription(Image, "image", self._on_image, input_qos)
+        self.create_subscription(CameraInfo, "camera_info", self.pipeline.on_camera_info, input_qos)
+        self.create_subscription(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose, input_qos)
+
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_timer(params.diagnostics_period, self._publish_diagnostics)
+        self.pipeline.start_worker()
+        info = self.pipeline.model_info
+        if not getattr(self.pipeline.model, "has_confidence", False):
+            self.get_logger().info("the model has no confidence head: 'confidence' is never published")
+        self.get_logger().info(
+            f"ready: model {info['model_variant']} on {info['device']} at {info['inference_size']}, "
+            f"image={self.resolve_topic_name('image')} pose={self.resolve_topic_name('pose')} "
+            f"({params.pose_msg_type}) depth={self.resolve_topic_name('depth')}")
+
+    # -- callbacks (executor thread) -----------------------------------------------------------------
+
+    def _on_image(self, msg: Image) -> None:
+        # Subscriber counts decide which outputs the next prediction computes.
+        self.pipeline.wanted_outputs = frozenset(
+            key for key, pub in self._publishers_by_key.items() if pub.get_subscription_count() > 0)
+        self.pipeline.on_image(msg)
+
+    def _publish_output(self, key: str, msg: Any) -> None:
+        self._publishers_by_key[key].publish(msg)  # called from the worker thread; rclpy publish is thread-safe
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        names = set(NodeParams.names())
+        changes = {p.name: p.value for p in parameters if p.name in names}
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            updated = self.pipeline.params.with_changes(changes)
+        except ParamError as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        self.pipeline.update_params(updated)
+        self.get_logger().info("parameters changed: " + ", ".join(f"{k}={v}" for k, v in changes.items()))
+        return SetParametersResult(successful=True)
+
+    def _publish_diagnostics(self) -> None:
+        array = self._diagnostics.build(
+            self.pipeline.stats.snapshot(), stamp=self.get_clock().now().to_msg(),
+            model_info=self.pipeline.model_info, stale_timeout=self.pipeline.params.stale_input_timeout,
+            uptime_s=time.monotonic() - self._started)
+        self._diagnostics_pub.publish(array)
+
+    def destroy_node(self) -> None:
+        self.pipeline.stop_worker()
+        super().destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console-script entry point: ``riav-depth-node [--ros-args ...]``; 0 on SIGINT/SIGTERM."""
+    rclpy.init(args=sys.argv if argv is None else argv)
+    node: DepthNode | None = None
+    executor: SingleThreadedExecutor | None = None
+    code = 0
+    try:
+        node = DepthNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ParamError, ParameterException, FileNotFoundError, ValueError) as err:
+        rclpy.logging.get_logger(NODE_NAME).fatal(f"cannot start: {err}")
+        code = 2
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    if code == 0:
+        rclpy.logging.get_logger(NODE_NAME).info("clean exit")
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,312 @@
+"""riav-depth-node end to end over real DDS: the console script in a subprocess, a synthetic posed stream in.
+
+Loopback-only DDS and a domain per run come from conftest.py; every wait is a sliced spin with a deadline
+(never a blocking rclpy.spin). The node runs the tiny random-weight base model at 96x64 with 2 GRU
+iterations and 1 measurement frame, the smallest settings that still exercise every path.
+"""
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.srv import SetParameters
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+from riav_ros import conversions as cv
+
+pytestmark = pytest.mark.ros
+
+REPO = Path(__file__).resolve().parents[1]
+CONSOLE_SCRIPT = Path(sys.executable).parent / "riav-depth-node"
+NAMESPACE = "/riav_test"
+NODE = "depth_under_test"
+FQN = f"{NAMESPACE}/{NODE}"
+_stream_bases = itertools.count(1000.0, 100.0)  # every test jumps the clock: the node starts it afresh
+
+
+class NodeProcess:
+    """The console script in its own session; output is collected by a thread so the pipe never fills."""
+
+    def __init__(self, checkpoint: Path, *extra: str) -> None:
+        cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
+               "-p", f"checkpoint:={checkpoint}", "-p", "inference_width:=96", "-p", "inference_height:=64",
+               "-p", "gru_iters:=2", "-p", "n_measurement_frames:=1", "-p", "diagnostics_period:=0.2",
+               "-p", "stale_input_timeout:=1.0",
+               "-r", f"__ns:={NAMESPACE}", "-r", f"__node:={NODE}", "-r", "image:=camera/image_raw", *extra]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     start_new_session=True, env=os.environ.copy(), cwd=REPO)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+
+    @property
+    def output(self) -> str:
+        return "\n".join(self.lines[-60:])
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)  # only this test's process group
+                self.proc.wait(5)
+        self._reader.join(5)
+        return self.proc.returncode
+
+
+class Tester:
+    """The test's side of the graph: publishers for the node's inputs, subscribers for its outputs."""
+
+    __test__ = False  # a helper, not a test class
+
+    def __init__(self, ctx: Context) -> None:
+        self.node = rclpy.create_node("riav_dds_tester", context=ctx)
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor.add_node(self.node)
+        n = self.node
+        self.pub_image = n.create_publisher(Image, f"{NAMESPACE}/camera/image_raw", 10)
+        self.pub_info = n.create_publisher(CameraInfo, f"{NAMESPACE}/camera_info", 10)
+        self.pub_pose = n.create_publisher(PoseStamped, f"{NAMESPACE}/pose", 10)
+        self.received: dict[str, list] = {"depth": [], "depth/camera_info": [], "points": [], "confidence": []}
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        for key, msg_type in (("depth", Image), ("depth/camera_info", CameraInfo), ("points", PointCloud2),
+                              ("confidence", Image)):
+            n.create_subscription(msg_type, f"{NAMESPACE}/{key}", self.received[key].append, reliable)
+        self.diagnostics: list[DiagnosticArray] = []
+        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        if any(s.name.startswith(FQN + ":") for s in msg.status):
+            self.diagnostics.append(msg)
+
+    def spin_until(self, predicate, timeout: float = 30.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not predicate():
+            self.executor.spin_once(timeout_sec=0.02)
+        return bool(predicate())
+
+    def spin_for(self, seconds: float) -> None:
+        self.spin_until(lambda: False, seconds)
+
+    def wait_connected(self, proc: NodeProcess, timeout: float = 60.0) -> None:
+        ok = self.spin_until(lambda: proc.proc.poll() is None and all(
+            p.get_subscription_count() > 0 for p in (self.pub_image, self.pub_info, self.pub_pose))
+            and self.node.count_publishers(f"{NAMESPACE}/depth") > 0
+            and self.node.count_publishers(f"{NAMESPACE}/points") > 0, timeout)
+        assert ok, f"node did not come up:\n{proc.output}"
+        # /diagnostics arriving shows the node -> tester direction works; the extra spin lets the remaining
+        # endpoint matches settle (a best-effort message sent before the reader matched is simply lost).
+        assert self.spin_until(lambda: self.status("inference") is not None, 30.0), proc.output
+        self.spin_for(0.5)
+
+    def start_sequence(self, stream, tries: int = 5) -> int:
+        """Send frames 0, 1, ... until one is predicted (frame 0 only starts the keyframe buffer).
+
+        Returns the index of the next frame to send; retries cover a frame lost while discovery settles.
+        """
+        self.send_frame(stream, 0)
+        for i in range(1, 1 + tries):
+            stamp = stream.image(i).header.stamp
+            self.send_frame(stream, i)
+            if self.spin_until(lambda: stamp in self.depth_stamps(), 15.0):
+                return i + 1
+        raise AssertionError("the node never predicted a frame")
+
+    def status(self, kind: str) -> DiagnosticStatus | None:
+        for array in reversed(self.diagnostics):
+            for status in array.status:
+                if status.name == f"{FQN}: {kind}":
+                    return status
+        return None
+
+    def value(self, kind: str, key: str, default: str | None = None) -> str | None:
+        status = self.status(kind)
+        return default if status is None else {kv.key: kv.value for kv in status.values}.get(key, default)
+
+    def send_frame(self, stream, i: int, *, image: Image | None = None, info: CameraInfo | None = None) -> None:
+        """camera_info and pose first, then (a moment later) the image, as a camera + SLAM stack would."""
+        self.pub_info.publish(info or stream.camera_info(i))
+        self.pub_pose.publish(stream.pose(i))
+        self.spin_for(0.03)
+        self.pub_image.publish(image or stream.image(i))
+
+    def depth_stamps(self) -> list:
+        return [m.header.stamp for m in self.received["depth"]]
+
+    def send_and_wait_for_depth(self, stream, i: int, timeout: float = 60.0) -> Image:
+        stamp = stream.image(i).header.stamp
+        self.send_frame(stream, i)
+        assert self.spin_until(lambda: stamp in self.depth_stamps() and any(
+            m.header.stamp == stamp for m in self.received["points"]) and any(
+            m.header.stamp == stamp for m in self.received["depth/camera_info"]), timeout), \
+            f"no depth for frame {i}"
+        return next(m for m in self.received["depth"] if m.header.stamp == stamp)
+
+    def set_parameters(self, **values):
+        client = self.node.create_client(SetParameters, f"{FQN}/set_parameters")
+        assert self.spin_until(client.service_is_ready, 20.0)
+        request = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
+        future = client.call_async(request)
+        assert self.spin_until(future.done, 20.0)
+        self.node.destroy_client(client)
+        return future.result().results
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+
+
+@pytest.fixture(scope="module")
+def node_process(tiny_checkpoint):
+    proc = NodeProcess(tiny_checkpoint)
+    yield proc
+    proc.stop()
+
+
+@pytest.fixture
+def tester():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    t = Tester(ctx)
+    try:
+        yield t
+    finally:
+        t.close()
+        rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
+def stream(synthetic_stream):
+    return synthetic_stream(t0=next(_stream_bases))
+
+
+@pytest.mark.timeout(180)
+def test_depth_points_and_camera_info_over_dds(node_process, tester, stream):
+    tester.wait_connected(node_process)
+    first = tester.start_sequence(stream)
+    for i in (first, first + 1):
+        depth = tester.send_and_wait_for_depth(stream, i)
+        image = stream.image(i)
+        assert depth.header.stamp == image.header.stamp and depth.header.frame_id == "cam_optical"
+        assert (depth.encoding, depth.width, depth.height, depth.step, depth.is_bigendian) == ("32FC1", 96, 64, 384, 0)
+        values = cv.image_to_numpy(depth)
+        assert np.isfinite(values).any() and (values[np.isfinite(values)] > 0).all()
+        info = next(m for m in tester.received["depth/camera_info"] if m.header.stamp == image.header.stamp)
+        assert info.header.frame_id == "cam_optical" and (info.width, info.height) == (96, 64)
+        np.testing.assert_allclose(info.k.reshape(3, 3), cv.scale_intrinsics(stream.K, (160, 128), (96, 64)))
+        cloud = next(m for m in tester.received["points"] if m.header.stamp == image.header.stamp)
+        assert cloud.header.frame_id == "cam_optical" and (cloud.height, cloud.width) == (64, 96)
+        assert [f.name for f in cloud.fields] == ["x", "y", "z", "rgb"] and cloud.point_step == 16
+    assert tester.received["confidence"] == []  # the base variant has no confidence head
+    assert tester.spin_until(lambda: tester.value("inference", "model_variant") == "base", 10.0)
+    assert tester.value("inference", "device") == "cpu"
+    assert node_process.proc.poll() is None, node_process.output
+
+
+@pytest.mark.timeout(180)
+def test_gru_iters_changed_through_set_parameters_is_used_by_the_next_prediction(node_process, tester, stream):
+    tester.wait_connected(node_process)
+
+    def used_iters(depth: Image) -> str | None:
+        stamp = f"{depth.header.stamp.sec}.{depth.header.stamp.nanosec:09d}"
+        ok = tester.spin_until(lambda: tester.value("inference", "last prediction stamp") == stamp, 10.0)
+        return tester.value("inference", "last prediction gru_iters") if ok else None
+
+    i = tester.start_sequence(stream)
+    assert used_iters(tester.received["depth"][-1]) == "2"  # from -p on the command line
+
+    (result,) = tester.set_parameters(gru_iters=3)
+    assert result.successful, result.reason
+    assert used_iters(tester.send_and_wait_for_depth(stream, i)) == "3"
+
+    (out_of_range,) = tester.set_parameters(gru_iters=99)
+    assert not out_of_range.successful and "range" in out_of_range.reason
+    (crossed,) = tester.set_parameters(min_depth=30.0)
+    assert not crossed.successful and "must be smaller than max_depth" in crossed.reason
+    (read_only,) = tester.set_parameters(checkpoint="/elsewhere.pt")
+    assert not read_only.successful and "read-only" in read_only.reason
+    assert used_iters(tester.send_and_wait_for_depth(stream, i + 1)) == "3"  # rejected changes changed nothing
+    (back,) = tester.set_parameters(gru_iters=2)
+    assert back.successful
+
+
+@pytest.mark.timeout(60)
+def test_sigint_exits_with_code_0(node_process):
+    assert node_process.stop(signal.SIGINT) == 0, node_process.output
+    assert "clean exit" in node_process.output
+
+
+@pytest.mark.timeout(240)
+def test_bad_inputs_are_counted_the_node_survives_and_sigterm_exits_0(tiny_checkpoint, tester, stream):
+    proc = NodeProcess(tiny_checkpoint)  # a fresh node: it must never have seen a camera_info
+    try:
+        tester.wait_connected(proc)
+        # nothing published yet: the stale-input warning appears after stale_input_timeout (1 s)
+        assert tester.spin_until(lambda: "stale input" in getattr(tester.status("inputs"), "message", ""), 20.0)
+        assert tester.status("inputs").level == DiagnosticStatus.WARN
+
+        expected: dict[str, int] = {}
+
+        def expect(reason: str) -> None:
+            expected[reason] = expected.get(reason, 0) + 1
+            ok = tester.spin_until(lambda: all(
+                int(tester.value("inference", f"drops {r}", "0")) >= n for r, n in expected.items()), 20.0)
+            assert ok, f"drop {reason!r} not reported; diagnostics: {tester.status('inference')}\n{proc.output}"
+
+        tester.pub_pose.publish(stream.pose(0))
+        tester.spin_for(0.05)
+        tester.pub_image.publish(stream.image(0))  # no camera_info has ever been sent
+        expect("no_camera_info")
+        bad = stream.image(0)
+        bad.step -= 3
+        tester.pub_image.publish(bad)
+        expect("bad_size")
+        unknown = stream.image(0)
+        unknown.encoding = "yuv422"
+        tester.pub_image.publish(unknown)
+        expect("unknown_encoding")
+        tester.send_frame(stream, 1, info=stream.camera_info(1, width=320))
+        expect("intrinsics_mismatch")
+        nan_pose = stream.pose(1.5)
+        nan_pose.pose.orientation.x = float("nan")
+        tester.pub_pose.publish(nan_pose)
+        expect("pose_not_finite")
+        not_rotation = stream.pose(1.5)
+        not_rotation.pose.orientation.w = 2.5
+        tester.pub_pose.publish(not_rotation)
+        expect("pose_not_rigid")
+        tester.send_frame(stream, 2, info=stream.camera_info(2, d=(0.1, 0.2), model="unknown_model"))
+        expect("unsupported_distortion")
+        # the node is still alive and predicts once the inputs are good again
+        assert proc.proc.poll() is None, proc.output
+        good = stream.__class__(t0=stream.stamp(3))  # frames 3, 4, ... of the same clock, from the wall start
+        i = tester.start_sequence(good)
+        deadline = time.monotonic() + 20.0  # with all inputs flowing again the stale warning clears
+        while time.monotonic() < deadline and tester.status("inputs").level != DiagnosticStatus.OK:
+            tester.send_frame(good, i)
+            tester.spin_for(0.1)
+        assert tester.status("inputs").level == DiagnosticStatus.OK, tester.status("inputs")
+        assert "dropped input" in proc.output  # each bad input was logged
+    finally:
+        code = proc.stop(signal.SIGTERM)
+    assert code == 0, proc.output
