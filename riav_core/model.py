@@ -111,7 +111,7 @@ class RIAVMVS(nn.Module):
         if final.confidence_raw is not None:
             out["confidence"] = torch.sigmoid(final.confidence_raw)
             out["confidence_raw"] = final.confidence_raw
-        if return_iterations:
+        if all_iters:
             out["depth_iters"] = final.depth_iters
         if keep_debug:
             out.update(encoding.debug)

@@ -42,7 +42,7 @@ def scale_augment(batch: dict[str, torch.Tensor], depth_range: tuple[float, floa
     lo, hi = depth_range
     batch = dict(batch)
     depth = batch["depth"].clone()
-    poses = {k: batch[k].clone() for k in ("cam_to_world", "cam_to_world_given") if k in batch}
+    poses = {k: batch[k].clone() for k in ("cam_to_world", "cam_to_world_noisy") if k in batch}
     for b in range(depth.shape[0]):
         valid = depth[b][(depth[b] >= lo) & (depth[b] <= hi)]
         if valid.numel() == 0:

@@ -96,8 +96,9 @@ def warp_for_loss(src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K_src
     uv = proj[:, :2] / (proj[:, 2:3] + 1e-7)
     grid = torch.stack([uv[:, 0] / (w - 1) * 2 - 1, uv[:, 1] / (h - 1) * 2 - 1], -1).view(b, h, w, 2)
     warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=True)
-    inside = ((uv[:, 0] >= border) & (uv[:, 0] <= w - 1 - border) & (uv[:, 1] >= border)
-              & (uv[:, 1] <= h - 1 - border) & (proj[:, 2] > 0)).view(b, 1, h, w)
+    tol = 1e-3  # projection round-off must not drop pixels that land exactly on the margin
+    inside = ((uv[:, 0] >= border - tol) & (uv[:, 0] <= w - 1 - border + tol) & (uv[:, 1] >= border - tol)
+              & (uv[:, 1] <= h - 1 - border + tol) & (proj[:, 2] > 0)).view(b, 1, h, w)
     return warped, inside.to(src.dtype)
 
 

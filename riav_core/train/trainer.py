@@ -96,16 +96,21 @@ def learning_rate(config: TrainConfig, step: int) -> float:
 
 
 def build_dataset(config: TrainConfig) -> Dataset:
-    from ..data import datasets
+    """Synthetic sequences (seeds offset + i) or every scene folder under `config.data`."""
+    from ..data import datasets, synthetic
 
+    sample = datasets.SampleConfig(height=config.height, width=config.width)
     if config.data == "synthetic":
-        return datasets.SyntheticDataset(
-            length=max(config.steps * config.batch_size, 1), height=config.height, width=config.width,
-            num_views=config.num_views, seed_offset=config.synthetic_seed_offset,
-            num_frames=config.synthetic_frames, pose_noise_rotation_deg=config.pose_noise_rotation_deg,
-            pose_noise_translation_m=config.pose_noise_translation_m)
-    return datasets.SceneFolderDataset(config.data, height=config.height, width=config.width,
-                                       num_views=config.num_views)
+        noise = synthetic.NoiseConfig(pose_rotation_deg=config.pose_noise_rotation_deg,
+                                      pose_translation_m=config.pose_noise_translation_m)
+        data_config = datasets.SyntheticDatasetConfig(num_frames=config.synthetic_frames, sample=sample, noise=noise)
+        sequences = max(1, config.steps * config.batch_size // data_config.samples_per_sequence + 1)
+        return datasets.SyntheticDataset(range(config.synthetic_seed_offset, config.synthetic_seed_offset + sequences),
+                                         data_config)
+    roots = sorted(p for p in Path(config.data).iterdir() if (p / "poses.txt").exists())
+    if not roots:
+        raise FileNotFoundError(f"no scene folders with poses.txt under {config.data}")
+    return datasets.SceneDataset(roots, sample)
 
 
 def _device(config: TrainConfig) -> torch.device:
@@ -202,7 +207,7 @@ class Trainer:
             group["lr"] = learning_rate(cfg, self.step)
         amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
         with torch.autocast(self.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-            out = self.net(images, batch["intrinsics"], batch["cam_to_world_given"], iters=cfg.iters,
+            out = self.net(images, batch["intrinsics"], batch.get("cam_to_world_noisy", batch["cam_to_world"]), iters=cfg.iters,
                            depth_range=(cfg.min_depth, cfg.max_depth), pose_input_depth=pose_input_depth)
         loss, parts = total_loss(out, batch, (cfg.min_depth, cfg.max_depth), cfg.iters, self.loss_config)
         self.optimizer.zero_grad(set_to_none=True)

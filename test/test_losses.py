@@ -1,0 +1,117 @@
+"""The training objective on hand-computed cases, and a few optimiser steps that reduce it on a fixed batch."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from riav_core.geometry import pose_from_axis_angle
+from riav_core.train.augment import color_augment, scale_augment
+from riav_core.train.losses import (inverse_depth_l1, photometric_error, photometric_loss, sequence_loss,
+                                    sequence_weights, softargmin_loss, ssim_dissimilarity, warp_for_loss)
+
+
+def test_sequence_weights_have_the_authors_off_by_one():
+    w = sequence_weights(4, 0.9)
+    assert w == pytest.approx([0.9 ** 2, 0.9, 1.0, 1 / 0.9])
+    assert sequence_weights(8)[-1] == pytest.approx(1 / 0.9) and sequence_weights(8)[0] == pytest.approx(0.9 ** 6)
+
+
+def test_inverse_depth_l1_hand_computed():
+    gt = torch.tensor([[[[1.0, 2.0], [4.0, 30.0]]]])
+    pred = torch.tensor([[[[2.0, 2.0], [2.0, 1.0]]]])
+    valid = ((gt >= 0.25) & (gt <= 20)).float()            # the 30 m pixel is outside the range
+    # |1 − 0.5| + 0 + |0.25 − 0.5| over 3 valid pixels
+    assert inverse_depth_l1(pred, gt, valid).item() == pytest.approx(0.75 / 3)
+
+
+def test_sequence_loss_weights_iterations_and_skips_initial_depth():
+    gt = torch.full((1, 1, 2, 2), 2.0)
+    initial = torch.full_like(gt, 100.0)                    # unsupervised: must not count
+    preds = [initial, torch.full_like(gt, 1.0), torch.full_like(gt, 4.0)]   # errors 0.5 and 0.25
+    expected = 0.9 ** 0 * 0.5 + 0.9 ** -1 * 0.25
+    assert sequence_loss(preds, gt, (0.25, 20.0)).item() == pytest.approx(expected)
+    # clamping protects against the 0.001 m clip: error becomes |1/2 − 1/0.25| instead of |1/2 − 1000|
+    clipped = [initial, torch.full_like(gt, 0.001), torch.full_like(gt, 2.0)]
+    assert sequence_loss(clipped, gt, (0.25, 20.0), clamp_prediction=True).item() == pytest.approx(3.5)
+    assert sequence_loss(clipped, gt, (0.25, 20.0)).item() == pytest.approx(999.5, rel=1e-4)
+
+
+def test_softargmin_loss_upsamples_and_masks_zero_gt():
+    quarter = torch.full((1, 1, 2, 2), 4.0)
+    gt = torch.full((1, 1, 8, 8), 2.0)
+    gt[..., :4, :] = 0                                      # half the pixels have no ground truth
+    assert softargmin_loss(quarter, gt, num_iters=4).item() == pytest.approx(0.9 ** 2 * 0.25)
+
+
+def test_ssim_is_zero_for_identical_and_bounded():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(1, 3, 16, 16, generator=g)
+    assert ssim_dissimilarity(x, x).abs().max().item() < 1e-5
+    y = torch.rand(1, 3, 16, 16, generator=g)
+    d = ssim_dissimilarity(x, y)
+    assert d.min() >= 0 and d.max() <= 1 and d.mean() > 0.2
+    # L1 part: constant offset 0.1 on flat images gives SSIM ≈ 0 dissimilarity-wise small, L1 = 0.1
+    flat = torch.full((1, 3, 8, 8), 0.5)
+    err = photometric_error(flat + 0.1, flat)
+    assert err.mean().item() == pytest.approx(0.85 * ssim_dissimilarity(flat + 0.1, flat).mean().item() + 0.015,
+                                              rel=1e-5)
+
+
+def test_photometric_warp_is_identity_for_identity_pose_and_min_over_sources():
+    g = torch.Generator().manual_seed(1)
+    ref = torch.rand(1, 3, 24, 32, generator=g)
+    K = torch.tensor([[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]])
+    depth = torch.full((1, 1, 24, 32), 2.0)
+    warped, mask = warp_for_loss(ref, depth, torch.eye(4)[None], K[None], K[None])
+    assert torch.allclose(warped, ref, atol=1e-5)
+    assert mask[0, 0, 2:-2, 2:-2].all() and mask[0, 0, 0].sum() == 0       # 2-px border excluded
+    noise = torch.rand(1, 3, 24, 32, generator=g)
+    sources = torch.stack([noise, ref], 1)                  # second source matches exactly
+    T = torch.eye(4).expand(1, 2, 4, 4)
+    intr = K.expand(1, 3, 3, 3)
+    assert photometric_loss(ref, sources, depth, T, intr).item() < 1e-5
+
+
+def test_scale_augment_scales_depth_and_translation_consistently():
+    c2w = pose_from_axis_angle(torch.zeros(1, 3, 3), torch.tensor([[[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]]]))
+    batch = {"depth": torch.full((1, 1, 4, 4), 2.0), "cam_to_world": c2w, "cam_to_world_noisy": c2w.clone()}
+    out = scale_augment(batch, (0.25, 20.0))
+    s = out["depth"][0, 0, 0, 0].item() / 2.0
+    assert 0.666 <= s <= 1.5
+    assert torch.allclose(out["cam_to_world"][..., :3, 3], c2w[..., :3, 3] * s, atol=1e-6)
+    assert torch.allclose(out["cam_to_world"][..., :3, :3], c2w[..., :3, :3])
+    assert batch["depth"][0, 0, 0, 0] == 2.0                 # input untouched
+
+
+def test_color_augment_keeps_range_and_skips_dark_images():
+    dark = torch.full((1, 3, 3, 8, 8), 0.1)                  # mean 25.5 on a 0-255 scale: left alone
+    assert torch.equal(color_augment(dark), dark)
+    mid = torch.rand(2, 3, 3, 8, 8, generator=torch.Generator().manual_seed(2)) * 0.5 + 0.25
+    out = color_augment(mid)
+    assert out.min() >= 0 and out.max() <= 1 and not torch.equal(out, mid)
+
+
+@pytest.mark.slow
+def test_a_few_training_steps_reduce_the_loss_on_a_fixed_batch(tmp_path):
+    from riav_core.data.datasets import SampleConfig, SyntheticDataset, SyntheticDatasetConfig
+    from riav_core.train.trainer import TrainConfig, Trainer
+
+    data = SyntheticDataset([5], SyntheticDatasetConfig(num_frames=60, samples_per_sequence=1,
+                                                        sample=SampleConfig(height=64, width=64)))
+    batch = {k: v[None] for k, v in data[0].items()}
+    config = TrainConfig(variant="full", height=64, width=64, iters=2, steps=12, lr=1e-3, out_dir=str(tmp_path),
+                         color_augment=False, scale_augment=False, clamp_prediction=True, preview_every=0,
+                         checkpoint_every=1000, resume=False, gt_pose_input_prob=1.0)
+    torch.manual_seed(0)
+    trainer = Trainer(config, dataset=data)
+    losses = [trainer.train_step(batch)["loss"] for _ in range(12)]
+    assert all(math.isfinite(v) for v in losses)
+    assert sum(losses[-3:]) / 3 < 0.6 * sum(losses[:3]) / 3, losses
+    trainer.save()
+    assert (tmp_path / "last.pt").exists() and (tmp_path / "model.pt").exists()
+    resumed = Trainer(TrainConfig(**{**config.__dict__, "resume": True}), dataset=data)
+    assert resumed.step == 12
+    assert torch.equal(resumed.model.state_dict()["depth.cnet.conv1.weight"],
+                       trainer.model.state_dict()["depth.cnet.conv1.weight"])
