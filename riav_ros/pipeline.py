@@ -458,11 +458,19 @@ class DepthPipeline:
             started = self._clock()
             depth, confidence = self._predict(job, params)
             model_s = self._clock() - started
-            self._publish(reference, depth, confidence, outputs, params)
         except Exception as err:  # one bad frame (or a model bug on odd input) must not stop the node
             self.stats.drop("model_error")
             self._log("error", "model_error", f"prediction for the image at {reference.stamp:.3f} s failed: "
                       f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=3)}")
+            return
+        if self._stopping:  # shutting down: the publishers may already be gone
+            return
+        try:
+            self._publish(reference, depth, confidence, outputs, params)
+        except Exception as err:
+            self.stats.drop("publish_error")
+            self._log("error", "publish_error", f"could not publish the outputs for {reference.stamp:.3f} s: "
+                      f"{type(err).__name__}: {err}")
             return
         self.stats.prediction(end_to_end_s=self._clock() - reference.receipt_time, model_s=model_s,
                               stamp=f"{reference.header.stamp.sec}.{reference.header.stamp.nanosec:09d}",

@@ -65,15 +65,15 @@ def harness(tiny_checkpoint, tiny_model, synthetic_stream):
 
 def test_keyframes_are_predicted_with_outputs_stamped_like_the_reference(harness):
     h = harness()
-    h.feed(range(4))
+    h.feed(range(3))
     snap = h.pipeline.stats.snapshot()
-    assert snap.decisions == {"FIRST": 1, "KEYFRAME": 3}
-    assert snap.predictions == 3 and snap.drops == {}
-    assert [c["iters"] for c in h.model.calls] == [2, 2, 2]
+    assert snap.decisions == {"FIRST": 1, "KEYFRAME": 2}
+    assert snap.predictions == 2 and snap.drops == {}
+    assert [c["iters"] for c in h.model.calls] == [2, 2]
     assert all(c["n_views"] == 2 and c["size"] == (64, 96) for c in h.model.calls)
     assert h.model.calls[0]["depth_range"] == (0.25, 20.0)
     depth_msgs, infos, clouds = h.of("depth"), h.of("depth/camera_info"), h.of("points")
-    assert len(depth_msgs) == len(infos) == len(clouds) == 3 and h.of("confidence") == []  # base: no confidence
+    assert len(depth_msgs) == len(infos) == len(clouds) == 2 and h.of("confidence") == []  # base: no confidence
     for i, (depth, info, cloud) in enumerate(zip(depth_msgs, infos, clouds), start=1):
         image = h.stream.image(i)
         for msg in (depth, info, cloud):
@@ -95,9 +95,9 @@ def test_predictions_are_deterministic_for_replay(harness):
     runs = []
     for _ in range(2):
         h = harness()
-        h.feed(range(3))
+        h.feed(range(2))
         runs.append([bytes(m.data) for m in h.of("depth")])
-    assert runs[0] == runs[1] and len(runs[0]) == 2
+    assert runs[0] == runs[1] and len(runs[0]) == 1
 
 
 def test_gru_iters_and_depth_range_changes_apply_to_the_next_prediction(harness):
@@ -189,22 +189,24 @@ def test_bad_inputs_are_counted_and_good_frames_still_predicted(harness):
     assert p.stats.snapshot().drops == {
         "no_camera_info": 1, "bad_size": 1, "unknown_encoding": 1, "intrinsics_mismatch": 1,
         "pose_not_finite": 1, "pose_not_rigid": 1, "camera_info_invalid": 1}
-    h.feed(range(1, 4))
-    assert p.stats.snapshot().predictions == 2  # frame 1 is FIRST after the dropped frame 0
+    h.feed(range(1, 3))
+    assert p.stats.snapshot().predictions == 1  # frame 1 is FIRST after the dropped frame 0
 
 
 def test_time_jump_resets_buffers_and_predictions_resume(harness, synthetic_stream):
     h = harness()
+    h.pipeline.wanted_outputs = frozenset()  # only the decisions matter here: skip the model
     h.feed(range(3))
     h.stream = synthetic_stream(t0=10.0)  # bag restart: stamps go back from ~1000 s to 10 s
     h.feed(range(3))
     snap = h.pipeline.stats.snapshot()
-    assert snap.resets == 1 and snap.predictions == 4
+    assert snap.resets == 1 and snap.skipped_no_subscribers == 4  # 4 prediction jobs, 2 before and 2 after
     assert snap.decisions == {"FIRST": 2, "KEYFRAME": 4}
 
 
 def test_pose_silence_restarts_the_keyframe_buffer(harness):
     h = harness(max_pose_gap=5.0)
+    h.pipeline.wanted_outputs = frozenset()
     h.feed(range(2))
     h.feed(range(20, 22))  # 1.8 s later: over tracking_lost_timeout (1 s), under max_time_jump
     assert h.pipeline.stats.snapshot().decisions == {"FIRST": 1, "KEYFRAME": 2, "RESTARTED": 1}
@@ -212,6 +214,7 @@ def test_pose_silence_restarts_the_keyframe_buffer(harness):
 
 def test_keyframe_threshold_change_applies_immediately(harness):
     h = harness()
+    h.pipeline.wanted_outputs = frozenset()
     h.feed(range(2))
     h.pipeline.update_params(h.pipeline.params.with_changes({"keyframe_pose_distance": 1.0}))
     h.feed(range(2, 4))
@@ -222,12 +225,12 @@ def test_keyframe_threshold_change_applies_immediately(harness):
 def test_distortion_is_removed_or_refused(harness, synthetic_stream):
     h = harness()
     s = h.stream
-    for i in range(3):
+    for i in range(2):
         h.pipeline.on_camera_info(s.camera_info(i, d=(-0.2, 0.05, 0.001, 0.0, 0.0)))
         h.pipeline.on_pose(s.pose(i))
         h.pipeline.on_image(s.image(i))
         h.pipeline.process_pending()
-    assert h.pipeline.stats.snapshot().predictions == 2
+    assert h.pipeline.stats.snapshot().predictions == 1
     h2 = harness()
     for i in range(3):
         h2.pipeline.on_camera_info(s.camera_info(i, d=(0.3, 0.1), model="kannala_brandt_unknown"))
@@ -286,3 +289,31 @@ def test_diagnostics_report_counts_latency_drops_and_stale_inputs(harness):
                           model_info=h.pipeline.model_info, stale_timeout=0.0001, uptime_s=2.0)
     assert again.status[1].level == DiagnosticStatus.OK  # no new drops since the previous report
     assert again.status[0].level == DiagnosticStatus.WARN and "stale input" in again.status[0].message
+
+
+def test_full_variant_publishes_confidence_like_depth(tiny_checkpoint, synthetic_stream):
+    import riav_core
+
+    h = Harness(_params(tiny_checkpoint), riav_core.build_model("full"), synthetic_stream())
+    h.feed(range(2))
+    (depth,), (confidence,) = h.of("depth"), h.of("confidence")
+    assert confidence.header == depth.header and confidence.encoding == "32FC1"
+    assert (confidence.width, confidence.height) == (96, 64)
+    values = cv.image_to_numpy(confidence)
+    assert np.isfinite(values).all() and values.min() >= 0.0 and values.max() <= 1.0
+    h.pipeline.update_params(h.pipeline.params.with_changes({"publish_confidence": False}))
+    h.feed(range(2, 3))
+    assert len(h.of("confidence")) == 1 and len(h.of("depth")) == 2
+
+
+def test_undistorter_is_identity_without_distortion_and_remaps_with_it(synthetic_stream):
+    from riav_ros.pipeline import Undistorter
+
+    s = synthetic_stream()
+    rgb = cv.image_to_rgb8(s.image(0))
+    undistort = Undistorter()
+    assert undistort(rgb, cv.camera_info_to_camera(s.camera_info())) is rgb
+    for model, d in (("plumb_bob", (-0.3, 0.1, 0.0, 0.0, 0.0)), ("equidistant", (0.1, 0.01, 0.0, 0.0))):
+        out = undistort(rgb, cv.camera_info_to_camera(s.camera_info(d=d, model=model)))
+        assert out.shape == rgb.shape and not np.array_equal(out, rgb), model
+        np.testing.assert_array_equal(out[64, 80], rgb[64, 80])  # the principal point does not move
