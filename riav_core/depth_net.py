@@ -55,6 +55,8 @@ class DepthNet(nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.config = config
+        #: Queries per attention block: bounds peak memory at query_block × HW × heads floats.
+        self.attention_query_block = 1024
         hidden = config.hidden_dim
         self.feature_extractor = MnasNetFeatures()
         self.feature_shrinker = FeatureShrinker()
@@ -87,7 +89,7 @@ class DepthNet(nn.Module):
         if keep_debug:
             debug["fused_ref"] = ref
         if self.config.use_attention:
-            ref = asymmetric_attention(ref, self.f1_att, self.f1_aggregator)
+            ref = asymmetric_attention(ref, self.f1_att, self.f1_aggregator, self.attention_query_block)
             if keep_debug:
                 debug["ref_feat_attn"] = ref
         heads = self.cnet(images[:, 0])

@@ -21,6 +21,7 @@ from .geometry import inverse_depth_bins, relative_poses, scale_intrinsics, warp
 from .pose_net import PoseDecoder, PoseEncoder, residual_pose
 
 SIZE_MULTIPLE = 32
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 class RIAVMVS(nn.Module):
@@ -57,7 +58,7 @@ class RIAVMVS(nn.Module):
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                 iters: int | None = None, depth_range: tuple[float, float] | None = None,
                 return_iterations: bool = False, pose_input_depth: torch.Tensor | None = None,
-                keep_debug: bool = False) -> dict[str, torch.Tensor | list[torch.Tensor]]:
+                keep_debug: bool = False, precision: str = "fp32") -> dict[str, torch.Tensor | list[torch.Tensor]]:
         """Depth of view 0 from N ≥ 2 posed views.
 
         iters: GRU iterations per depth pass (default: the config's). depth_range: (min, max) metres of the
@@ -65,7 +66,20 @@ class RIAVMVS(nn.Module):
         `depth_iters`, the initial depth plus the depth after every iteration of the returned pass (this is
         also what training uses). pose_input_depth: warp the pose-net input with this depth [B,1,H,W]
         instead of the pass-1 prediction (the authors' training does so with ground truth 40% of the time).
+        precision: "fp32" (default; what parity is defined for), or "bf16"/"fp16" autocast for speed on GPUs.
         """
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        dtype = PRECISIONS[precision]
+        with torch.autocast(images.device.type, dtype=dtype, enabled=dtype is not None):
+            out = self._forward(images, intrinsics, cam_to_world, iters, depth_range, return_iterations,
+                                pose_input_depth, keep_debug)
+        if dtype is not None:
+            out = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out.items()}
+        return out
+
+    def _forward(self, images, intrinsics, cam_to_world, iters, depth_range, return_iterations,
+                 pose_input_depth, keep_debug) -> dict[str, torch.Tensor | list[torch.Tensor]]:
         iters = self.config.default_iters if iters is None else int(iters)
         depth_range = (self.config.min_depth, self.config.max_depth) if depth_range is None else depth_range
         validate_inputs(images, intrinsics, cam_to_world, iters, depth_range)

@@ -1,0 +1,188 @@
+"""Model speed and memory: variant × GRU iterations × resolution -> median latency, peak RSS (and GPU memory).
+
+    python benchmarks/bench_model.py                      # the full table (several minutes on 2 cores)
+    python benchmarks/bench_model.py --quick              # 320x256 only, 2 repeats
+    python benchmarks/bench_model.py --variants full --iters 12 --sizes 320x256 --naive
+
+Each configuration runs in its own subprocess so its peak RSS is its own. `--naive` also times, in the same
+process and on the same inputs, an emulation of the authors' execution order (the whole depth pass recomputed
+for the corrected poses, the full 256-plane softmax, the whole attention matrix) to show what the restructuring
+saves; the authors' own timings on this machine type (ARCHITECTURE_FACTS.md §10) are printed alongside.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from riav_core import build_model  # noqa: E402
+from riav_core.geometry import pose_from_axis_angle  # noqa: E402
+
+# Authors' implementation, full / base at 320x256 on a 2-core AMD EPYC VM, torch 2.14.1, 2 threads (median of 3).
+OFFICIAL_SECONDS = {("full", 8): 8.8, ("full", 12): 10.9, ("full", 24): 15.3,
+                    ("base", 8): 2.3, ("base", 12): 2.9, ("base", 24): 4.6}
+PAPER_PARAMS = {"F-Net": 2.9545, "C-Net": 4.3212, "Transformer": 0.3438, "Pose net": 13.0120, "GRUs": 6.9501}
+BLOCKS = {
+    "F-Net": ("depth.feature_extractor", "depth.feature_shrinker", "depth.spf", "depth.feature_fusion"),
+    "C-Net": ("depth.cnet",),
+    "Transformer": ("depth.f1_att", "depth.f1_aggregator"),
+    "Pose net": ("pose_encoder", "pose"),
+    "GRUs": ("depth.update_block", "depth.context_zqr_convs", "depth.prob_net"),
+}
+
+
+def inputs(height: int, width: int, device: str):
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(1, 3, 3, height, width, generator=g)
+    fx = 577.87 / 640 * width
+    K = torch.tensor([[fx, 0, width / 2], [0, 577.87 / 480 * height, height / 2], [0, 0, 1]]).expand(1, 3, 3, 3)
+    c2w = pose_from_axis_angle(torch.randn(1, 3, 3, generator=g) * 0.03, torch.randn(1, 3, 3, generator=g) * 0.1)
+    return images.to(device), K.clone().to(device), c2w.to(device)
+
+
+def naive_forward(model, images, K, c2w, iters):
+    """The authors' order: every pass from scratch, full softmax over planes, whole attention matrix."""
+    from riav_core.geometry import relative_poses, scale_intrinsics, warp_with_depth
+    from riav_core.pose_net import residual_pose
+
+    depth_net = model.depth
+    bins, fine = model.bins((0.25, 20.0), images.device)
+    Kq = scale_intrinsics(K, 0.25, 0.25)
+    T = relative_poses(c2w)
+
+    def one_pass(T_):
+        depth_net.attention_query_block = images.shape[-1] * images.shape[-2] // 16  # whole [B,4,HW,HW] at once
+        enc = depth_net.encode(images)
+        depth_net.attention_query_block = 1024
+        result = depth_net.refine(enc, T_, Kq, bins, fine, iters)
+        planes = depth_net.prob_net(enc.hidden[0])
+        torch.softmax(planes.logits, dim=1)  # the materialised 256-plane softmax the authors compute
+        for _ in range(iters - 1):  # the mask head the authors evaluate at every iteration
+            depth_net.update_block.upsample_mask(enc.hidden[0])
+        return result
+
+    first = one_pass(T)
+    if not model.config.use_pose_net:
+        return first.depth
+    deltas = []
+    for j in range(images.shape[1] - 1):
+        warped = warp_with_depth(images[:, j + 1], first.depth, T[:, j], K[:, j + 1], K[:, 0])
+        deltas.append(residual_pose(model.pose_encoder, model.pose, images[:, 0], warped)[0])
+    return one_pass(torch.stack(deltas, 1) @ T).depth
+
+
+def run_one(variant: str, iters: int, height: int, width: int, repeats: int, device: str, naive: bool) -> dict:
+    torch.manual_seed(0)
+    model = build_model(variant, device=device)
+    images, K, c2w = inputs(height, width, device)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+
+    def timed(fn):
+        with torch.no_grad():
+            fn()  # warm-up
+            sync()
+            times = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                fn()
+                sync()
+                times.append(time.perf_counter() - start)
+        return statistics.median(times)
+
+    row = {"variant": variant, "iters": iters, "size": f"{width}x{height}",
+           "seconds": timed(lambda: model(images, K, c2w, iters=iters))}
+    row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if device.startswith("cuda"):
+        row["peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2 ** 20
+    if naive:
+        row["naive_seconds"] = timed(lambda: naive_forward(model, images, K, c2w, iters))
+        row["naive_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return row
+
+
+def parameter_table() -> str:
+    counts = {n: p.numel() for n, p in build_model("full").named_parameters()}
+    lines = ["| block | ours (M) | paper (M) |", "|---|---|---|"]
+    total = 0
+    for block, prefixes in BLOCKS.items():
+        n = sum(v for k, v in counts.items() if any(k.startswith(p + ".") for p in prefixes))
+        total += n
+        lines.append(f"| {block} | {n / 1e6:.4f} | {PAPER_PARAMS[block]:.4f} |")
+    lines.append(f"| total (full) | {total / 1e6:.4f} | 27.5816 |")
+    base = sum(p.numel() for p in build_model("base").parameters())
+    lines.append(f"| released base config | {base / 1e6:.4f} | (14.5696 = full − pose net) |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--variants", default="full,pose,base")
+    parser.add_argument("--iters", default="8,12,24")
+    parser.add_argument("--sizes", default="320x256,640x480")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--naive", action="store_true", help="also time the authors' execution order")
+    parser.add_argument("--quick", action="store_true", help="320x256 only, 2 repeats")
+    parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one configuration, print JSON
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.one:
+        variant, iters, size = args.one.split(":")
+        width, height = map(int, size.split("x"))
+        print(json.dumps(run_one(variant, int(iters), height, width, args.repeats, args.device, args.naive)))
+        return 0
+    if args.quick:
+        args.sizes, args.repeats = "320x256", 2
+    rows = []
+    for size in args.sizes.split(","):
+        for variant in args.variants.split(","):
+            for iters in map(int, args.iters.split(",")):
+                cmd = [sys.executable, __file__, "--one", f"{variant}:{iters}:{size}", "--repeats",
+                       str(args.repeats), "--device", args.device, "--threads", str(args.threads)]
+                if args.naive:
+                    cmd.append("--naive")
+                out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+                if out.returncode:
+                    print(out.stderr, file=sys.stderr)
+                    continue
+                rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+                print(f"  measured {variant} {iters} it {size}: {rows[-1]['seconds']:.2f} s", file=sys.stderr)
+    print(f"device {args.device}, {args.threads} threads, torch {torch.__version__}, median of {args.repeats}\n")
+    head = "| variant | iters | size | latency (s) | peak RSS (MB) |"
+    sep = "|---|---|---|---|---|"
+    if args.device.startswith("cuda"):
+        head, sep = head + " peak GPU (MB) |", sep + "---|"
+    if args.naive:
+        head, sep = head + " authors' order (s) | speed-up |", sep + "---|---|"
+    head, sep = head + " authors' code, recorded (s) | ratio |", sep + "---|---|"
+    print(head)
+    print(sep)
+    for r in rows:
+        line = f"| {r['variant']} | {r['iters']} | {r['size']} | {r['seconds']:.2f} | {r['peak_rss_mb']:.0f} |"
+        if args.device.startswith("cuda"):
+            line += f" {r['peak_gpu_mb']:.0f} |"
+        if args.naive:
+            line += f" {r['naive_seconds']:.2f} | {r['naive_seconds'] / r['seconds']:.2f}× |"
+        official = OFFICIAL_SECONDS.get((r["variant"], r["iters"])) if r["size"] == "320x256" else None
+        line += f" {official:.1f} | {official / r['seconds']:.2f}× |" if official else " – | – |"
+        print(line)
+    print("\nParameters per block (the paper's table rows):\n")
+    print(parameter_table())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
