@@ -115,3 +115,11 @@ def test_a_few_training_steps_reduce_the_loss_on_a_fixed_batch(tmp_path):
     assert resumed.step == 12
     assert torch.equal(resumed.model.state_dict()["depth.cnet.conv1.weight"],
                        trainer.model.state_dict()["depth.cnet.conv1.weight"])
+
+
+def test_clamped_predictions_still_receive_gradient():
+    gt = torch.full((1, 1, 2, 2), 2.0)
+    pred = torch.full((1, 1, 2, 2), 0.001, requires_grad=True)
+    loss = sequence_loss([pred.detach(), pred], gt, (0.25, 20.0), clamp_prediction=True)
+    loss.backward()
+    assert pred.grad is not None and bool((pred.grad < 0).all())   # gradient says: increase the depth

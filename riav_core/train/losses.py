@@ -19,8 +19,9 @@ class LossConfig:
     gamma: float = 0.9
     ssim_weight: float = 0.85
     photometric_weight: float = 1.0
-    #: Clamp predictions to the depth range inside the loss. Off in the authors' objective; on, it stops the
-    #: 1/0.001 = 1000 inverse-depth spikes a freshly initialised net produces from dominating early training.
+    #: Clamp predictions to the depth range inside the loss (value only; the gradient passes straight through).
+    #: Off in the authors' objective; on, it stops the 1/0.001 = 1000 inverse-depth spikes a freshly initialised
+    #: net produces from dominating early training, while clipped pixels are still pulled back into range.
     clamp_prediction: bool = False
 
 
@@ -47,8 +48,8 @@ def sequence_loss(depth_iters: list[torch.Tensor], gt: torch.Tensor, depth_range
     preds = depth_iters[1:]
     total = gt.new_zeros(())
     for weight, pred in zip(sequence_weights(len(preds), gamma), preds):
-        if clamp_prediction:
-            pred = pred.clamp(lo, hi)
+        if clamp_prediction:  # clamped value, identity gradient: out-of-range pixels still get pulled back
+            pred = pred + (pred.clamp(lo, hi) - pred).detach()
         total = total + weight * inverse_depth_l1(pred, gt, valid)
     return total
 
