@@ -14,8 +14,8 @@ import time
 from typing import Any
 
 import rclpy
-from geometry_msgs.msg import PoseStamped
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)

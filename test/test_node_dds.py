@@ -256,6 +256,20 @@ def test_sigint_exits_with_code_0(node_process):
     assert "clean exit" in node_process.output
 
 
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("args, message", [
+    (("-p", "inference_width:=100"), "inference_width"),
+    (("-p", "checkpoint:=/nonexistent/model.pt"), "checkpoint not found"),
+])
+def test_invalid_start_up_parameters_exit_2_with_a_reason(tiny_checkpoint, args, message):
+    proc = NodeProcess(tiny_checkpoint, *args)
+    try:
+        code = proc.proc.wait(45)
+    finally:
+        proc.stop()
+    assert code == 2 and message in proc.output and "cannot start" in proc.output, proc.output
+
+
 @pytest.mark.timeout(240)
 def test_bad_inputs_are_counted_the_node_survives_and_sigterm_exits_0(tiny_checkpoint, tester, stream):
     proc = NodeProcess(tiny_checkpoint)  # a fresh node: it must never have seen a camera_info

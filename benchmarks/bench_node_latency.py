@@ -1,0 +1,202 @@
+"""Image-in -> depth-out latency of riav-depth-node over DDS, next to the bare model latency, in one run.
+
+    .venv/bin/python benchmarks/bench_node_latency.py                       # 320x256, 12 GRU iterations, 2 meas.
+    .venv/bin/python benchmarks/bench_node_latency.py --width 96 --height 64 --iters 2 --n-meas 1 --frames 10
+
+1. Bare model: model(images [1, 1 + n_meas, 3, H, W], ...) on random input, after warm-up.
+2. Node: the console script in a subprocess (random-weight checkpoint of the chosen variant, same settings),
+   fed a synthetic 640x480 rgb8 stream with camera_info and PoseStamped (every frame a keyframe). Closed
+   loop: the next frame is sent only after the previous depth arrived, so the numbers are latency, not
+   queueing. Latency = depth received - image published (same clock), plus the node's own end-to-end and
+   model medians from /diagnostics.
+The two are interleaved (one bare forward, then one frame through the node, ...) and never run at the same
+time, so on a shared machine both see the same background load.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(REPO / "config" / "fastdds_localhost.xml")
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT"
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(20, 89)))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+
+def _summary(seconds: list[float]) -> str:
+    ms = np.asarray(seconds) * 1e3
+    return f"median {np.median(ms):8.1f} ms   p95 {np.percentile(ms, 95):8.1f} ms   (n={len(ms)})"
+
+
+class BareModel:
+    """One timed forward per call on fixed random input of the node's shape."""
+
+    def __init__(self, model, args) -> None:
+        views = 1 + args.n_meas
+        h, w = args.height, args.width
+        self.model, self.iters = model, args.iters
+        self.images = torch.rand(1, views, 3, h, w)
+        self.K = torch.tensor([[0.8 * w, 0, w / 2], [0, 0.8 * w, h / 2], [0, 0, 1.0]]).expand(1, views, 3, 3).clone()
+        self.poses = torch.eye(4).expand(1, views, 4, 4).clone()
+        self.poses[0, :, 0, 3] = torch.arange(views) * 0.12
+
+    def __call__(self) -> float:
+        with torch.inference_mode():
+            start = time.perf_counter()
+            self.model(self.images, self.K, self.poses, iters=self.iters, depth_range=(0.25, 20.0))
+            return time.perf_counter() - start
+
+
+class Stream:
+    """640x480 camera sliding 0.12 m per frame in front of a textured wall (every frame a keyframe)."""
+
+    def __init__(self, width: int = 640, height: int = 480) -> None:
+        rng = np.random.default_rng(0)
+        coarse = rng.integers(0, 256, size=(height // 8 + 1, 2000, 3), dtype=np.uint8)
+        self.texture = np.repeat(np.repeat(coarse, 8, axis=0), 8, axis=1)[:height]
+        self.width, self.height, self.fx = width, height, 0.8 * width
+        self.t0 = 100.0
+
+    def messages(self, i: int):
+        from geometry_msgs.msg import PoseStamped
+        from sensor_msgs.msg import CameraInfo
+
+        from riav_ros import conversions as cv
+
+        stamp = cv.seconds_to_stamp(self.t0 + 0.1 * i)
+        shift = int(self.fx * 0.12 * i / 2.0) % (self.texture.shape[1] - self.width)
+        image = cv.numpy_to_image(np.ascontiguousarray(self.texture[:, shift:shift + self.width]), "rgb8")
+        image.header.stamp, image.header.frame_id = stamp, "camera_optical"
+        info = CameraInfo(width=self.width, height=self.height, distortion_model="plumb_bob")
+        info.header = image.header
+        info.k = np.array([self.fx, 0, (self.width - 1) / 2, 0, self.fx, (self.height - 1) / 2, 0, 0, 1.0])
+        pose = PoseStamped()
+        pose.header.stamp, pose.header.frame_id = stamp, "map"
+        pose.pose.position.x = 0.12 * i
+        pose.pose.orientation.w = 1.0
+        return info, pose, image
+
+
+def node_latency(checkpoint: Path, args, bare: BareModel) -> tuple[list[float], list[float], dict[str, str], str]:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, Image
+
+    cmd = [str(Path(sys.executable).parent / "riav-depth-node"), "--ros-args",
+           "--params-file", str(REPO / "config" / "riav_node.yaml"), "-p", f"checkpoint:={checkpoint}",
+           "-p", f"inference_width:={args.width}", "-p", f"inference_height:={args.height}",
+           "-p", f"gru_iters:={args.iters}", "-p", f"n_measurement_frames:={args.n_meas}",
+           "-r", "__node:=riav_bench_node"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True,
+                            env=os.environ.copy())
+    rclpy.init()
+    node = rclpy.create_node("riav_latency_bench")
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    received: dict[tuple[int, int], float] = {}
+    diagnostics: dict[str, str] = {}
+
+    def on_depth(msg: Image) -> None:
+        received[(msg.header.stamp.sec, msg.header.stamp.nanosec)] = time.perf_counter()
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.endswith("riav_bench_node: inference"):
+                diagnostics.update({kv.key: kv.value for kv in status.values})
+
+    pub_image = node.create_publisher(Image, "image", 5)
+    pub_info = node.create_publisher(CameraInfo, "camera_info", 5)
+    pub_pose = node.create_publisher(PoseStamped, "pose", 5)
+    node.create_subscription(Image, "depth", on_depth, QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
+
+    def spin_until(predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not predicate():
+            executor.spin_once(timeout_sec=0.005)
+        return predicate()
+
+    try:
+        if not spin_until(lambda: pub_image.get_subscription_count() > 0 and bool(diagnostics), 120.0):
+            raise RuntimeError("the node did not come up")
+        spin_until(lambda: False, 0.5)
+        stream = Stream()
+        latencies, bare_times = [], []
+        for i in range(args.warmup + args.frames + 1):
+            if i > 0:
+                bare_seconds = bare()  # the node is idle now (closed loop)
+            info, pose, image = stream.messages(i)
+            pub_info.publish(info)
+            pub_pose.publish(pose)
+            spin_until(lambda: False, 0.02)  # a camera's camera_info and SLAM's pose precede the image here
+            key = (image.header.stamp.sec, image.header.stamp.nanosec)
+            sent = time.perf_counter()
+            pub_image.publish(image)
+            if i == 0:  # FIRST keyframe: nothing to predict
+                spin_until(lambda: False, 0.2)
+                continue
+            if not spin_until(lambda: key in received, 300.0):
+                raise RuntimeError(f"no depth for frame {i}")
+            if i > args.warmup:
+                latencies.append(received[key] - sent)
+                bare_times.append(bare_seconds)
+            spin_until(lambda: False, 0.1)
+        spin_until(lambda: False, 1.5)  # one more diagnostics period
+        return latencies, bare_times, dict(diagnostics), f"{stream.width}x{stream.height} rgb8"
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variant", default="base", choices=("base", "pose", "full"))
+    parser.add_argument("--width", type=int, default=320)
+    parser.add_argument("--height", type=int, default=256)
+    parser.add_argument("--iters", type=int, default=12)
+    parser.add_argument("--n-meas", type=int, default=2)
+    parser.add_argument("--frames", type=int, default=10)
+    parser.add_argument("--warmup", type=int, default=2)
+    args = parser.parse_args()
+
+    import riav_core
+
+    torch.manual_seed(0)
+    model = riav_core.build_model(args.variant)
+    with tempfile.TemporaryDirectory() as tmp:
+        checkpoint = riav_core.save_checkpoint(model, Path(tmp) / f"bench_{args.variant}.pt")
+        model = riav_core.load_model(str(checkpoint))  # the weights the node will load (float16 round trip)
+        e2e, bare, diag, camera = node_latency(checkpoint, args, BareModel(model, args))
+    print(f"riav-depth-node latency: variant {args.variant}, inference {args.width}x{args.height}, "
+          f"gru_iters {args.iters}, {1 + args.n_meas} views, camera {camera}, torch threads "
+          f"{torch.get_num_threads()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
+    print(f"  bare model forward                 {_summary(bare)}")
+    print(f"  image published -> depth received  {_summary(e2e)}")
+    ratio = np.asarray(e2e) / np.asarray(bare)
+    print(f"  paired ratio end-to-end / bare     median {np.median(ratio):8.2f}")
+    print(f"  node-internal (diagnostics)        end-to-end median {diag.get('end-to-end latency median (ms)')} ms, "
+          f"model median {diag.get('model latency median (ms)')} ms, predictions {diag.get('predictions')}, "
+          f"drops total {diag.get('drops total')}")
+
+
+if __name__ == "__main__":
+    main()
