@@ -328,4 +328,6 @@ class FrameSynchronizer:
             self._on_drop("intrinsics_mismatch",
                           f"camera_info is {camera.width}x{camera.height} but the image is {width}x{height}")
             return None
+        if not pending.header.frame_id:  # some drivers only fill camera_info's frame_id
+            pending.header.frame_id = camera.frame_id
         return SyncedFrame(pending.header, pending.stamp, pending.rgb, camera, cam_to_world, pending.receipt_time)

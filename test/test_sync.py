@@ -240,3 +240,16 @@ def test_odometry_of_the_body_with_a_static_camera_transform():
     # the optical axis (z) looks along the body's forward axis, which the 90 degree yaw turned to world +y
     np.testing.assert_allclose(T[:3, 2], [0, 1, 0], atol=1e-12)
     np.testing.assert_allclose(T[:3, 3], [1.0, 0.2, 0.5], atol=1e-12)
+
+
+def test_an_image_without_frame_id_takes_the_camera_info_frame_id():
+    rec = _Recorder()
+    sync = _sync(rec)
+    info = _info_msg()
+    info.header.frame_id = "camera_color_optical_frame"
+    sync.add_camera_info(info)
+    sync.add_pose(_pose_msg(1.0, _pose_T(0.0)))
+    image = _image_msg(1.0)
+    image.header.frame_id = ""
+    (frame,) = sync.add_image(image)
+    assert frame.header.frame_id == "camera_color_optical_frame"
