@@ -14,7 +14,7 @@ setup(
     version="0.1.0",
     description="Live multi-view metric depth (RIAV-MVS) as a ROS 2 node",
     packages=find_packages(include=["riav_core", "riav_core.*", "riav_ros", "riav_ros.*"]),
-    package_data={"riav_core": ["weights/*.pt"], "riav_ros": ["config/*.yaml", "config/*.xml"]},
+    package_data={"riav_core": ["weights/*.pt"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
