@@ -266,13 +266,14 @@ def _random_material(g: torch.Generator, config: SceneConfig) -> dict[str, Tenso
     else:
         color_b = color()
         # Keep a visible luminance difference so textured surfaces really carry texture.
-        if (color_b.mean() - color_a.mean()).abs() < 0.15:
-            color_b = (1.0 - color_a).clamp(0.05, 0.95)
+        if (color_b.mean() - color_a.mean()).abs() < 0.3:
+            shift = 0.4 if float(color_a.mean()) < 0.5 else -0.4
+            color_b = (color_a + shift).clamp(0.03, 0.97)
         dominant = int(torch.multinomial(torch.tensor([0.5, 0.18, 0.17, 0.15]), 1, generator=g)[0])
         weights = torch.full((4,), 0.0, dtype=torch.float64)
         weights[dominant] = 1.0
         weights[0] += _scalar(g, 0.15, 0.6)  # multi-scale noise on top of everything
-        detail = _scalar(g, 0.05, 0.25)
+        detail = _scalar(g, 0.1, 0.35)
     return dict(
         color_a=color_a,
         color_b=color_b,
@@ -550,7 +551,7 @@ def _fbm(point: Tensor, permutation: Tensor, values: Tensor, octaves: int) -> Te
         amplitude = 0.5**k
         total = total + amplitude * _value_noise(point * (2.0**k) + 17.31 * k, permutation, values)
         norm += amplitude
-    return (0.5 + 2.0 * (total / norm - 0.5)).clamp(0.0, 1.0)
+    return (0.5 + 3.0 * (total / norm - 0.5)).clamp(0.0, 1.0)
 
 
 def _albedo(scene: Scene, texture_point: Tensor, surface: Tensor) -> Tensor:
