@@ -3,7 +3,9 @@
     .venv/bin/python benchmarks/bench_node_latency.py                       # 320x256, 12 GRU iterations, 2 meas.
     .venv/bin/python benchmarks/bench_node_latency.py --width 96 --height 64 --iters 2 --n-meas 1 --frames 10
 
-1. Bare model: model(images [1, 1 + n_meas, 3, H, W], ...) on random input, after warm-up.
+1. Bare model: model(images [1, 1 + n_meas, 3, H, W], ...) on random input, after warm-up, timed on one
+   long-lived worker thread as the node runs it, and on the main thread. (On a loaded 2-core machine the
+   main-thread number was several times slower, and noisier, than the worker-thread one.)
 2. Node: the console script in a subprocess (random-weight checkpoint of the chosen variant, same settings),
    fed a synthetic 640x480 rgb8 stream with camera_info and PoseStamped (every frame a keyframe). Closed
    loop: the next frame is sent only after the previous depth arrived, so the numbers are latency, not
@@ -22,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,11 +53,17 @@ class BareModel:
         self.poses = torch.eye(4).expand(1, views, 4, 4).clone()
         self.poses[0, :, 0, 3] = torch.arange(views) * 0.12
 
-    def __call__(self) -> float:
+        self._worker = ThreadPoolExecutor(max_workers=1)  # one long-lived thread, like the node's worker
+
+    def _forward(self) -> float:
         with torch.inference_mode():
             start = time.perf_counter()
             self.model(self.images, self.K, self.poses, iters=self.iters, depth_range=(0.25, 20.0))
             return time.perf_counter() - start
+
+    def __call__(self) -> tuple[float, float]:
+        """(worker-thread seconds, main-thread seconds) of one forward each."""
+        return self._worker.submit(self._forward).result(), self._forward()
 
 
 class Stream:
@@ -87,7 +96,8 @@ class Stream:
         return info, pose, image
 
 
-def node_latency(checkpoint: Path, args, bare: BareModel) -> tuple[list[float], list[float], dict[str, str], str]:
+def node_latency(checkpoint: Path, args, bare: BareModel) -> tuple[list[float], list[tuple[float, float]],
+                                                                  dict[str, str], str]:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped
@@ -185,14 +195,19 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = riav_core.save_checkpoint(model, Path(tmp) / f"bench_{args.variant}.pt")
         model = riav_core.load_model(str(checkpoint))  # the weights the node will load (float16 round trip)
-        e2e, bare, diag, camera = node_latency(checkpoint, args, BareModel(model, args))
+        bare_model = BareModel(model, args)
+        for _ in range(args.warmup):
+            bare_model()
+        e2e, bare, diag, camera = node_latency(checkpoint, args, bare_model)
     print(f"riav-depth-node latency: variant {args.variant}, inference {args.width}x{args.height}, "
           f"gru_iters {args.iters}, {1 + args.n_meas} views, camera {camera}, torch threads "
           f"{torch.get_num_threads()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
-    print(f"  bare model forward                 {_summary(bare)}")
+    worker, main_thread = [b[0] for b in bare], [b[1] for b in bare]
+    print(f"  bare model, worker thread          {_summary(worker)}")
+    print(f"  bare model, main thread            {_summary(main_thread)}")
     print(f"  image published -> depth received  {_summary(e2e)}")
-    ratio = np.asarray(e2e) / np.asarray(bare)
-    print(f"  paired ratio end-to-end / bare     median {np.median(ratio):8.2f}")
+    ratio = np.asarray(e2e) / np.asarray(worker)
+    print(f"  end-to-end / bare (worker thread)  median of the paired ratios {np.median(ratio):6.2f}")
     print(f"  node-internal (diagnostics)        end-to-end median {diag.get('end-to-end latency median (ms)')} ms, "
           f"model median {diag.get('model latency median (ms)')} ms, predictions {diag.get('predictions')}, "
           f"drops total {diag.get('drops total')}")
