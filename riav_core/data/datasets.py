@@ -18,7 +18,6 @@ Scene folder layout::
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence

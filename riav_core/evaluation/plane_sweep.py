@@ -7,6 +7,11 @@ plane with windowed ZNCC (robust to the gain and offset changes real cameras hav
 sources that see the window, takes the best plane per pixel and refines it to sub-plane precision with a
 parabola fitted in plane index, i.e. in inverse depth (where the planes are uniformly spaced).
 
+Winner-take-all is unreliable where the reference is textureless, the texture repeats, or the sources stop
+seeing the window; such pixels (high cost, a second minimum almost as good, or an unmatched neighbouring
+plane) are marked unreliable and, by default, filled from nearby reliable inverse depths, so the baseline
+returns a dense map like the network does. ``PlaneSweepResult.raw_depth`` keeps the unfilled estimate.
+
 Conventions: view 0 of each batch item is the reference, views 1… are sources; ``cam_to_world`` 4x4
 (OpenCV camera axes), K in pixels with pixel centres at integer coordinates; depth is z-depth in metres.
 """
@@ -40,9 +45,11 @@ class PlaneSweepConfig:
 
 @dataclass
 class PlaneSweepResult:
+    """Depth and the evidence behind it (for confidence maps and diagnostics)."""
+
     depth: Tensor  # [B,1,H,W] metres (holes filled if configured, else 0 where no source saw the pixel)
     raw_depth: Tensor  # [B,1,H,W] metres, winner-take-all + refinement, 0 where no source saw the pixel
-    reliable: Tensor  # [B,1,H,W] bool, matched with cost <= max_reliable_cost
+    reliable: Tensor  # [B,1,H,W] bool: low cost, unique minimum, both neighbouring planes matched
     cost: Tensor  # [B,P,H,W] 1 − mean ZNCC over valid sources (2 where no source is valid)
     best_cost: Tensor  # [B,1,H,W] cost of the winning plane (a confidence cue: low is good)
 
