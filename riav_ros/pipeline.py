@@ -11,9 +11,10 @@ handed to ``sink(key, msg)`` with key in OUTPUT_KEYS, every message stamped with
 The live node runs the slot from a worker thread (``start_worker``) so ROS callbacks never wait for the
 model: a keyframe that arrives while the previous job is still queued replaces it and is counted as an
 ``inference_busy`` drop. Replay calls ``process_pending()`` after every input message instead, which
-gives one prediction per keyframe, deterministically. Only the outputs in ``wanted_outputs`` (the node
-sets it from subscriber counts) and enabled by the ``publish_*`` parameters are computed; when none is
-wanted the model does not run at all.
+gives one prediction per keyframe, deterministically; with ``run_inline = True`` a job runs inside the call
+that completed it, so even an input completing several frames at once (a late pose) drops none. Only the
+outputs in ``wanted_outputs`` (the node sets it from subscriber counts) and enabled by the ``publish_*``
+parameters are computed; when none is wanted the model does not run at all.
 """
 from __future__ import annotations
 
@@ -275,6 +276,7 @@ class DepthPipeline:
         self._slot_cond = threading.Condition()
         self._worker: threading.Thread | None = None
         self._stopping = False
+        self.run_inline = False  # replay: run each job in the submitting call (no worker, no slot, no drops)
 
     # -- configuration -----------------------------------------------------------------------------
 
@@ -392,6 +394,9 @@ class DepthPipeline:
     # -- the job slot ------------------------------------------------------------------------------
 
     def _submit(self, job: _Job) -> None:
+        if self.run_inline and self._worker is None:
+            self._run(job)
+            return
         with self._slot_cond:
             if self._slot is not None:
                 self.stats.drop("inference_busy")
