@@ -33,8 +33,12 @@ class ConvGRU(nn.Module):
         cz, cr, cq = context
         x = torch.cat(inputs, 1)
         hx = torch.cat([h, x], 1)
-        z = torch.sigmoid(self.convz(hx) + cz)
-        r = torch.sigmoid(self.convr(hx) + cr)
+        # z and r read the same input: one convolution with both weight sets (same result, one pass over hx).
+        zr = F.conv2d(hx, torch.cat([self.convz.weight, self.convr.weight]),
+                      torch.cat([self.convz.bias, self.convr.bias]), padding=1)
+        z_logit, r_logit = zr.split(h.shape[1], dim=1)
+        z = torch.sigmoid(z_logit + cz)
+        r = torch.sigmoid(r_logit + cr)
         q = torch.tanh(self.convq(torch.cat([r * h, x], 1)) + cq)
         return (1 - z) * h + z * q
 
