@@ -1,0 +1,23 @@
+# One lent-GPU session (about 10 minutes of device time): continue from the packaged default weights at a
+# larger resolution and batch. Run with scripts/train_on_device.sh, which writes the new checkpoint to $OUT.
+variant: full
+height: 256
+width: 320
+num_views: 3
+batch_size: 8
+iters: 8
+steps: 1500
+lr: 1.0e-4
+warmup_steps: 50
+lr_milestones: [0.7, 0.9]
+data: synthetic
+synthetic_seed_offset: 200000      # fresh scenes, still disjoint from the benchmark's 10**6+ seeds
+pose_noise_rotation_deg: 0.3
+pose_noise_translation_m: 0.01
+clamp_prediction: true
+amp: bf16
+num_workers: 6
+checkpoint_every: 100
+preview_every: 250
+max_minutes: 8
+init_checkpoint: riav_core/weights/riav_default.pt
