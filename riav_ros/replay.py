@@ -1,0 +1,503 @@
+"""riav-replay: a bag through the live node's own DepthPipeline, offline, in bag order, deterministically.
+
+    riav-replay INPUT -o OUTPUT [--image T] [--camera-info T] [--pose T] [--gt-depth T]
+                [--params-file config/riav_node.yaml] [-p name:=value ...] [--start S] [--duration S]
+                [--max-frames N] [--copy-inputs] [--namespace NS] [--threads N] [--overwrite] [--quiet]
+
+Why not ``riav-bag-play`` + the node: live playback has no backpressure, so frames drop whenever the model is
+slower than the bag, and DDS timing makes runs differ. Here every input message goes, in log-time order, to
+the same DepthPipeline object the node uses (sync, keyframes, model, output conversion) with
+``run_inline`` set, so each keyframe is predicted in the call that completed it and nothing is dropped for
+speed; there is no DDS, no clock and no thread, so two runs give identical bags.
+
+* Outputs go to OUTPUT (a '.mcap' path: one bare file; otherwise a bag directory) under the node's topic
+  names (``<namespace>/depth``, ``depth/camera_info``, ``points``, ``confidence``), stamped with the
+  reference image's header and logged at the log time of the input message that completed them.
+* Parameters are the node's: ``--params-file`` (node YAML, keys ``/**`` or the node name) then ``-p`` in
+  order, all validated through NodeParams. ``pose_msg_type`` follows the bag's pose topic type.
+* ``--gt-depth T`` scores every prediction (riav_ros.evaluate): ``<stem>_metrics.json/.csv`` and
+  ``<stem>_previews/`` next to OUTPUT.
+* A damaged INPUT replays whatever BagReader salvages; the summary lists what was skipped. Ctrl-C
+  (or SIGTERM) stops the replay but still finishes OUTPUT and the metrics (exit 130); any other error
+  finishes OUTPUT too. OUTPUT is never replaced without ``--overwrite``.
+
+Exit status: 0 done, 1 input/topic/model problem, 2 usage or parameter error, 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence, TextIO
+
+import numpy as np
+import torch
+import yaml
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
+from riav_core.keyframes import KeyframeDecision
+from riav_ros.bag import BagError, BagReader, BagWriter, TopicInfo
+from riav_ros.evaluate import DepthEvaluator, EvaluationResult, output_stem, write_results
+from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError
+from riav_ros.pipeline import DepthPipeline
+
+__all__ = ["ReplayTopics", "ReplaySummary", "ReplayError", "replay", "load_params_file", "parse_overrides",
+           "make_params", "main", "NODE_NAME", "POSE_TYPES"]
+
+log = logging.getLogger(__name__)
+
+NODE_NAME = "riav_depth_node"  # riav_ros.node.NODE_NAME; params-file keys are matched against it
+POSE_TYPES = {"geometry_msgs/msg/PoseStamped": "PoseStamped", "nav_msgs/msg/Odometry": "Odometry"}
+IMAGE_TYPE, CAMERA_INFO_TYPE = "sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo"
+
+
+class ReplayError(RuntimeError):
+    """The bag cannot be replayed as asked (missing topic, wrong type, output equals input, ...)."""
+
+
+@dataclass(frozen=True)
+class ReplayTopics:
+    """Input topic names; the defaults are the demo bag's (riav-make-demo-bag)."""
+
+    image: str = "/camera/image_raw"
+    camera_info: str = "/camera/camera_info"
+    pose: str = "/camera/pose"
+    gt_depth: str | None = None  # ground-truth depth (32FC1 m or 16UC1 mm); enables the evaluation
+
+
+# ------------------------------------------------------------------------------------------ parameters
+
+def load_params_file(path: str | Path, node_name: str = NODE_NAME) -> dict[str, Any]:
+    """The ``ros__parameters`` a node named ``node_name`` would take from a ROS 2 params YAML (later keys win)."""
+    data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
+    if not isinstance(data, dict):
+        raise ParamError(f"{path}: not a ROS 2 parameters file (top level must be a mapping)")
+    keys = {"/**", node_name, "/" + node_name, "/**/" + node_name}
+    values: dict[str, Any] = {}
+    for key, body in data.items():
+        if str(key) in keys and isinstance(body, dict):
+            values.update(body.get("ros__parameters") or {})
+    return values
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``["gru_iters:=4", ...]`` -> ``{"gru_iters": 4}``; values are YAML, as ``--ros-args -p`` reads them."""
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition(":=")
+        if not sep or not name:
+            raise ParamError(f"-p expects name:=value, got {item!r}")
+        out[name.strip()] = yaml.safe_load(text) if text.strip() else ""
+    return out
+
+
+def make_params(params_file: str | Path | None = None, overrides: dict[str, Any] | None = None,
+                base: dict[str, Any] | None = None) -> NodeParams:
+    """NodeParams from ``base``, then the params file, then ``overrides`` (as ``--params-file f -p ...``).
+
+    Names the node does not have are ignored in a file (ROS does the same, e.g. ``use_sim_time``) but refused
+    in ``overrides`` and ``base``, where they are typos.
+    """
+    values = dict(base or {})
+    if params_file is not None:
+        known = set(NodeParams.names())
+        from_file = load_params_file(params_file)
+        ignored = sorted(set(from_file) - known - {"use_sim_time"})
+        if ignored:
+            log.warning("%s: ignoring parameters the node does not have: %s", params_file, ", ".join(ignored))
+        values.update({k: v for k, v in from_file.items() if k in known})
+    values.update(overrides or {})
+    return NodeParams.from_dict(values)
+
+
+# ------------------------------------------------------------------------------------------- summary
+
+@dataclass
+class ReplaySummary:
+    """What a replay did; ``format()`` is the text riav-replay prints at the end."""
+
+    input: str
+    output: str
+    frames: int = 0  # images handed to the pipeline
+    synced: int = 0
+    keyframes: int = 0  # frames stored in the keyframe buffer
+    predictions: int = 0
+    outputs: dict[str, int] = field(default_factory=dict)
+    drops: dict[str, int] = field(default_factory=dict)
+    input_skipped: dict[str, int] = field(default_factory=dict)  # bag damage, BagReader.skipped
+    latency_ms: list[float] = field(default_factory=list)  # per prediction: sync + model + outputs + writing
+    model_ms: list[float] = field(default_factory=list)
+    wall_s: float = 0.0
+    bag_s: float = 0.0  # bag time covered by the replayed messages
+    interrupted: bool = False
+    evaluation: EvaluationResult | None = None
+    files: list[Path] = field(default_factory=list)
+
+    @property
+    def predictions_per_s(self) -> float:
+        return self.predictions / self.wall_s if self.wall_s > 0 else math.nan
+
+    @property
+    def bag_s_per_wall_s(self) -> float:
+        return self.bag_s / self.wall_s if self.wall_s > 0 else math.nan
+
+    @staticmethod
+    def _median_p95(samples: list[float]) -> tuple[float, float]:
+        if not samples:
+            return math.nan, math.nan
+        return float(np.median(samples)), float(np.percentile(samples, 95))
+
+    @property
+    def latency_median_p95_ms(self) -> tuple[float, float]:
+        return self._median_p95(self.latency_ms)
+
+    @property
+    def model_median_p95_ms(self) -> tuple[float, float]:
+        return self._median_p95(self.model_ms)
+
+    def format(self) -> str:
+        lat, mod = self.latency_median_p95_ms, self.model_median_p95_ms
+        drops = ", ".join(f"{k} {v}" for k, v in sorted(self.drops.items())) or "none"
+        lines = [
+            f"replay {'INTERRUPTED' if self.interrupted else 'done'}: {self.input} -> {self.output}",
+            f"  frames {self.frames} | synced {self.synced} | keyframes {self.keyframes} | "
+            f"predictions {self.predictions}",
+            f"  drops: {drops}",
+            f"  latency per prediction: median {lat[0]:.1f} ms, p95 {lat[1]:.1f} ms "
+            f"(model {mod[0]:.1f} / {mod[1]:.1f} ms)",
+            f"  throughput: {self.predictions_per_s:.2f} predictions/s, {self.bag_s_per_wall_s:.3f} bag-s per "
+            f"wall-s ({self.bag_s:.1f} s of bag in {self.wall_s:.1f} s)",
+            "  outputs: " + (", ".join(f"{k} {v}" for k, v in self.outputs.items()) or "none"),
+        ]
+        if self.input_skipped:
+            lines.append("  input damage, skipped: " + ", ".join(f"{k} {v}" for k, v in self.input_skipped.items()))
+        if self.evaluation is not None:
+            ev = self.evaluation
+            lines.append(f"  evaluation: {ev.scored} of {len(ev.frames)} predictions scored "
+                         f"({ev.count('no_ground_truth')} without ground truth, "
+                         f"{ev.count('few_valid_pixels')} with too few valid pixels)")
+            lines.append("  overall: " + " | ".join(f"{k} {ev.overall[k]:.4f}" for k in METRIC_NAMES))
+        for path in self.files:
+            lines.append(f"  wrote {path}")
+        return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------ progress
+
+class Progress:
+    """One status line on a stream: redrawn in place on a TTY (5 Hz), a plain line every 5 s otherwise."""
+
+    def __init__(self, stream: TextIO | None, span_s: float) -> None:
+        self.stream = stream
+        self.span_s = span_s
+        self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
+        self.period = 0.2 if self.tty else 5.0
+        self.started = time.monotonic()
+        self._last = -math.inf
+        self._width = 0
+
+    def update(self, bag_s: float, frames: int, predictions: int, force: bool = False) -> None:
+        if self.stream is None:
+            return
+        now = time.monotonic()
+        if not force and now - self._last < self.period:
+            return
+        self._last = now
+        wall = now - self.started
+        rate = bag_s / wall if wall > 0 else 0.0
+        left = max(self.span_s - bag_s, 0.0)
+        eta = f"{left / rate:.0f} s" if rate > 0 else "?"
+        pct = 100.0 * bag_s / self.span_s if self.span_s > 0 else 100.0
+        text = (f"replay {pct:5.1f}% | bag {bag_s:.1f}/{self.span_s:.1f} s | frames {frames} | "
+                f"predictions {predictions} ({predictions / wall if wall > 0 else 0:.2f}/s) | "
+                f"{rate:.2f} bag-s/s | ETA {eta}")
+        if self.tty:
+            self.stream.write("\r" + text.ljust(self._width))
+            self._width = len(text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.stream is not None and self.tty and self._width:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+# -------------------------------------------------------------------------------------------- replay
+
+def _resolve_topics(available: dict[str, TopicInfo], topics: ReplayTopics) -> ReplayTopics:
+    """Check names and types; a default name missing from the bag falls back to the only topic of its type."""
+    defaults = ReplayTopics()
+    listing = ", ".join(f"{t} [{i.type}]" for t, i in sorted(available.items())) or "(none)"
+
+    def pick(role: str, name: str, default: str | None, types: set[str], exclude: set[str]) -> str:
+        if name in available:
+            if available[name].type not in types:
+                raise ReplayError(f"{role} topic {name} has type {available[name].type}, "
+                                  f"expected {' or '.join(sorted(types))}")
+            return name
+        if name == default:
+            candidates = [t for t, i in available.items() if i.type in types and t not in exclude]
+            if len(candidates) == 1:
+                log.info("%s topic %s not in the bag; using %s", role, name, candidates[0])
+                return candidates[0]
+        raise ReplayError(f"no {role} topic {name!r} in the bag (topics: {listing}); name it with --{role}")
+
+    gt = topics.gt_depth
+    if gt is not None:
+        gt = pick("gt-depth", gt, None, {IMAGE_TYPE}, set())
+    image = pick("image", topics.image, defaults.image, {IMAGE_TYPE}, {gt} if gt else set())
+    if gt == image:
+        raise ReplayError("--gt-depth must differ from --image")
+    info = pick("camera-info", topics.camera_info, defaults.camera_info, {CAMERA_INFO_TYPE}, set())
+    pose = pick("pose", topics.pose, defaults.pose, set(POSE_TYPES), set())
+    return ReplayTopics(image, info, pose, gt)
+
+
+def _output_topics(namespace: str) -> dict[str, str]:
+    prefix = "/" + namespace.strip("/") if namespace.strip("/") else ""
+    return {key: f"{prefix}/{key}" for key in OUTPUT_KEYS}
+
+
+def _check_paths(input: Path, output: Path, overwrite: bool) -> None:
+    if output.resolve() == input.resolve():
+        raise ReplayError("OUTPUT must not be the INPUT bag")
+    if output.exists() and not (output.is_dir() and not any(output.iterdir())) and not overwrite:
+        raise FileExistsError(f"{output} already exists (pass --overwrite / overwrite=True to replace it)")
+
+
+def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = ReplayTopics(),
+           params: NodeParams | None = None, model: Any | None = None, start: float | None = None,
+           duration: float | None = None, max_frames: int | None = None, copy_inputs: bool = False,
+           overwrite: bool = False, namespace: str = "", progress: TextIO | None = None,
+           gt_tolerance_s: float = 1e-3, on_output: Callable[[str, Any], None] | None = None) -> ReplaySummary:
+    """Replay ``input`` into ``output``; see the module docstring. Returns the summary, also when interrupted.
+
+    ``start``/``duration`` are seconds relative to the bag's first message; ``max_frames`` stops before the
+    image after the N-th; ``model`` injects a built model (else ``params.checkpoint`` is loaded);
+    ``on_output(key, msg)`` is called after each output message is written (tests, custom sinks).
+    KeyboardInterrupt ends the replay early with ``summary.interrupted``; other errors propagate, after
+    OUTPUT and the metrics have been finished.
+    """
+    input, output = Path(input), Path(output)
+    _check_paths(input, output, overwrite)
+    params = params or NodeParams()
+    reader = BagReader(input)
+    try:
+        topics = _resolve_topics(reader.topics, topics)
+        pose_type = POSE_TYPES[reader.topics[topics.pose].type]
+        if pose_type != params.pose_msg_type:
+            params = params.with_changes({"pose_msg_type": pose_type}, allow_read_only=True)
+        return _Replay(reader, output, topics, params, model, namespace, copy_inputs, overwrite, progress,
+                       gt_tolerance_s, on_output).run(start, duration, max_frames)
+    finally:
+        reader.close()
+
+
+class _Replay:
+    """One replay run: the read loop, the pipeline sink and the bookkeeping of the summary."""
+
+    def __init__(self, reader: BagReader, output: Path, topics: ReplayTopics, params: NodeParams, model: Any,
+                 namespace: str, copy_inputs: bool, overwrite: bool, progress: TextIO | None,
+                 gt_tolerance_s: float, on_output: Callable[[str, Any], None] | None) -> None:
+        self.reader, self.output, self.topics, self.params = reader, output, topics, params
+        self.copy_inputs, self.overwrite, self.progress_stream = copy_inputs, overwrite, progress
+        self.on_output = on_output
+        self.summary = ReplaySummary(str(reader.path), str(output))
+        self.pipeline = DepthPipeline(params, self._sink, model=model, logger=log)
+        self.pipeline.run_inline = True
+        self.out_topics = _output_topics(namespace)
+        self.out_qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                                  depth=params.output_queue_depth, durability=DurabilityPolicy.VOLATILE)
+        self.gt_tolerance_s = gt_tolerance_s
+        self.evaluator: DepthEvaluator | None = None
+        self.writer: BagWriter | None = None
+        self.log_time_ns = 0
+
+    def _sink(self, key: str, msg: Any) -> None:
+        topic = self.out_topics[key]
+        if self.summary.outputs.get(key) is None:
+            self.writer.add_topic(topic, type(msg), qos=self.out_qos)
+        self.writer.write(topic, msg, self.log_time_ns)
+        self.summary.outputs[key] = self.summary.outputs.get(key, 0) + 1
+        if key == "depth" and self.evaluator is not None:
+            self.evaluator.add_prediction(msg)
+        if self.on_output is not None:
+            self.on_output(key, msg)
+
+    def _time_window(self, start: float | None, duration: float | None) -> tuple[int | None, int | None, float]:
+        first_last = self.reader.time_range_ns
+        if first_last is None:
+            return None, None, 0.0
+        t0, t1 = first_last
+        lo = t0 + int(round(start * 1e9)) if start else None
+        hi = (lo or t0) + int(round(duration * 1e9)) if duration is not None else None
+        span = (min(t1, hi if hi is not None else t1) - max(t0, lo or t0)) / 1e9
+        return lo, hi, max(span, 0.0)
+
+    def run(self, start: float | None, duration: float | None, max_frames: int | None) -> ReplaySummary:
+        lo, hi, span = self._time_window(start, duration)
+        t = self.topics
+        if t.gt_depth is not None:
+            middle = None if self.reader.time_range_ns is None else (
+                (lo or self.reader.time_range_ns[0]) + int(span * 0.5e9))
+            self.evaluator = DepthEvaluator(
+                MetricsConfig(min_depth=self.params.min_depth, max_depth=self.params.max_depth),
+                tolerance_s=self.gt_tolerance_s, middle_stamp_ns=middle,
+                preview_dir=output_stem(self.output).parent / f"{output_stem(self.output).name}_previews")
+        wanted = [x for x in (t.image, t.camera_info, t.pose, t.gt_depth) if x is not None]
+        progress = Progress(self.progress_stream, span)
+        summary, pipeline = self.summary, self.pipeline
+        first_ns: int | None = None
+        started = time.monotonic()
+        try:
+            with BagWriter(self.output, overwrite=self.overwrite) as self.writer:
+                if self.copy_inputs:
+                    for name in wanted:
+                        info = self.reader.topics[name]
+                        self.writer.add_topic(name, info.type, qos=info.qos or None)
+                try:
+                    for topic, _, log_time_ns, msg in self.reader.messages(topics=wanted, start_ns=lo, end_ns=hi):
+                        if topic == t.image and max_frames is not None and summary.frames >= max_frames:
+                            break
+                        first_ns = log_time_ns if first_ns is None else first_ns
+                        self.log_time_ns = log_time_ns
+                        if self.copy_inputs:
+                            self.writer.write(topic, msg, log_time_ns)
+                        self._dispatch(topic, msg)
+                        summary.bag_s = (log_time_ns - first_ns) / 1e9
+                        progress.update(summary.bag_s, summary.frames, summary.predictions)
+                except KeyboardInterrupt:
+                    summary.interrupted = True
+        finally:
+            summary.wall_s = time.monotonic() - started
+            progress.update(summary.bag_s, summary.frames, summary.predictions, force=True)
+            progress.close()
+            self._finish()
+        return summary
+
+    def _dispatch(self, topic: str, msg: Any) -> None:
+        """Hand one message to the pipeline (or the evaluator) and time the predictions it completes."""
+        t, pipeline = self.topics, self.pipeline
+        if topic == t.gt_depth:
+            self.evaluator.add_ground_truth(msg)
+            return
+        if topic == t.camera_info:
+            pipeline.on_camera_info(msg)
+            return
+        before = pipeline.stats.snapshot().predictions
+        called = time.monotonic()
+        if topic == t.image:
+            self.summary.frames += 1
+            if self.evaluator is not None:
+                self.evaluator.add_image(msg)
+            pipeline.on_image(msg, receipt_time=called)
+        else:
+            pipeline.on_pose(msg)
+        pipeline.process_pending()  # a no-op with run_inline; kept so a slot job can never be left behind
+        elapsed_ms = (time.monotonic() - called) * 1e3
+        snap = pipeline.stats.snapshot()
+        ran = snap.predictions - before
+        if ran:
+            self.summary.latency_ms.extend([elapsed_ms / ran] * ran)
+            self.summary.model_ms.append(float(snap.last_prediction.get("model_ms", math.nan)))
+        self.summary.predictions = snap.predictions
+
+    def _finish(self) -> None:
+        """Fill the summary from the pipeline and the reader; write the metrics files (also after an error)."""
+        snap = self.pipeline.stats.snapshot()
+        s = self.summary
+        s.synced, s.predictions, s.drops = snap.synced_frames, snap.predictions, dict(snap.drops)
+        s.keyframes = sum(n for name, n in snap.decisions.items() if KeyframeDecision[name].stored)
+        s.input_skipped = dict(self.reader.skipped) if getattr(self.reader, "skipped", None) else {}
+        if self.writer is not None and self.writer.closed:
+            s.files.append(self.output)
+        if self.evaluator is not None:
+            s.evaluation = self.evaluator.finish()
+            s.files.extend(write_results(s.evaluation, self.output))
+            s.files.extend(s.evaluation.previews)
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+
+def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    defaults = ReplayTopics()
+    ap = argparse.ArgumentParser(prog="riav-replay", description="Replay a bag through the RIAV depth pipeline "
+                                 "offline (no DDS, nothing dropped) and record depth/points into a new bag.")
+    ap.add_argument("input", help="input bag: directory or .mcap file")
+    ap.add_argument("-o", "--output", required=True, help="output bag: a '.mcap' path (bare file) or a directory")
+    ap.add_argument("--image", default=defaults.image, help=f"image topic (default {defaults.image})")
+    ap.add_argument("--camera-info", default=defaults.camera_info,
+                    help=f"camera_info topic (default {defaults.camera_info})")
+    ap.add_argument("--pose", default=defaults.pose, help=f"pose topic, PoseStamped or Odometry "
+                    f"(detected from the bag; default {defaults.pose})")
+    ap.add_argument("--gt-depth", help="ground-truth depth topic (32FC1 m or 16UC1 mm): score the predictions")
+    ap.add_argument("--params-file", help="node parameters YAML (e.g. config/riav_node.yaml)")
+    ap.add_argument("-p", dest="overrides", action="append", default=[], metavar="NAME:=VALUE",
+                    help="node parameter (after --params-file; repeatable)")
+    ap.add_argument("--start", type=float, default=None, help="skip the first START seconds of the bag")
+    ap.add_argument("--duration", type=float, default=None, help="replay only DURATION seconds")
+    ap.add_argument("--max-frames", type=int, default=None, help="stop after this many images")
+    ap.add_argument("--copy-inputs", action="store_true", help="also copy the input topics into OUTPUT")
+    ap.add_argument("--namespace", default="", help="namespace of the output topics (default: none, /depth ...)")
+    ap.add_argument("--gt-tolerance", type=float, default=1e-3,
+                    help="largest stamp difference between a prediction and its ground truth, s (default 0.001)")
+    ap.add_argument("--overwrite", action="store_true", help="replace OUTPUT (and its metrics) if it exists")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (default: torch's choice; 1 is faster on an oversubscribed machine)")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    args = ap.parse_args(argv)
+    if (args.start is not None and args.start < 0) or (args.duration is not None and args.duration <= 0):
+        ap.error("--start must be >= 0 and --duration > 0")
+    if args.max_frames is not None and args.max_frames < 1:
+        ap.error("--max-frames must be >= 1")
+    if args.threads is not None and args.threads < 1:
+        ap.error("--threads must be >= 1")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console-script entry point; see the module docstring for options and exit status."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    args = _parse_args(argv)
+    try:
+        params = make_params(args.params_file, parse_overrides(args.overrides))
+    except (ParamError, OSError, yaml.YAMLError) as err:
+        print(f"riav-replay: parameter error: {err}", file=sys.stderr)
+        return 2
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        summary = replay(args.input, args.output, params=params, start=args.start, duration=args.duration,
+                         topics=ReplayTopics(args.image, args.camera_info, args.pose, args.gt_depth),
+                         max_frames=args.max_frames, copy_inputs=args.copy_inputs, overwrite=args.overwrite,
+                         namespace=args.namespace, gt_tolerance_s=args.gt_tolerance,
+                         progress=None if args.quiet else sys.stderr)
+    except KeyboardInterrupt:  # before the read loop (model loading): nothing written yet
+        print("riav-replay: interrupted", file=sys.stderr)
+        return 130
+    except (ReplayError, BagError, FileExistsError, FileNotFoundError, ParamError) as err:
+        print(f"riav-replay: {err}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    print(summary.format())
+    return 130 if summary.interrupted else 0
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    """SIGTERM ends a replay like Ctrl-C: the output bag and the metrics are still finished."""
+    raise KeyboardInterrupt
+
+
+if __name__ == "__main__":
+    sys.exit(main())
