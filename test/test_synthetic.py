@@ -183,3 +183,18 @@ def test_batched_render_matches_single_views(device):
     assert batch["depth"].device.type == device
     torch.testing.assert_close(batch["depth"][2:], single["depth"])
     torch.testing.assert_close(batch["image"][2:], single["image"])
+
+
+def test_culled_rendering_matches_all_pairs_ray_casting():
+    """render() tests each primitive only inside its screen rectangle; cast_rays() tests all rays against all."""
+    scene = make_scene(12)
+    pose = make_trajectory(scene, 1, seed=3)
+    K = default_intrinsics(H, W)
+    frames = render(scene, pose, K, H, W)
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    dirs = torch.stack([xs, ys, torch.ones_like(xs)], dim=-1).reshape(-1, 3) @ torch.linalg.inv(K).T @ pose[0, :3, :3].T
+    t, rgb = cast_rays(scene, pose[0, :3, 3].expand_as(dirs).contiguous(), dirs)
+    torch.testing.assert_close(frames["depth"].reshape(-1), t, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(frames["image"][0].permute(1, 2, 0).reshape(-1, 3), rgb, rtol=1e-4, atol=1e-4)
+    unculled = render(scene, pose, K, H, W, culled=False)
+    torch.testing.assert_close(unculled["depth"], frames["depth"], rtol=1e-5, atol=1e-5)

@@ -18,14 +18,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
-# Upper bound on rays intersected at once; keeps the [rays, primitives, 3] temporaries at a few tens of MB.
-_RAY_CHUNK = 1 << 16
 _NO_HIT = float("inf")
 
 
@@ -464,57 +462,144 @@ def _intersect_room(origin: Tensor, direction: Tensor, room_min: Tensor, room_ma
     return t, normal, face
 
 
-def _intersect_boxes(origin: Tensor, direction: Tensor, center: Tensor, rotation: Tensor, half: Tensor):
-    """Slab test against oriented boxes. Returns nearest t [R], outward normal [R,3], box id [R], local point [R,3]."""
-    num_rays, num_boxes = origin.shape[0], center.shape[0]
-    if num_boxes == 0:
-        inf = torch.full((num_rays,), _NO_HIT, device=origin.device)
-        return inf, torch.zeros_like(origin), torch.zeros(num_rays, dtype=torch.long, device=origin.device), origin
-    # Row vectors: x_local = (x - c) @ R with R = world_from_box; one GEMM for all boxes at once.
-    flat_rotation = rotation.permute(1, 0, 2).reshape(3, num_boxes * 3)  # [3, P*3]
-    center_local = (center[:, None, :] @ rotation)[:, 0].reshape(-1)  # [P*3]
-    local_origin = (origin @ flat_rotation - center_local).view(num_rays, num_boxes, 3)
-    local_direction = (direction @ flat_rotation).view(num_rays, num_boxes, 3)
-    # A zero direction component gives +-inf, which the slab test handles; NaN (origin exactly on a slab
-    # plane) compares false and reads as a miss.
+def _slab(local_origin: Tensor, local_direction: Tensor, half: Tensor) -> Tensor:
+    """Entry distance t [...] of rays into axis-aligned boxes [-half, half] (inf where missed).
+
+    A zero direction component gives +-inf, which the slab test handles; NaN (origin exactly on a slab plane)
+    compares false and reads as a miss.
+    """
     inverse = 1.0 / local_direction
     t1 = (-half - local_origin) * inverse
     t2 = (half - local_origin) * inverse
-    t_near = torch.minimum(t1, t2).amax(dim=-1)  # [R,P]
+    t_near = torch.minimum(t1, t2).amax(dim=-1)
     t_far = torch.maximum(t1, t2).amin(dim=-1)
     hit = (t_near <= t_far) & (t_near > 1e-6)
-    t, box = torch.where(hit, t_near, torch.full_like(t_near, _NO_HIT)).min(dim=-1)
-    # Normal and local hit point only for the chosen box: the entry face is the axis of the largest t_min.
-    rays = torch.arange(num_rays, device=origin.device)
-    chosen_origin, chosen_direction = local_origin[rays, box], local_direction[rays, box]  # [R,3]
-    chosen_inverse = inverse[rays, box]
-    chosen_half = half[box]
-    entry = torch.minimum((-chosen_half - chosen_origin) * chosen_inverse, (chosen_half - chosen_origin) * chosen_inverse)
-    axis = entry.argmax(dim=-1)
-    d_axis = chosen_direction.gather(1, axis[:, None])[:, 0]
-    sign = torch.where(d_axis > 0, -1.0, 1.0).to(origin.dtype)
-    normal = rotation[box, :, axis] * sign[:, None]  # column `axis` of world_from_box
-    local_point = chosen_origin + t[:, None].clamp(max=1e6) * chosen_direction
-    return t, normal, box, local_point
+    return torch.where(hit, t_near, torch.full_like(t_near, _NO_HIT))
 
 
-def _intersect_spheres(origin: Tensor, direction: Tensor, center: Tensor, radius: Tensor):
-    """Nearest entry into spheres (cameras never start inside one). Returns t [R], normal [R,3], sphere id [R]."""
-    num_rays = origin.shape[0]
-    if center.shape[0] == 0:
-        inf = torch.full((num_rays,), _NO_HIT, device=origin.device)
-        return inf, torch.zeros_like(origin), torch.zeros(num_rays, dtype=torch.long, device=origin.device)
-    offset = origin[:, None, :] - center[None]  # [R,S,3]
-    a = (direction * direction).sum(-1, keepdim=True)  # [R,1]
-    b = 2.0 * (offset * direction[:, None, :]).sum(-1)
-    c = (offset * offset).sum(-1) - radius[None] ** 2
+def _sphere_entry(offset: Tensor, direction: Tensor, radius: Tensor) -> Tensor:
+    """Entry distance t [...] into spheres from ray origins at ``offset`` = origin − centre (inf where missed)."""
+    a = (direction * direction).sum(-1)
+    b = 2.0 * (offset * direction).sum(-1)
+    c = (offset * offset).sum(-1) - radius**2
     discriminant = b * b - 4.0 * a * c
     root = (-b - discriminant.clamp_min(0.0).sqrt()) / (2.0 * a)
     hit = (discriminant >= 0) & (root > 1e-6)
-    t, sphere = torch.where(hit, root, torch.full_like(root, _NO_HIT)).min(dim=-1)
-    point = origin + t[:, None].clamp(max=1e6) * direction
-    normal = (point - center[sphere]) / radius[sphere][:, None]
-    return t, normal, sphere
+    return torch.where(hit, root, torch.full_like(root, _NO_HIT))
+
+
+def _nearest_boxes(origin: Tensor, direction: Tensor, scene: Scene) -> tuple[Tensor, Tensor]:
+    """Nearest box hit of arbitrary rays [R,3]: (t [R], box id [R]); all rays against all boxes at once."""
+    num_rays, num_boxes = origin.shape[0], scene.num_boxes
+    if num_boxes == 0:
+        return torch.full((num_rays,), _NO_HIT, device=origin.device), torch.zeros(num_rays, dtype=torch.long, device=origin.device)
+    rotation = scene.box_rotation
+    # Row vectors: x_local = (x - c) @ R with R = world_from_box; one GEMM for all boxes at once.
+    flat_rotation = rotation.permute(1, 0, 2).reshape(3, num_boxes * 3)  # [3, P*3]
+    center_local = (scene.box_center[:, None, :] @ rotation)[:, 0].reshape(-1)  # [P*3]
+    local_origin = (origin @ flat_rotation - center_local).view(num_rays, num_boxes, 3)
+    local_direction = (direction @ flat_rotation).view(num_rays, num_boxes, 3)
+    return _slab(local_origin, local_direction, scene.box_half_size).min(dim=-1)
+
+
+def _nearest_spheres(origin: Tensor, direction: Tensor, scene: Scene) -> tuple[Tensor, Tensor]:
+    """Nearest sphere hit of arbitrary rays [R,3]: (t [R], sphere id [R])."""
+    num_rays = origin.shape[0]
+    if scene.sphere_center.shape[0] == 0:
+        return torch.full((num_rays,), _NO_HIT, device=origin.device), torch.zeros(num_rays, dtype=torch.long, device=origin.device)
+    offset = origin[:, None, :] - scene.sphere_center[None]  # [R,S,3]
+    return _sphere_entry(offset, direction[:, None, :], scene.sphere_radius[None]).min(dim=-1)
+
+
+def _screen_rectangles(corners: Tensor, cam_to_world: Tensor, K: Tensor, height: int, width: int) -> list[tuple[int, int, int, int] | None]:
+    """Pixel rectangles (y0, y1, x0, x1) that contain the projections of each primitive's bounding corners
+    [P,8,3]; None for primitives entirely behind the camera. Rays outside a rectangle cannot hit it."""
+    camera = (corners - cam_to_world[:3, 3]) @ cam_to_world[:3, :3]  # [P,8,3] camera frame
+    z = camera[..., 2]
+    in_front = z > 1e-6
+    pixels = (camera / z.clamp_min(1e-6)[..., None]) @ K.T
+    big = float(max(height, width)) * 1e3
+    u = pixels[..., 0].clamp(-big, big)
+    v = pixels[..., 1].clamp(-big, big)
+    bounds = torch.stack(
+        [v.amin(-1).floor() - 1, v.amax(-1).ceil() + 2, u.amin(-1).floor() - 1, u.amax(-1).ceil() + 2], dim=-1
+    )
+    status = torch.stack([in_front.all(-1), in_front.any(-1)], dim=-1)
+    rectangles = []
+    for (y0, y1, x0, x1), (all_front, any_front) in zip(bounds.tolist(), status.tolist()):
+        if not any_front:
+            rectangles.append(None)  # every hit point would have z <= 0, i.e. lie behind the camera
+        elif not all_front:
+            rectangles.append((0, height, 0, width))  # straddles the camera plane: test every pixel
+        else:
+            y0, y1 = max(0, int(y0)), min(height, int(y1))
+            x0, x1 = max(0, int(x0)), min(width, int(x1))
+            rectangles.append((y0, y1, x0, x1) if y0 < y1 and x0 < x1 else None)
+    return rectangles
+
+
+_CUBE_SIGNS = torch.tensor([[sx, sy, sz] for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz in (-1.0, 1.0)])
+
+
+def _nearest_culled(
+    corners: Tensor, hit_distance: Callable[[int, Tensor], Tensor], cam_to_world: Tensor, K: Tensor, directions: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Nearest hit (t [H*W], index [H*W]) of one view's pixel rays [H,W,3] over primitives with bounding
+    corners [P,8,3], calling ``hit_distance(p, rays)`` only for the rays inside primitive p's screen rectangle."""
+    height, width = directions.shape[:2]
+    t_best = torch.full((height, width), _NO_HIT, device=directions.device)
+    index_best = torch.zeros((height, width), dtype=torch.long, device=directions.device)
+    if corners.shape[0]:
+        for p, rectangle in enumerate(_screen_rectangles(corners, cam_to_world, K, height, width)):
+            if rectangle is None:
+                continue
+            y0, y1, x0, x1 = rectangle
+            t = hit_distance(p, directions[y0:y1, x0:x1])
+            region = t_best[y0:y1, x0:x1]
+            closer = t < region  # strict: on ties the lower index wins, as with min() over all primitives
+            t_best[y0:y1, x0:x1] = torch.where(closer, t, region)
+            index_best[y0:y1, x0:x1] = torch.where(closer, p, index_best[y0:y1, x0:x1])
+    return t_best.reshape(-1), index_best.reshape(-1)
+
+
+def _nearest_in_view(scene: Scene, cam_to_world: Tensor, K: Tensor, directions: Tensor) -> tuple[Tensor, ...]:
+    """Nearest box and sphere hits of one view's pixel rays [H,W,3] with a rasterisation-style cull (thin poles
+    and far objects cover few pixels). Returns (t_box, box, t_sphere, sphere), each [H*W], as the all-pairs test."""
+    origin = cam_to_world[:3, 3]
+    signs = _CUBE_SIGNS.to(directions.device)
+    box_corners = scene.box_center[:, None, :] + (signs * scene.box_half_size[:, None, :]) @ scene.box_rotation.transpose(1, 2)
+    sphere_corners = scene.sphere_center[:, None, :] + signs * scene.sphere_radius[:, None, None]  # bounding cubes
+
+    def box_hit(p: int, rays: Tensor) -> Tensor:
+        rotation = scene.box_rotation[p]
+        return _slab((origin - scene.box_center[p]) @ rotation, rays @ rotation, scene.box_half_size[p])
+
+    def sphere_hit(p: int, rays: Tensor) -> Tensor:
+        return _sphere_entry(origin - scene.sphere_center[p], rays, scene.sphere_radius[p])
+
+    t_box, box = _nearest_culled(box_corners, box_hit, cam_to_world, K, directions)
+    t_sphere, sphere = _nearest_culled(sphere_corners, sphere_hit, cam_to_world, K, directions)
+    return t_box, box, t_sphere, sphere
+
+
+def _box_surface(origin: Tensor, direction: Tensor, t: Tensor, box: Tensor, scene: Scene) -> tuple[Tensor, Tensor]:
+    """Outward normal [R,3] and box-frame hit point [R,3] of rays that hit box ``box`` at ``t``.
+
+    The entry face is the axis of the largest per-axis entry distance.
+    """
+    if scene.num_boxes == 0:
+        return torch.zeros_like(origin), origin
+    rotation = scene.box_rotation.index_select(0, box)  # [R,3,3]
+    local_origin = ((origin - scene.box_center.index_select(0, box))[:, None, :] @ rotation)[:, 0]
+    local_direction = (direction[:, None, :] @ rotation)[:, 0]
+    half = scene.box_half_size.index_select(0, box)
+    inverse = 1.0 / local_direction
+    entry = torch.minimum((-half - local_origin) * inverse, (half - local_origin) * inverse)
+    axis = torch.nan_to_num(entry, nan=-_NO_HIT).argmax(dim=-1)
+    d_axis = local_direction.gather(1, axis[:, None])[:, 0]
+    sign = torch.where(d_axis > 0, -1.0, 1.0).to(origin.dtype)
+    normal = rotation.gather(2, axis[:, None, None].expand(-1, 3, 1))[..., 0] * sign[:, None]
+    return normal, local_origin + t[:, None].clamp(max=1e6) * local_direction
 
 
 def _value_noise(point: Tensor, permutation: Tensor, values: Tensor) -> Tensor:
@@ -526,12 +611,13 @@ def _value_noise(point: Tensor, permutation: Tensor, values: Tensor) -> Tensor:
     ix, iy, iz = cell.unbind(-1)
     wx, wy, wz = weight.unbind(-1)
     corner = {}
+    lookup = torch.index_select  # much faster than advanced indexing for 1-D tables on the CPU
     for dx in (0, 1):
-        a = permutation[(ix + dx) & 255]
+        a = lookup(permutation, 0, (ix + dx) & 255)
         for dy in (0, 1):
-            b = permutation[a + ((iy + dy) & 255)]
+            b = lookup(permutation, 0, a + ((iy + dy) & 255))
             for dz in (0, 1):
-                corner[dx, dy, dz] = values[permutation[b + ((iz + dz) & 255)]]
+                corner[dx, dy, dz] = lookup(values, 0, lookup(permutation, 0, b + ((iz + dz) & 255)))
 
     def lerp(p: Tensor, q: Tensor, w: Tensor) -> Tensor:
         return p + (q - p) * w
@@ -554,25 +640,49 @@ def _fbm(point: Tensor, permutation: Tensor, values: Tensor, octaves: int) -> Te
     return (0.5 + 3.0 * (total / norm - 0.5)).clamp(0.0, 1.0)
 
 
+_MATERIAL_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("color_a", 3), ("color_b", 3), ("pattern_weights", 4), ("noise_frequency", 1), ("offset", 3),
+    ("stripe_direction", 3), ("stripe_frequency", 1), ("checker_size", 1), ("gradient_direction", 3),
+    ("gradient_frequency", 1), ("phase", 1), ("detail_amplitude", 1), ("detail_frequency", 1),
+)
+
+
+def _material_rows(materials: Materials, surface: Tensor) -> dict[str, Tensor]:
+    """Every material parameter of each ray's surface, gathered with one row lookup of a packed table."""
+    count = materials.color_a.shape[0]
+    table = torch.cat([getattr(materials, name).reshape(count, -1) for name, _ in _MATERIAL_LAYOUT], dim=1)
+    rows = table.index_select(0, surface)
+    out, column = {}, 0
+    for name, width in _MATERIAL_LAYOUT:
+        out[name] = rows[:, column : column + width] if width > 1 else rows[:, column]
+        column += width
+    return out
+
+
+def _dot(a: Tensor, b: Tensor) -> Tensor:
+    """Row-wise dot product of [R,3] tensors (explicit: reductions over a length-3 axis are slow on CPU)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
 def _albedo(scene: Scene, texture_point: Tensor, surface: Tensor) -> Tensor:
     """Procedural albedo [R,3] of hit points; a pure function of the texture point, hence view independent."""
-    m = scene.materials
-    p = texture_point + m.offset[surface]
+    m = _material_rows(scene.materials, surface)
+    p = texture_point + m["offset"]
     two_pi = 2.0 * math.pi
-    noise = _fbm(p * m.noise_frequency[surface][:, None], scene.permutation, scene.lattice_values, 3)
-    stripe_arg = two_pi * m.stripe_frequency[surface] * (p * m.stripe_direction[surface]).sum(-1) + m.phase[surface]
+    noise = _fbm(p * m["noise_frequency"][:, None], scene.permutation, scene.lattice_values, 3)
+    stripe_arg = two_pi * m["stripe_frequency"] * _dot(p, m["stripe_direction"]) + m["phase"]
     stripes = 0.5 + 0.5 * torch.tanh(3.0 * torch.sin(stripe_arg))
     # Offset coordinates: room faces lie exactly on z = 0 etc., where a cell boundary would flicker.
-    cells = torch.floor(p / m.checker_size[surface][:, None]).long().sum(-1)
-    checkers = (cells & 1).to(p.dtype)
-    gradient_arg = two_pi * m.gradient_frequency[surface] * (p * m.gradient_direction[surface]).sum(-1)
-    gradient = 0.5 + 0.5 * torch.sin(gradient_arg + m.phase[surface])
-    patterns = torch.stack([noise, stripes, checkers, gradient], dim=-1)
-    weights = m.pattern_weights[surface]
-    mix = (patterns * weights).sum(-1) / weights.sum(-1).clamp_min(1e-6)
-    color = m.color_a[surface] + (m.color_b[surface] - m.color_a[surface]) * mix[:, None]
-    detail = _value_noise(p * m.detail_frequency[surface][:, None], scene.permutation, scene.lattice_values)
-    return color * (1.0 + m.detail_amplitude[surface][:, None] * (2.0 * detail[:, None] - 1.0))
+    cells = torch.floor(p / m["checker_size"][:, None]).long()
+    checkers = ((cells[:, 0] + cells[:, 1] + cells[:, 2]) & 1).to(p.dtype)
+    gradient = 0.5 + 0.5 * torch.sin(two_pi * m["gradient_frequency"] * _dot(p, m["gradient_direction"]) + m["phase"])
+    w = m["pattern_weights"]
+    mix = (w[:, 0] * noise + w[:, 1] * stripes + w[:, 2] * checkers + w[:, 3] * gradient) / (
+        w[:, 0] + w[:, 1] + w[:, 2] + w[:, 3]
+    ).clamp_min(1e-6)
+    color = m["color_a"] + (m["color_b"] - m["color_a"]) * mix[:, None]
+    detail = _value_noise(p * m["detail_frequency"][:, None], scene.permutation, scene.lattice_values)
+    return color * (1.0 + m["detail_amplitude"][:, None] * (2.0 * detail[:, None] - 1.0))
 
 
 def _shading(scene: Scene, point: Tensor, normal: Tensor) -> Tensor:
@@ -581,34 +691,45 @@ def _shading(scene: Scene, point: Tensor, normal: Tensor) -> Tensor:
     sun = (normal @ light.sun_direction).clamp_min(0.0)
     to_lamp = light.lamp_position - point
     distance = to_lamp.norm(dim=-1).clamp_min(1e-3)
-    lamp = ((normal * to_lamp).sum(-1) / distance).clamp_min(0.0) / (1.0 + (distance / light.lamp_falloff_m) ** 2)
+    lamp = (_dot(normal, to_lamp) / distance).clamp_min(0.0) / (1.0 + (distance / light.lamp_falloff_m) ** 2)
     level = light.ambient + light.sun_intensity * sun + light.lamp_intensity * lamp
     return level * (light.exposure / (light.ambient + light.sun_intensity + 0.5 * light.lamp_intensity))
 
 
-def cast_rays(scene: Scene, origin: Tensor, direction: Tensor) -> tuple[Tensor, Tensor]:
-    """Nearest hit along rays o + t·d. Returns (t [R], rgb [R,3]); t = inf where nothing is hit.
-
-    With d = R_wc K⁻¹ (x, y, 1) the camera-frame z of d is 1, so t is the z-depth of the hit.
-    """
+def _colour_hits(
+    scene: Scene, origin: Tensor, direction: Tensor, t_box: Tensor, box: Tensor, t_sphere: Tensor, sphere: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Combine room, box and sphere hits of rays [R,3] into (t [R], rgb [R,3]): nearest wins, then texture + light."""
     t_room, n_room, face = _intersect_room(origin, direction, scene.room_min, scene.room_max)
-    t_box, n_box, box, local = _intersect_boxes(
-        origin, direction, scene.box_center, scene.box_rotation, scene.box_half_size
-    )
-    t_sphere, n_sphere, sphere = _intersect_spheres(origin, direction, scene.sphere_center, scene.sphere_radius)
-    t_all = torch.stack([t_room, t_box, t_sphere], dim=-1)
-    t, kind = t_all.min(dim=-1)
+    t, kind = torch.stack([t_room, t_box, t_sphere], dim=-1).min(dim=-1)
+    point = origin + t.clamp(max=1e6)[:, None] * direction
+    n_box, local = _box_surface(origin, direction, t_box, box, scene)
+    if scene.sphere_center.shape[0]:
+        n_sphere = (point - scene.sphere_center.index_select(0, sphere)) / scene.sphere_radius.index_select(0, sphere)[:, None]
+    else:
+        n_sphere = torch.zeros_like(point)
     kind = kind[:, None]
     normal = torch.where(kind == 0, n_room, torch.where(kind == 1, n_box, n_sphere))
-    surface = torch.where(
-        kind[:, 0] == 0, face, torch.where(kind[:, 0] == 1, 6 + box, 6 + scene.num_boxes + sphere)
-    )
-    point = origin + t.clamp(max=1e6)[:, None] * direction
+    surface = torch.where(kind[:, 0] == 0, face, torch.where(kind[:, 0] == 1, 6 + box, 6 + scene.num_boxes + sphere))
     texture_point = torch.where(kind == 1, local, point)  # boxes are textured in their own frame
     rgb = (_albedo(scene, texture_point, surface) * _shading(scene, point, normal)[:, None]).clamp(0.0, 1.0)
-    hit = torch.isfinite(t)
-    rgb = torch.where(hit[:, None], rgb, torch.zeros_like(rgb))
+    rgb = torch.where(torch.isfinite(t)[:, None], rgb, torch.zeros_like(rgb))
     return t, rgb
+
+
+def cast_rays(scene: Scene, origin: Tensor, direction: Tensor, chunk: int = 1 << 16) -> tuple[Tensor, Tensor]:
+    """Nearest hit along arbitrary rays o + t·d [R,3]. Returns (t [R], rgb [R,3]); t = inf where nothing is hit.
+
+    With d = R_wc K⁻¹ (x, y, 1) the camera-frame z of d is 1, so t is the z-depth of the hit. Rays go in chunks
+    so the [rays, primitives, 3] temporaries stay at tens of MB.
+    """
+    ts, rgbs = [], []
+    for start in range(0, origin.shape[0], chunk):
+        o, d = origin[start : start + chunk], direction[start : start + chunk]
+        t, rgb = _colour_hits(scene, o, d, *_nearest_boxes(o, d, scene), *_nearest_spheres(o, d, scene))
+        ts.append(t)
+        rgbs.append(rgb)
+    return torch.cat(ts), torch.cat(rgbs)
 
 
 def pixel_rays(cam_to_world: Tensor, K: Tensor, height: int, width: int) -> tuple[Tensor, Tensor]:
@@ -627,25 +748,35 @@ def pixel_rays(cam_to_world: Tensor, K: Tensor, height: int, width: int) -> tupl
 
 
 def render(
-    scene: Scene, cam_to_world: Tensor, K: Tensor, height: int, width: int, chunk_rays: int = _RAY_CHUNK
+    scene: Scene, cam_to_world: Tensor, K: Tensor, height: int, width: int, culled: bool | None = None
 ) -> dict[str, Tensor]:
-    """Render views at once. cam_to_world [N,4,4] (or [4,4]), K [3,3] or [N,3,3] pixels.
+    """Render views: cam_to_world [N,4,4] (or [4,4]), K [3,3] or [N,3,3] pixels.
 
     Returns dict(image=[N,3,H,W] in [0,1], depth=[N,1,H,W] z-depth metres, 0 where nothing was hit).
+    ``culled`` (default: on CPU) intersects each primitive only with the rays inside its screen rectangle, one
+    view at a time; otherwise all rays of all views meet all primitives in large chunks, which suits GPUs.
+    Both give the same image.
     """
     if cam_to_world.dim() == 2:
         cam_to_world = cam_to_world[None]
     cam_to_world = cam_to_world.to(device=scene.device, dtype=torch.float32)
     n = cam_to_world.shape[0]
+    K = K.to(device=scene.device, dtype=torch.float32).expand(n, 3, 3)
     origins, directions = pixel_rays(cam_to_world, K, height, width)
-    origins, directions = origins.reshape(-1, 3), directions.reshape(-1, 3)
-    depth_parts, rgb_parts = [], []
-    for start in range(0, origins.shape[0], chunk_rays):
-        t, rgb = cast_rays(scene, origins[start : start + chunk_rays], directions[start : start + chunk_rays])
-        depth_parts.append(torch.where(torch.isfinite(t), t, torch.zeros_like(t)))
-        rgb_parts.append(rgb)
-    depth = torch.cat(depth_parts).reshape(n, 1, height, width)
-    image = torch.cat(rgb_parts).reshape(n, height, width, 3).permute(0, 3, 1, 2).contiguous()
+    if culled is None:
+        culled = scene.device.type == "cpu"
+    if culled:
+        ts, rgbs = [], []
+        for view in range(n):
+            hits = _nearest_in_view(scene, cam_to_world[view], K[view], directions[view].view(height, width, 3))
+            t, rgb = _colour_hits(scene, origins[view], directions[view], *hits)
+            ts.append(t)
+            rgbs.append(rgb)
+        t, rgb = torch.stack(ts), torch.stack(rgbs)
+    else:
+        t, rgb = cast_rays(scene, origins.reshape(-1, 3), directions.reshape(-1, 3))
+    depth = torch.where(torch.isfinite(t), t, torch.zeros_like(t)).reshape(n, 1, height, width)
+    image = rgb.reshape(n, height, width, 3).permute(0, 3, 1, 2).contiguous()
     return dict(image=image, depth=depth)
 
 
