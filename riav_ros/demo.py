@@ -1,8 +1,8 @@
 """The built-in demo: a synthetic posed RGB-D bag, replayed through the depth pipeline and scored.
 
     riav-make-demo-bag demo.mcap [--seed 1000007 --frames 150 --width 320 --height 256 --fps 15
-                                  --pose-noise-deg 0 --pose-noise-m 0]
-    riav-demo [--output-dir demo_output] [--checkpoint PATH] [-p name:=value ...] [--threads N]
+                                  --pose-noise-deg 0 --pose-noise-m 0 --threads N --overwrite]
+    riav-demo [--output-dir demo_output] [--checkpoint PATH] [-p name:=value ...] [--threads 1]
 
 Why synthetic: a fresh clone has no dataset, but riav_core.data.synthetic renders rooms with exact depth and
 poses. The demo seed is held out (training uses seeds below 10**6), so the scores are on an unseen scene.
@@ -50,8 +50,9 @@ DEMO_TOPICS = ReplayTopics(image="/camera/image_raw", camera_info="/camera/camer
                            gt_depth="/camera/depth/ground_truth")
 CAMERA_FRAME, WORLD_FRAME = "camera_optical_frame", "world"
 START_NS = 1_700_000_000 * 1_000_000_000  # the first frame's stamp (a plausible wall-clock epoch)
-# Inference settings of riav-demo: the default weights' training size, and fewer refinement iterations than
-# the node's 12 (measured to keep the demo within a few minutes on 2 shared CPU cores; see the README).
+# Inference settings of riav-demo: the default weights' training size and training iterations (4, not the
+# node's 12). Measured on 2 shared cores, one torch thread: ~1-2 s per prediction against ~12 s at the node
+# defaults (320x256, 12 iterations), so the whole demo (render + ~30 predictions) takes 1-2 minutes.
 DEMO_PARAMS: dict[str, Any] = {"inference_width": 160, "inference_height": 128, "gru_iters": 4}
 BAG_NAME, OUTPUT_NAME = "demo_input.mcap", "demo_depth.mcap"
 
@@ -146,7 +147,11 @@ def make_demo_bag_main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--pose-noise-deg", type=float, default=0.0, help="std of the rotation error per pose")
     ap.add_argument("--pose-noise-m", type=float, default=0.0, help="std per axis of the position error")
     ap.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads for rendering "
+                    "(default: torch's choice; 1 is much faster on an oversubscribed machine)")
     args = ap.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(max(1, args.threads))
     try:
         bag = make_demo_bag(args.output, seed=args.seed, frames=args.frames, width=args.width, height=args.height,
                             fps=args.fps, pose_noise_deg=args.pose_noise_deg, pose_noise_m=args.pose_noise_m,
@@ -204,11 +209,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--checkpoint", help="model checkpoint (default: the packaged default weights)")
     ap.add_argument("-p", dest="overrides", action="append", default=[], metavar="NAME:=VALUE",
                     help="node parameter, e.g. -p gru_iters:=8 (repeatable)")
-    ap.add_argument("--threads", type=int, default=None,
-                    help="torch CPU threads (default: torch's choice; 1 is faster on an oversubscribed machine)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch CPU threads (default 1: on a busy 2-core machine, 2 spinning OpenMP threads run "
+                         "several times slower; use 2 on an idle one)")
     args = ap.parse_args(argv)
-    if args.threads is not None:
-        torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(max(1, args.threads))
     if args.checkpoint is None and not DEFAULT_WEIGHTS.exists():
         print(f"riav-demo: no default weights are packaged yet ({DEFAULT_WEIGHTS} is missing).\n"
               f"  Train them (see the README, riav-train --config config/train_synthetic.yaml) or pass a model:\n"

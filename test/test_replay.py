@@ -294,20 +294,34 @@ def test_evaluation_of_hand_made_depth_maps(tmp_path):
     assert last[0] == "overall" and float(last[3]) == pytest.approx(0.1)
 
 
-def test_replay_scores_a_16uc1_millimetre_ground_truth_like_metres(first_run, input_bag, bag_dir, params,
-                                                                     tiny_model):
-    mm_bag = bag_dir / "mm.mcap"
-    with BagReader(input_bag) as r, BagWriter(mm_bag) as w:
+def test_odometry_poses_16uc1_ground_truth_and_other_topic_names(first_run, input_bag, bag_dir, params,
+                                                                  tiny_model):
+    """The same frames with Odometry poses, millimetre ground truth and non-default names (found by type)."""
+    from nav_msgs.msg import Odometry
+
+    renamed = {DEMO_TOPICS.image: "/cam/rgb", DEMO_TOPICS.camera_info: "/cam/info", DEMO_TOPICS.pose: "/odom",
+               DEMO_TOPICS.gt_depth: "/cam/depth_mm"}
+    variant = bag_dir / "variant.mcap"
+    with BagReader(input_bag) as r, BagWriter(variant) as w:
         for m in r.messages():
             msg = m.msg
             if m.topic == DEMO_TOPICS.gt_depth:
                 metres = np.nan_to_num(cv.image_to_numpy(msg), nan=0.0)
                 msg = cv.numpy_to_image(np.round(metres * 1000).astype(np.uint16), "16UC1", msg.header)
-            w.write(m.topic, msg, m.log_time_ns)
-    summary = replay(mm_bag, bag_dir / "mm_out.mcap", topics=DEMO_TOPICS, params=params, model=tiny_model)
-    reference = first_run[0].evaluation.overall
-    for name in METRIC_NAMES:
-        assert summary.evaluation.overall[name] == pytest.approx(reference[name], rel=2e-3, abs=2e-3), name
+            elif m.topic == DEMO_TOPICS.pose:
+                odom = Odometry(header=msg.header, child_frame_id="camera_optical_frame")
+                odom.pose.pose = msg.pose
+                msg = odom
+            w.write(renamed[m.topic], msg, m.log_time_ns)
+    summary = replay(variant, bag_dir / "variant_out.mcap", topics=ReplayTopics(gt_depth="/cam/depth_mm"),
+                     params=params, model=tiny_model)
+    reference, out = first_run
+    got = _by_topic(_messages(bag_dir / "variant_out.mcap"), "/depth")
+    assert [_ns(m) for m in got] == [_ns(m) for m in _by_topic(_messages(out), "/depth")]
+    assert all(a.data == b.data for a, b in zip(got, _by_topic(_messages(out), "/depth")))
+    for name in METRIC_NAMES:  # millimetre rounding moves the metrics by far less than 0.2 %
+        assert summary.evaluation.overall[name] == pytest.approx(reference.evaluation.overall[name],
+                                                                 rel=2e-3, abs=2e-3), name
 
 
 # ------------------------------------------------------------------------------------- live node vs replay
