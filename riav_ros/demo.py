@@ -195,8 +195,10 @@ def run_demo(output_dir: str | Path = "demo_output", *, checkpoint: str | None =
     output_dir = Path(output_dir)
     bag = output_dir / BAG_NAME
     params = make_params(overrides=overrides, base={**DEMO_PARAMS, "checkpoint": checkpoint or ""})
-    if not bag.exists():
-        make_demo_bag(bag, progress=progress, **(bag_kwargs or {}))
+    if not bag.exists():  # rendered under another name first: an interrupted render is never reused
+        partial = output_dir / f"partial_{BAG_NAME}"
+        make_demo_bag(partial, progress=progress, overwrite=True, **(bag_kwargs or {}))
+        partial.replace(bag)
     return replay(bag, output_dir / OUTPUT_NAME, topics=DEMO_TOPICS, params=params, overwrite=True,
                   progress=progress)
 

@@ -41,6 +41,7 @@ import torch
 import yaml
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from riav_core.checkpoint import CheckpointError
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
 from riav_ros.bag import BagError, BagReader, BagWriter, TopicInfo
@@ -485,7 +486,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:  # before the read loop (model loading): nothing written yet
         print("riav-replay: interrupted", file=sys.stderr)
         return 130
-    except (ReplayError, BagError, FileExistsError, FileNotFoundError, ParamError) as err:
+    except (ReplayError, BagError, ParamError, CheckpointError, OSError) as err:
         print(f"riav-replay: {err}", file=sys.stderr)
         return 1
     finally:
