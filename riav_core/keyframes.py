@@ -289,6 +289,17 @@ class Measurement(NamedTuple):
 # Keyframe buffer
 
 
+def _invalid_pose_decision(buffer: "KeyframeBuffer | SimpleBuffer", stamp: float | None) -> "KeyframeDecision":
+    """The reference's invalid-pose rule, shared by both buffers: count it; clear the buffer once too many."""
+    if buffer._clock.on_invalid(stamp):
+        if buffer._entries:
+            buffer._entries.clear()
+            buffer.tracking_lost_count += 1
+            return KeyframeDecision.TRACKING_LOST
+        return KeyframeDecision.STILL_LOST
+    return KeyframeDecision.INVALID
+
+
 class KeyframeBuffer:
     """Online DeepVideoMVS keyframe buffer: call `try_new_keyframe` for every frame, in order.
 
@@ -348,13 +359,7 @@ class KeyframeBuffer:
         cfg = self._config
         pose = _as_pose(cam_to_world)
         if not is_pose_valid(pose):
-            if self._clock.on_invalid(stamp):
-                if self._entries:
-                    self._entries.clear()
-                    self.tracking_lost_count += 1
-                    return KeyframeDecision.TRACKING_LOST
-                return KeyframeDecision.STILL_LOST
-            return KeyframeDecision.INVALID
+            return _invalid_pose_decision(self, stamp)
 
         silent_too_long = self._clock.on_valid(stamp)
         if not self._entries:
@@ -473,13 +478,7 @@ class SimpleBuffer:
             self._frames_to_skip -= 1
             return KeyframeDecision.SKIPPED
         if not is_pose_valid(pose):
-            if self._clock.on_invalid(None):
-                if self._entries:
-                    self._entries.clear()
-                    self.tracking_lost_count += 1
-                    return KeyframeDecision.TRACKING_LOST
-                return KeyframeDecision.STILL_LOST
-            return KeyframeDecision.INVALID
+            return _invalid_pose_decision(self, None)
         self._clock.on_valid(None)
         was_empty = not self._entries
         self._entries.append(_Entry(pose, frame))

@@ -130,3 +130,14 @@ class SyntheticStream:
 def synthetic_stream():
     """Factory for SyntheticStream(t0=..., dt=..., step=...)."""
     return SyntheticStream
+
+
+@pytest.fixture(scope="module")
+def single_torch_thread():
+    """Small tensors: one intra-op thread avoids pool wake-ups that dominate on a shared 2-core machine."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

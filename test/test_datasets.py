@@ -25,13 +25,7 @@ from riav_core.data.datasets import (
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Small tensors: one intra-op thread avoids pool wake-ups that dominate on a shared 2-core machine."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 FX, FY, CX, CY = 60.0, 62.0, 37.3, 29.1
 SRC_H, SRC_W = 64, 80

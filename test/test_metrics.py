@@ -10,13 +10,7 @@ import torch
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsAccumulator, MetricsConfig, depth_metrics, resize_nearest
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Small tensors: one intra-op thread avoids pool wake-ups that dominate on a shared 2-core machine."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 def _gt(h: int = 16, w: int = 20) -> torch.Tensor:

@@ -13,13 +13,7 @@ from riav_core.evaluation.metrics import depth_metrics
 from riav_core.evaluation.plane_sweep import PlaneSweepConfig, inverse_depth_planes, plane_sweep, plane_sweep_depth
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """Small tensors: one intra-op thread avoids pool wake-ups that dominate on a shared 2-core machine."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 H, W = 64, 80
 PLANE_DEPTH_M = 2.0
