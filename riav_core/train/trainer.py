@@ -262,7 +262,10 @@ class Trainer:
 
     def _log(self, path: Path, window: list[dict[str, float]], writer):
         keys = ["step", "loss", "sequence", "softargmin", "photometric", "abs_rel", "grad_norm", "lr", "seconds"]
-        mean = {k: float(np.nanmean([r.get(k, float("nan")) for r in window])) for k in keys}
+        mean = {}
+        for k in keys:
+            values = [r[k] for r in window if k in r and not math.isnan(r[k])]
+            mean[k] = float(np.mean(values)) if values else float("nan")
         mean["step"] = window[-1]["step"]
         if writer is None:
             new = not path.exists()
