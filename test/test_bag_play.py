@@ -25,6 +25,8 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from riav_ros.bag import BagReader, BagWriter
 
+from conftest import stop_process_group
+
 REPO = Path(__file__).resolve().parents[1]
 PLAYER = REPO / ".venv" / "bin" / "riav-bag-play"
 T0 = 1_700_000_000_000_000_000
@@ -68,13 +70,7 @@ def player(tmp_path: Path) -> Iterator[Callable[..., subprocess.Popen]]:
 
     yield start
     for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5)
+        stop_process_group(p, 5)
 
 
 def _log(p: subprocess.Popen) -> str:

@@ -20,12 +20,7 @@ TINY = bm.BenchmarkConfig(num_sequences=2, num_frames=90, height=64, width=96)
 SMALL = dataclasses.replace(TINY, max_predictions=3)  # cheap to render twice
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)  # two OpenMP threads on the shared 2-core machine are much slower
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 @pytest.fixture(scope="module")

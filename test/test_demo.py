@@ -16,12 +16,7 @@ from riav_ros.bag import BagReader
 FRAMES, WIDTH, HEIGHT, FPS, SEED = 6, 64, 48, 5.0, demo.DEMO_SEED
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)  # two OpenMP threads on a shared 2-core machine are much slower
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 @pytest.fixture(scope="module")

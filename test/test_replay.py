@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from builtin_interfaces.msg import Time
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
@@ -31,18 +30,15 @@ from riav_ros.evaluate import DepthEvaluator, write_results
 from riav_ros.replay import ReplayTopics, main as replay_main, make_params, replay
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 
+from conftest import stop_process_group
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 FRAMES, WIDTH, HEIGHT, FPS = 10, 96, 64, 3.0
 TINY = {"inference_width": 96, "inference_height": 64, "gru_iters": 2}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 @pytest.fixture(scope="module")
@@ -392,13 +388,7 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(5)
+        stop_process_group(proc, 20)
     assert sorted(live) == sorted(replayed)
     for stamp, depth in replayed.items():
         np.testing.assert_allclose(live[stamp], depth, rtol=1e-5, atol=1e-5)
