@@ -79,19 +79,30 @@ class DepthNet(nn.Module):
         fusion = self.spf if self.config.use_attention else self.feature_fusion
         return fusion(half, quarter, eighth, sixteenth)
 
-    def encode(self, images: torch.Tensor, keep_debug: bool = False) -> ViewEncoding:
-        """images [B,N,3,H,W] (index 0 = reference) -> pose-independent encoding."""
+    def view_features(self, images: torch.Tensor,
+                      debug: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """images [B,N,3,H,W] -> (reference feature [B,C,h,w] with attention, source features [B,N-1,C,h,w]).
+
+        All views go through F-Net as one batch. At inference that is only faster; in training it also makes
+        BatchNorm normalise reference and sources with the same statistics, which matching needs: with batch 1,
+        separate calls would give the reference its own statistics and the dot products a view-dependent bias.
+        """
         b, n = images.shape[:2]
-        debug: dict[str, torch.Tensor] = {}
-        ref = self.matching_features(images[:, 0])
-        src = self.matching_features(images[:, 1:].flatten(0, 1))
-        src = src.view(b, n - 1, *src.shape[1:])
-        if keep_debug:
+        features = self.matching_features(images.flatten(0, 1))
+        features = features.view(b, n, *features.shape[1:])
+        ref, src = features[:, 0], features[:, 1:]
+        if debug is not None:
             debug["fused_ref"] = ref
         if self.config.use_attention:
             ref = asymmetric_attention(ref, self.f1_att, self.f1_aggregator, self.attention_query_block)
-            if keep_debug:
+            if debug is not None:
                 debug["ref_feat_attn"] = ref
+        return ref, src
+
+    def encode(self, images: torch.Tensor, keep_debug: bool = False) -> ViewEncoding:
+        """images [B,N,3,H,W] (index 0 = reference) -> pose-independent encoding."""
+        debug: dict[str, torch.Tensor] = {}
+        ref, src = self.view_features(images, debug if keep_debug else None)
         heads = self.cnet(images[:, 0])
         hidden = [torch.tanh(h) for h, _ in heads]
         context = [tuple(conv(F.relu(c)).split(self.config.hidden_dim, dim=1))

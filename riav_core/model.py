@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from .config import ModelConfig, variant_config
+from .cost_volume import plane_sweep_correlation
 from .depth_net import DepthNet, DepthPass, UPSAMPLE
 from .geometry import inverse_depth_bins, relative_poses, scale_intrinsics, warp_with_depth
 from .pose_net import PoseDecoder, PoseEncoder, residual_pose
@@ -54,6 +55,22 @@ class RIAVMVS(nn.Module):
             self._bins_cache[key] = (inverse_depth_bins(lo, hi, self.config.num_bins, device),
                                      inverse_depth_bins(lo, hi, self.config.num_fine_bins, device))
         return self._bins_cache[key]
+
+    def matching_volume(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
+                        depth_range: tuple[float, float] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The plane-sweep correlation volume [B,D,H/4,W/4] for the given poses, and its planes [D] (metres).
+
+        Only F-Net, fusion and reference attention run: this is what matching pre-training supervises, and what
+        one inspects to see whether the features match at all (the full pass starts its index field from it).
+        """
+        depth_range = (self.config.min_depth, self.config.max_depth) if depth_range is None else depth_range
+        validate_inputs(images, intrinsics, cam_to_world, 1, depth_range)
+        bins, _ = self.bins(depth_range, images.device)
+        ref, src = self.depth.view_features(images)
+        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
+        volume = plane_sweep_correlation(ref, src, relative_poses(cam_to_world), K_quarter, bins,
+                                         self.config.correlation_scale)
+        return volume, bins
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                 iters: int | None = None, depth_range: tuple[float, float] | None = None,

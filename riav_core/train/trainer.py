@@ -19,6 +19,7 @@ from typing import Any, Iterator
 import numpy as np
 import torch
 import torch.distributed as dist
+from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
@@ -26,8 +27,21 @@ from ..checkpoint import build_model, load_model, save_checkpoint
 from ..model import RIAVMVS
 from .augment import color_augment, scale_augment
 from .losses import LossConfig, total_loss
+from .matching import matching_loss
 
 TRAIN_STATE_FORMAT = "riav_ros.train_state/1"
+OBJECTIVES = ("paper", "matching")
+
+
+class MatchingStage(nn.Module):
+    """The model seen through `matching_volume`, so DistributedDataParallel can wrap matching pre-training."""
+
+    def __init__(self, model: RIAVMVS):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images, intrinsics, cam_to_world, depth_range):
+        return self.model.matching_volume(images, intrinsics, cam_to_world, depth_range)
 
 
 @dataclass
@@ -71,6 +85,9 @@ class TrainConfig:
     log_every: int = 10
     preview_every: int = 250
     seed: int = 0
+    #: "paper": the authors' objective on the whole model. "matching": matching pre-training of F-Net alone
+    #: (two-hot cross-entropy on the cost volume, see matching.py), the stand-in for an ImageNet start.
+    objective: str = "paper"
     max_minutes: float = 0.0               #: stop (after checkpointing) when this wall time is used; 0 = no limit
 
     @classmethod
@@ -84,6 +101,10 @@ class TrainConfig:
             default = names[key].default
             typed[key] = tuple(value) if isinstance(default, tuple) else value
         return cls(**typed)
+
+    def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
 
 
 def learning_rate(config: TrainConfig, step: int) -> float:
@@ -161,9 +182,10 @@ class Trainer:
         self.step = 0
         self.history: list[dict[str, float]] = []
         self._resume()
-        self.net = (DistributedDataParallel(self.model, device_ids=[self.device.index] if self.device.type == "cuda"
+        trained = MatchingStage(self.model) if config.objective == "matching" else self.model
+        self.net = (DistributedDataParallel(trained, device_ids=[self.device.index] if self.device.type == "cuda"
                                             else None, find_unused_parameters=True)
-                    if self.distributed else self.model)
+                    if self.distributed else trained)
         self.loss_config = LossConfig(clamp_prediction=config.clamp_prediction)
 
     # ---------------------------------------------------------------------------------------------------------
@@ -200,6 +222,8 @@ class Trainer:
         if cfg.scale_augment:
             batch = scale_augment(batch, (cfg.min_depth, cfg.max_depth))
         images = color_augment(batch["images"]) if cfg.color_augment else batch["images"]
+        if cfg.objective == "matching":
+            return self._matching_step(batch, images)
         pose_input_depth = None
         if self.model.config.use_pose_net and random.random() < cfg.gt_pose_input_prob:
             pose_input_depth = batch["depth"]
@@ -210,14 +234,7 @@ class Trainer:
             out = self.net(images, batch["intrinsics"], batch.get("cam_to_world_noisy", batch["cam_to_world"]), iters=cfg.iters,
                            depth_range=(cfg.min_depth, cfg.max_depth), pose_input_depth=pose_input_depth)
         loss, parts = total_loss(out, batch, (cfg.min_depth, cfg.max_depth), cfg.iters, self.loss_config)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
-        if torch.isfinite(grad_norm):
-            self.optimizer.step()
-        else:
-            parts["skipped_nonfinite"] = 1.0
-        self.step += 1
+        grad_norm = self._optimise(loss, parts)
         final = out["depth"].detach()
         gt = batch["depth"]
         valid = (gt >= cfg.min_depth) & (gt <= cfg.max_depth)
@@ -225,6 +242,31 @@ class Trainer:
         self._last = (batch, final)
         return {"loss": float(loss.detach()), **parts, "grad_norm": float(grad_norm), "abs_rel": abs_rel,
                 "lr": self.optimizer.param_groups[0]["lr"]}
+
+    def _optimise(self, loss: torch.Tensor, parts: dict[str, float]) -> torch.Tensor:
+        """Backward, clip, step (skipped on a non-finite gradient, which `parts` records)."""
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
+        if torch.isfinite(grad_norm):
+            self.optimizer.step()
+        else:
+            parts["skipped_nonfinite"] = 1.0
+        self.step += 1
+        return grad_norm
+
+    def _matching_step(self, batch: dict[str, torch.Tensor], images: torch.Tensor) -> dict[str, float]:
+        """One step of matching pre-training, with the true poses (the pose net is not part of it)."""
+        cfg = self.config
+        amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
+        with torch.autocast(self.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+            volume, bins = self.net(images, batch["intrinsics"], batch["cam_to_world"], (cfg.min_depth, cfg.max_depth))
+        loss, parts = matching_loss(volume, batch["depth"], bins)
+        grad_norm = self._optimise(loss, parts)
+        winner = bins[volume.detach().argmax(1, keepdim=True)]                 # winner-take-all depth at 1/4
+        self._last = (batch, torch.nn.functional.interpolate(winner, size=batch["depth"].shape[-2:], mode="nearest"))
+        return {"loss": float(loss.detach()), "matching": float(loss.detach()), **parts,
+                "grad_norm": float(grad_norm), "lr": self.optimizer.param_groups[0]["lr"]}
 
     def run(self) -> list[dict[str, float]]:
         cfg = self.config
@@ -261,7 +303,8 @@ class Trainer:
         return self.history
 
     def _log(self, path: Path, window: list[dict[str, float]], writer):
-        keys = ["step", "loss", "sequence", "softargmin", "photometric", "abs_rel", "grad_norm", "lr", "seconds"]
+        keys = (["step", "loss", "matching", "plane_error", "peak_probability"] if self.config.objective == "matching"
+                else ["step", "loss", "sequence", "softargmin", "photometric", "abs_rel"]) + ["grad_norm", "lr", "seconds"]
         mean = {}
         for k in keys:
             values = [r[k] for r in window if k in r and not math.isnan(r[k])]
