@@ -144,6 +144,8 @@ class RIAVMVS(nn.Module):
             out["confidence_raw"] = final.confidence_raw
         if all_iters:
             out["depth_iters"] = final.depth_iters
+        if self.training:
+            out["cost_volume"] = final.cost_volume  # for the optional matching term of the training loss
         if keep_debug:
             out.update(encoding.debug)
             out.update(_pass_debug(final, "pass2" if self.config.use_pose_net else "pass1"))

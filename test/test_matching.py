@@ -102,3 +102,17 @@ def test_unknown_objective_is_a_clear_error():
 
     with pytest.raises(ValueError, match="objective"):
         TrainConfig(objective="imagenet")
+
+
+def test_total_loss_adds_the_weighted_matching_term_only_when_asked():
+    from riav_core.train.losses import LossConfig, total_loss
+
+    gt = torch.full((1, 1, 8, 8), 2.0)
+    out = {"depth_iters": [gt, gt.clone()], "softargmin_depth": torch.full((1, 1, 2, 2), 2.0),
+           "cost_volume": torch.zeros(1, 64, 2, 2)}
+    batch = {"depth": gt}
+    plain, parts = total_loss(out, batch, (0.25, 20.0), 1)
+    assert "matching" not in parts and plain.item() == pytest.approx(0.0, abs=1e-6)
+    weighted, parts = total_loss(out, batch, (0.25, 20.0), 1, LossConfig(matching_weight=0.5))
+    assert parts["matching"] == pytest.approx(0.5 * math.log(64), rel=1e-5)
+    assert weighted.item() == pytest.approx(0.5 * math.log(64), rel=1e-5)

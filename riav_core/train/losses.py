@@ -3,6 +3,7 @@
 total = Σ_t γ^(T−t−1) · L1inv(depth_t)            sequence loss over the T GRU iterations (off-by-one weights)
       + γ^(T−2) · L1inv(upsampled soft-argmin)     the cost volume's own depth, masked by gt > 0
       + photometric(SSIM + L1, min over sources)   pose variants only; trains the pose net and the depth
+      [+ w · two-hot CE on the cost volume]          optional (matching_weight, 0 = the authors' objective)
 """
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from ..geometry import homogeneous_intrinsics
+from ..geometry import homogeneous_intrinsics, inverse_depth_bins
+from .matching import matching_loss
 
 
 @dataclass(frozen=True)
@@ -23,6 +25,9 @@ class LossConfig:
     #: Off in the authors' objective; on, it stops the 1/0.001 = 1000 inverse-depth spikes a freshly initialised
     #: net produces from dominating early training, while clipped pixels are still pulled back into range.
     clamp_prediction: bool = False
+    #: Weight of the matching cross-entropy (matching.py) on the final pass's cost volume; 0 in the authors'
+    #: objective. Kept on after matching pre-training so the features do not drift while the GRU learns.
+    matching_weight: float = 0.0
 
 
 def sequence_weights(num_iters: int, gamma: float = 0.9) -> list[float]:
@@ -124,6 +129,10 @@ def total_loss(out: dict, batch: dict, depth_range: tuple[float, float], num_ite
     parts = {"sequence": sequence_loss(out["depth_iters"], gt, depth_range, config.gamma,
                                        batch.get("depth_mask"), config.clamp_prediction),
              "softargmin": softargmin_loss(out["softargmin_depth"], gt, num_iters, config.gamma)}
+    if config.matching_weight and "cost_volume" in out:
+        volume = out["cost_volume"]
+        bins = inverse_depth_bins(depth_range[0], depth_range[1], volume.shape[1], volume.device)
+        parts["matching"] = config.matching_weight * matching_loss(volume, gt, bins)[0]
     if "relative_pose_corrected" in out:
         images = batch["images"]
         parts["photometric"] = config.photometric_weight * photometric_loss(

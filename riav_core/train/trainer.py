@@ -74,6 +74,7 @@ class TrainConfig:
     color_augment: bool = True
     scale_augment: bool = True
     clamp_prediction: bool = False         #: see LossConfig.clamp_prediction
+    matching_weight: float = 0.0           #: see LossConfig.matching_weight
     amp: str = "none"                      #: "none", "bf16" or "fp16" autocast
     device: str = "auto"
     num_threads: int = 0                   #: torch CPU threads (0 = torch default)
@@ -186,7 +187,8 @@ class Trainer:
         self.net = (DistributedDataParallel(trained, device_ids=[self.device.index] if self.device.type == "cuda"
                                             else None, find_unused_parameters=True)
                     if self.distributed else trained)
-        self.loss_config = LossConfig(clamp_prediction=config.clamp_prediction)
+        self.loss_config = LossConfig(clamp_prediction=config.clamp_prediction,
+                                      matching_weight=config.matching_weight)
 
     # ---------------------------------------------------------------------------------------------------------
     def _resume(self) -> None:
@@ -304,7 +306,7 @@ class Trainer:
 
     def _log(self, path: Path, window: list[dict[str, float]], writer):
         keys = (["step", "loss", "matching", "plane_error", "peak_probability"] if self.config.objective == "matching"
-                else ["step", "loss", "sequence", "softargmin", "photometric", "abs_rel"]) + ["grad_norm", "lr", "seconds"]
+                else ["step", "loss", "sequence", "softargmin", "photometric", "matching", "abs_rel"]) + ["grad_norm", "lr", "seconds"]
         mean = {}
         for k in keys:
             values = [r[k] for r in window if k in r and not math.isnan(r[k])]
