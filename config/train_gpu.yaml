@@ -15,6 +15,7 @@ synthetic_seed_offset: 200000      # fresh scenes, still disjoint from the bench
 pose_noise_rotation_deg: 0.3
 pose_noise_translation_m: 0.01
 clamp_prediction: true
+matching_weight: 0.2
 amp: bf16
 num_workers: 6
 checkpoint_every: 100

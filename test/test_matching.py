@@ -116,3 +116,20 @@ def test_total_loss_adds_the_weighted_matching_term_only_when_asked():
     weighted, parts = total_loss(out, batch, (0.25, 20.0), 1, LossConfig(matching_weight=0.5))
     assert parts["matching"] == pytest.approx(0.5 * math.log(64), rel=1e-5)
     assert weighted.item() == pytest.approx(0.5 * math.log(64), rel=1e-5)
+
+
+@pytest.mark.parametrize("name", ["train_matching.yaml", "train_synthetic.yaml", "train_gpu.yaml"])
+def test_shipped_training_configs_parse(name):
+    from pathlib import Path
+
+    import yaml
+
+    from riav_core.train.trainer import TrainConfig
+
+    values = yaml.safe_load((Path(__file__).parents[1] / "config" / name).read_text())
+    config = TrainConfig.from_dict(values)
+    assert config.steps > 0 and config.height % 32 == 0 and config.width % 32 == 0
+    if name == "train_matching.yaml":
+        assert config.objective == "matching" and config.synthetic_seed_offset < 10**6
+    else:
+        assert config.objective == "paper" and config.matching_weight > 0
