@@ -1,4 +1,4 @@
-"""Training under torchrun: two processes, DistributedDataParallel over gloo on the CPU, two steps."""
+"""Training as a process: torchrun with two DDP processes over gloo on the CPU, and a clean stop on SIGTERM."""
 from __future__ import annotations
 
 import csv
@@ -35,3 +35,31 @@ def test_torchrun_two_processes_train_and_checkpoint(tmp_path):
     rows = list(csv.DictReader(Path(tmp_path, "log.csv").open()))
     assert [int(r["step"]) for r in rows] == [1, 2]                       # only rank 0 logs
     assert load_model(tmp_path / "model.pt").variant == "base"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_sigterm_stops_training_cleanly_and_saves_state(tmp_path):
+    """A background job cannot be Ctrl-C'd (it ignores SIGINT); SIGTERM must still leave a resumable state."""
+    import torch
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "riav_core.train.cli", "-s", "objective=matching", "-s", "height=64",
+           "-s", "width=64", "-s", "steps=100000", "-s", "log_every=1", "-s", f"out_dir={tmp_path}",
+           "-s", "preview_every=0", "-s", "checkpoint_every=100000", "-s", "num_threads=1",
+           "-s", "synthetic_frames=60"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        while "step=2 " not in (line := proc.stdout.readline()):
+            assert line, proc.stderr.read()[-2000:]
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 128 + signal.SIGTERM
+    state = torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=False)
+    assert state["step"] >= 2                      # saved at the step it was stopped, not at a checkpoint
+    assert load_model(tmp_path / "model.pt").variant == "full"

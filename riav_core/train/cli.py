@@ -6,6 +6,7 @@ Runs on CPU, on one GPU, or on several with `torchrun --nproc_per_node=N -m riav
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -35,6 +36,9 @@ def main(argv: list[str] | None = None) -> int:
         values = yaml.safe_load(args.config.read_text()) or {}
     values.update(parse_overrides(args.set))
     config = TrainConfig.from_dict(values)
+    # SIGTERM (kill, a scheduler's stop) must end like Ctrl-C: through the trainer's `finally`, which saves
+    # last.pt and model.pt. Background jobs ignore SIGINT, so this is the one way to stop them cleanly.
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     trainer = Trainer(config)
     print(f"riav-train: {config.variant} at {config.height}x{config.width}, {config.iters} iterations, "
           f"steps {trainer.step}->{config.steps}, device {trainer.device}, out {config.out_dir}", flush=True)
