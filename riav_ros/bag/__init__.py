@@ -1,0 +1,58 @@
+"""rosbag2-compatible MCAP bags without a ROS install: write them, read them (also damaged ones), replay them.
+
+Writing (``ros2 bag record`` layout by default)::
+
+    from riav_ros.bag import BagWriter
+    with BagWriter('run1') as w:                         # run1/run1_0.mcap + run1/metadata.yaml
+        w.add_topic('/cam/image_raw', 'sensor_msgs/msg/Image', qos=qos_profile_sensor_data)
+        w.write('/cam/image_raw', image_msg, log_time_ns)   # a message, or CDR bytes as recorded
+        w.write('/cam/pose', pose_msg, log_time_ns)         # add_topic is implicit for messages
+    BagWriter('run1.mcap')                               # one bare file (a '.mcap' path means bare_file)
+    BagWriter(path, overwrite=True)                      # replace an existing output (refused otherwise)
+
+Reading (a bag directory with or without metadata.yaml, or a bare .mcap)::
+
+    from riav_ros.bag import BagReader
+    with BagReader('run1') as r:
+        r.topics                     # {'/cam/image_raw': TopicInfo(type=..., count=..., qos=[...], ...)}
+        for topic, type_name, t_ns, msg in r.messages(topics=['/cam/image_raw'], start_ns=a, end_ns=b):
+            ...                      # log-time order, start_ns <= t_ns < end_ns, rclpy message objects
+        for raw in r.raw_messages():
+            raw.data                 # the recorded CDR bytes (what a raw publisher sends)
+        r.skipped                    # Counter of what the last pass could not deliver, by reason
+
+What the files contain, and why: schemas are ``ros2msg`` with the full definition text built exactly as
+rosbag2 builds it from the ``.msg`` files that the message wheels install under ``<prefix>/share``
+(readers without a type store, e.g. rosbags' AnyReader, decode from that text); messages are CDR from
+``rclpy.serialization``; channels carry ``offered_qos_profiles`` (rosbag2 v9 YAML) and ``topic_type_hash``;
+the ``rosbag2`` metadata record and the Statistics record are what ``ros2 bag play`` of a bare file needs.
+
+Damaged bags never raise out of iteration: a missing or inconsistent summary/index (recorder killed, file
+cut short, bytes shifted) switches to a linear scan of the data section, corrupt chunks (CRC, decompression)
+are dropped, garbage is skipped up to the next valid chunk, a chunk cut by the end of the file is salvaged up
+to its last complete message, and messages of unknown channels/types or that fail to deserialize are
+dropped. Each case is counted in ``reader.skipped`` (keys below), described in ``reader.problems`` and
+logged as a warning on the ``riav_ros.bag`` logger.
+
+``skipped`` keys: ``corrupt_chunk``, ``truncated_chunk`` (salvaged up to the cut), ``lost_messages`` (in
+dropped chunks, when the index can count them), ``garbage_bytes``, ``truncated_record``,
+``unknown_channel``, ``unknown_schema``, ``unsupported_encoding``, ``unknown_type``, ``deserialize_error``.
+
+Open writers are finished at interpreter exit (atexit) and when a ``with`` block ends by an exception,
+KeyboardInterrupt included. A SIGTERM only gets there if the program turns it into an exception (rclpy's
+handler does: ``ExternalShutdownException`` out of ``spin``); a SIGKILLed writer leaves a file without
+summary, which the reader still reads up to the last complete message.
+"""
+from __future__ import annotations
+
+from .qos import playback_qos, qos_to_dicts
+from .reader import BagMessage, BagReader, RawMessage, TopicInfo
+from .schema import message_class, message_definition, normalize_type_name, type_hash
+from .writer import BagWriter
+
+# Public too, though (as before the split) outside __all__:
+from .reader import BagError  # noqa: F401
+from .writer import LIBRARY, METADATA_VERSION, ROS_DISTRO  # noqa: F401
+
+__all__ = ["BagWriter", "BagReader", "BagMessage", "RawMessage", "TopicInfo", "message_definition",
+           "type_hash", "message_class", "normalize_type_name", "qos_to_dicts", "playback_qos"]

@@ -1,0 +1,537 @@
+"""BagReader: bag directories and bare .mcap files, read through the summary or salvaged by a linear scan."""
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import mmap
+import os
+import re
+import struct
+import zlib
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator, NamedTuple
+
+import yaml
+from rclpy.serialization import deserialize_message
+
+from .mcap_records import (_CHUNK_HEADER_MAX, _DATA_END_HEADER, _FOOTER_LEN, MAGIC, OP_CHANNEL, OP_CHUNK,
+                           OP_CHUNK_INDEX, OP_DATA_END, OP_FOOTER, OP_MESSAGE, OP_MESSAGE_INDEX, OP_METADATA,
+                           OP_METADATA_INDEX, OP_SCHEMA, OP_STATISTICS, _Buf, _Channel, _chunk_header,
+                           _Corrupt, _decompress, _is_opcode, _parse_channel, _parse_schema, _Schema)
+from .qos import _parse_qos
+from .schema import message_class
+
+log = logging.getLogger("riav_ros.bag")  # the package's one documented logger
+
+
+@dataclass(frozen=True)
+class _Segment:
+    """A unit of the data section to load: a chunk, or one message stored outside chunks."""
+
+    offset: int
+    start: int
+    end: int
+    is_chunk: bool
+    channels: frozenset[int] | None = None          # channel ids inside (known from the index)
+    index_offsets: tuple[int, ...] = ()              # its message index records (to count losses)
+
+
+@dataclass
+class _File:
+    path: Path
+    mm: Any
+    size: int
+    schemas: dict[int, _Schema] = field(default_factory=dict)
+    channels: dict[int, _Channel] = field(default_factory=dict)
+    segments: list[_Segment] = field(default_factory=list)
+    counts: dict[int, int] | None = None             # per channel, from Statistics
+    time_range: tuple[int, int] | None = None
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    indexed: bool = False
+
+
+class RawMessage(NamedTuple):
+    topic: str
+    type: str
+    log_time_ns: int
+    publish_time_ns: int
+    data: bytes           # CDR, as recorded
+
+
+class BagMessage(NamedTuple):
+    topic: str
+    type: str
+    log_time_ns: int
+    msg: Any
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    name: str
+    type: str
+    count: int                   # messages in the bag (readable ones, for a bag read by linear scan)
+    qos: list[dict]              # offered_qos_profiles, v9-style dicts (see playback_qos)
+    type_hash: str = ""
+    encoding: str = "cdr"
+
+
+class BagError(ValueError):
+    """The path is not something this reader can open at all (missing, not MCAP, unsupported layout)."""
+
+
+_MAX_LOGGED = 5  # warnings per reason and reader; the counters keep counting
+
+
+class BagReader:
+    """Reads a bag directory (metadata.yaml optional) or a bare .mcap; robust to damage (see module doc).
+
+    ``skipped`` holds the counters of the last pass (plus what opening found); ``problems`` the first
+    few descriptions per reason; ``used_index`` says whether the summary/index could be used.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.problems: list[str] = []
+        self.metadata: dict[str, Any] = {}
+        self._open_skipped: Counter[str] = Counter()
+        self._logged: Counter[str] = Counter()
+        self._seen: set[str] = set()
+        self._files: list[_File] = []
+        self._topics: dict[str, TopicInfo] | None = None
+        try:
+            for p in self._storage_paths():
+                self._files.append(self._open_file(p))
+        except BaseException:
+            self.close()
+            raise
+        self.skipped: Counter[str] = Counter(self._open_skipped)
+
+    # -- opening ---------------------------------------------------------------------------------
+
+    def _problem(self, counter: Counter[str] | None, reason: str, detail: str, count: int = 1) -> None:
+        """Count a problem under ``reason``; describe (and log) the first few distinct ones per reason."""
+        if counter is not None:
+            counter[reason] += count
+        if detail not in self._seen and self._logged[reason] < _MAX_LOGGED:
+            self._seen.add(detail)
+            self._logged[reason] += 1
+            self.problems.append(detail)
+            log.warning("%s", detail)
+
+    def _storage_paths(self) -> list[Path]:
+        p = self.path
+        if p.is_file():
+            return [p]
+        if not p.is_dir():
+            raise BagError(f"no bag at {p}")
+        meta_path = p / "metadata.yaml"
+        if meta_path.is_file():
+            try:
+                info = yaml.safe_load(meta_path.read_text(encoding="utf-8"))["rosbag2_bagfile_information"]
+                files = [p / Path(f).name for f in info["relative_file_paths"]]
+            except Exception as exc:  # noqa: BLE001 - a damaged metadata.yaml must not hide the data
+                self._problem(None, "bad_metadata", f"unreadable {meta_path} ({exc}); reading the *.mcap in {p}")
+            else:
+                self.metadata = info
+                if info.get("storage_identifier", "mcap") != "mcap":
+                    raise BagError(f"{p} uses storage {info['storage_identifier']!r}; only mcap is supported")
+                if str(info.get("compression_mode", "")).lower() not in ("", "none"):
+                    raise BagError(f"{p} uses rosbag2 {info['compression_mode']!r}-mode compression; "
+                                   "decompress it first (chunk compression inside the MCAP is fine)")
+                if files and all(f.is_file() for f in files):
+                    return files
+                self._problem(None, "missing_files", f"{meta_path} lists missing files; reading the *.mcap in {p}")
+        files = sorted(p.glob("*.mcap"),
+                       key=lambda f: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", f.name)])
+        if not files:
+            raise BagError(f"{p} holds no .mcap file")
+        return files
+
+    def _open_file(self, path: Path) -> _File:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(len(MAGIC))
+            if head != MAGIC[:len(head)]:
+                raise BagError(f"{path} is not an MCAP file")
+            mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+        f = _File(path, mm, size)
+        if size <= len(MAGIC):
+            self._problem(self._open_skipped, "truncated_record", f"{path}: empty MCAP (cut after {size} bytes)")
+            return f
+        try:
+            self._read_summary(f)
+            f.indexed = True
+        except _Corrupt as exc:
+            f = _File(path, mm, size)  # forget whatever the unusable summary offered
+            if str(exc) != "unchunked":
+                self._problem(None, "no_summary", f"{path}: {exc}; reading it with a linear scan")
+            self._scan_linear(f)
+        if "rosbag2" in f.metadata and not self.metadata:
+            try:
+                self.metadata = yaml.safe_load(f.metadata["rosbag2"].get("serialized_metadata", "")) or {}
+            except yaml.YAMLError:
+                pass
+        return f
+
+    def _read_summary(self, f: _File) -> None:
+        """Load schemas, channels, chunk index, Statistics and metadata from the summary; _Corrupt if unusable."""
+        mm, size = f.mm, f.size
+        if size < len(MAGIC) * 2 + _FOOTER_LEN or mm[size - len(MAGIC):] != MAGIC:
+            raise _Corrupt("no closing magic (file not finished or cut short)")
+        fp = size - len(MAGIC) - _FOOTER_LEN
+        b = _Buf(mm, fp, size - len(MAGIC))
+        if b.raw(1)[0] != OP_FOOTER or b.u64() != 20:
+            raise _Corrupt("no footer record")
+        summary_start, _, summary_crc = b.u64(), b.u64(), b.u32()
+        if summary_start == 0:
+            raise _Corrupt("no summary section")
+        if not len(MAGIC) <= summary_start <= fp:
+            raise _Corrupt("footer points outside the file")
+        if summary_crc and zlib.crc32(mm[summary_start:fp + 1 + 8 + 16]) != summary_crc:
+            raise _Corrupt("summary CRC mismatch")
+        pos, stats, chunk_indexes, meta_offsets = summary_start, None, [], []
+        while pos < fp:
+            r = _Buf(mm, pos, fp)
+            op, length = r.raw(1)[0], r.u64()
+            r.end = r.pos + length
+            if r.end > fp:
+                raise _Corrupt("summary record runs past the footer")
+            if op == OP_SCHEMA:
+                s = _parse_schema(r)
+                f.schemas[s.id] = s
+            elif op == OP_CHANNEL:
+                c = _parse_channel(r)
+                f.channels[c.id] = c
+            elif op == OP_CHUNK_INDEX:
+                start, end, offset, clen = r.u64(), r.u64(), r.u64(), r.u64()
+                stop, idx = r.pos + r.u32(), {}
+                while r.pos < stop:
+                    cid = r.u16()
+                    idx[cid] = r.u64()
+                chunk_indexes.append((start, end, offset, clen, idx))
+            elif op == OP_STATISTICS:
+                count = r.u64()
+                r.u16(), r.u32(), r.u32(), r.u32(), r.u32()  # schema/channel/attachment/metadata/chunk counts
+                t0, t1 = r.u64(), r.u64()
+                stop, counts = r.pos + r.u32(), {}
+                while r.pos < stop:
+                    cid = r.u16()
+                    counts[cid] = r.u64()
+                stats = (count, t0, t1, counts)
+            elif op == OP_METADATA_INDEX:
+                meta_offsets.append(r.u64())
+            pos = r.end
+        if stats is not None and stats[0] > 0 and not chunk_indexes:
+            raise _Corrupt("unchunked")  # messages outside chunks: only a scan finds them
+        for start, end, offset, clen, idx in chunk_indexes:
+            if (_chunk_header(mm, offset, size) is None or offset + clen > size
+                    or struct.unpack_from("<Q", mm, offset + 1)[0] != clen - 9):
+                raise _Corrupt(f"the chunk index points at no chunk (byte {offset})")
+            f.segments.append(_Segment(offset, start, end, True, frozenset(idx), tuple(idx.values())))
+        for offset in meta_offsets:
+            r = _Buf(mm, offset, fp)
+            if r.raw(1)[0] != OP_METADATA:
+                raise _Corrupt("the metadata index points at no metadata record")
+            length = r.u64()
+            r.end = min(fp, r.pos + length)
+            name = r.string()
+            f.metadata[name] = r.str_map()
+        if stats is not None:
+            f.counts, f.time_range = stats[3], (stats[1], stats[2])
+
+    def _scan_linear(self, f: _File) -> None:
+        """Walk the data section by record headers, resynchronising on the next chunk after garbage."""
+        mm, size, pos = f.mm, f.size, len(MAGIC)
+        while pos < size:
+            if size - pos < 9:
+                self._problem(self._open_skipped, "truncated_record",
+                              f"{f.path}: the file ends inside a record header at byte {pos}")
+                return
+            op = mm[pos]
+            (length,) = struct.unpack_from("<Q", mm, pos + 1)
+            end = pos + 9 + length
+            if op == OP_CHUNK:
+                hdr = _chunk_header(mm, pos, size)
+                if hdr is not None:
+                    f.segments.append(_Segment(pos, hdr[0], hdr[1], True))
+                    if end >= size:
+                        return  # the last chunk (if cut short, it is salvaged when loaded)
+                    pos = end
+                    continue
+                if size - pos < _CHUNK_HEADER_MAX and length < (1 << 40):
+                    self._problem(self._open_skipped, "truncated_record",
+                                  f"{f.path}: the file ends inside a chunk header at byte {pos}")
+                    return
+                # else: not a chunk after all (damaged header or garbage) -> resynchronise below
+            elif _is_opcode(op) and end <= size:
+                try:
+                    if self._scan_record(f, op, pos, end):
+                        return  # DataEnd or Footer: what follows is the summary we could not use
+                    pos = end
+                    continue
+                except _Corrupt:
+                    pass
+            elif _is_opcode(op) and length < (1 << 40):
+                self._problem(self._open_skipped, "truncated_record",
+                              f"{f.path}: the file ends inside a record at byte {pos} (cut short)")
+                return
+            nxt = self._resync(mm, pos + 1, size)
+            n = (size if nxt is None else nxt) - pos
+            self._problem(self._open_skipped, "garbage_bytes", f"{f.path}: {n} unreadable bytes at byte {pos} "
+                          + ("skipped" if nxt is not None else "(nothing readable after them)"), count=n)
+            if nxt is None:
+                return
+            pos = nxt
+
+    @staticmethod
+    def _scan_record(f: _File, op: int, pos: int, end: int) -> bool:
+        """Take what a record outside chunks offers; True at the end of the data section."""
+        b = _Buf(f.mm, pos + 9, end)
+        if op == OP_SCHEMA:
+            s = _parse_schema(b)
+            f.schemas.setdefault(s.id, s)
+        elif op == OP_CHANNEL:
+            c = _parse_channel(b)
+            f.channels.setdefault(c.id, c)
+        elif op == OP_MESSAGE:
+            b.u16(), b.u32()
+            t = b.u64()
+            b.u64()
+            f.segments.append(_Segment(pos, t, t, False))
+        elif op == OP_METADATA:
+            name = b.string()
+            f.metadata[name] = b.str_map()
+        return op in (OP_DATA_END, OP_FOOTER)
+
+    @staticmethod
+    def _resync(mm: Any, pos: int, size: int) -> int | None:
+        """Offset of the next plausible chunk header, else of the DataEnd record, else None."""
+        p = pos
+        while (p := mm.find(b"\x06", p)) >= 0:
+            if _chunk_header(mm, p, size) is not None:
+                return p
+            p += 1
+        data_end = mm.find(_DATA_END_HEADER, pos)
+        return data_end if data_end >= 0 else None
+
+    # -- loading ---------------------------------------------------------------------------------
+
+    def _load(self, f: _File, seg: _Segment, skipped: Counter[str]) -> Iterator[tuple[int, int, int, bytes]]:
+        """Yield (channel_id, log_time, publish_time, data) of one segment; damage is counted, not raised."""
+        mm, size = f.mm, f.size
+        where = f"{f.path}: chunk at byte {seg.offset}"
+        if not seg.is_chunk:
+            try:
+                (length,) = struct.unpack_from("<Q", mm, seg.offset + 1)
+                b = _Buf(mm, seg.offset + 9, seg.offset + 9 + length)
+                cid, _, t, pt = b.u16(), b.u32(), b.u64(), b.u64()
+                yield cid, t, pt, b.raw(b.end - b.pos)
+            except _Corrupt:
+                self._problem(skipped, "corrupt_chunk", f"{f.path}: the message record at byte {seg.offset} is corrupt")
+            return
+        hdr = _chunk_header(mm, seg.offset, size)
+        if hdr is None:
+            self._drop_chunk(f, seg, f"{where} is corrupt (damaged header)", skipped)
+            return
+        _, _, usize, crc, comp, rpos, rlen = hdr
+        truncated = rpos + rlen > size
+        try:
+            data = _decompress(comp, mm[rpos:min(size, rpos + rlen)], usize, truncated)
+        except Exception as exc:  # noqa: BLE001 - zstd/lz4 raise their own error types
+            if truncated:
+                self._problem(skipped, "truncated_chunk", f"{where} is cut short by the end of the file and "
+                              f"its readable part does not decompress ({exc})")
+            else:
+                self._drop_chunk(f, seg, f"{where} is corrupt (does not decompress: {exc})", skipped)
+            return
+        if not truncated and (len(data) != usize or (crc and zlib.crc32(data) != crc)):
+            self._drop_chunk(f, seg, f"{where} is corrupt (CRC or size mismatch)", skipped)
+            return
+        if truncated:
+            self._problem(skipped, "truncated_chunk",
+                          f"{where} is cut short by the end of the file; reading its complete messages")
+        pos, n = 0, len(data)
+        while n - pos >= 9:
+            op = data[pos]
+            (length,) = struct.unpack_from("<Q", data, pos + 1)
+            end = pos + 9 + length
+            if end > n:
+                break
+            b = _Buf(data, pos + 9, end)
+            try:
+                if op == OP_MESSAGE:
+                    cid, _, t, pt = b.u16(), b.u32(), b.u64(), b.u64()
+                    yield cid, t, pt, data[b.pos:end]
+                elif op == OP_SCHEMA:
+                    s = _parse_schema(b)
+                    f.schemas.setdefault(s.id, s)
+                elif op == OP_CHANNEL:
+                    c = _parse_channel(b)
+                    f.channels.setdefault(c.id, c)
+            except _Corrupt:
+                break
+            pos = end
+        if pos < n and not truncated:
+            self._problem(skipped, "corrupt_chunk", f"{where} is corrupt (malformed records after byte {pos})")
+
+    def _drop_chunk(self, f: _File, seg: _Segment, detail: str, skipped: Counter[str]) -> None:
+        lost = 0
+        for off in seg.index_offsets:  # the chunk's message index records sit after it, outside it
+            try:
+                b = _Buf(f.mm, off, f.size)
+                if b.raw(1)[0] == OP_MESSAGE_INDEX:
+                    b.u64(), b.u16()
+                    lost += b.u32() // 16
+            except _Corrupt:
+                pass
+        self._problem(skipped, "corrupt_chunk", detail + (f"; {lost} messages lost" if lost else "; skipped"))
+        if lost:
+            skipped["lost_messages"] += lost
+
+    # -- iteration -------------------------------------------------------------------------------
+
+    def _resolve(self, f: _File, cid: int, skipped: Counter[str]) -> tuple[str, str] | None:
+        ch = f.channels.get(cid)
+        if ch is None:
+            self._problem(skipped, "unknown_channel", f"{f.path}: a message on unknown channel {cid} skipped")
+            return None
+        schema = f.schemas.get(ch.schema_id)
+        if schema is None:
+            self._problem(skipped, "unknown_schema", f"{f.path}: {ch.topic} has no schema; message skipped")
+            return None
+        if ch.encoding != "cdr":
+            self._problem(skipped, "unsupported_encoding",
+                          f"{f.path}: {ch.topic} is {ch.encoding!r}, not cdr; message skipped")
+            return None
+        return ch.topic, schema.name
+
+    def raw_messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
+                     end_ns: int | None = None) -> Iterator[RawMessage]:
+        """Recorded CDR messages in log-time order with ``start_ns <= log_time < end_ns``."""
+        skipped = self.skipped = Counter(self._open_skipped)
+        wanted = None if topics is None else set(topics)
+        lo = 0 if start_ns is None else int(start_ns)
+        hi = 1 << 64 if end_ns is None else int(end_ns)
+        segs: list[tuple[int, int, int, _Segment]] = []
+        for fi, f in enumerate(self._files):
+            ids = ({c.id for c in f.channels.values() if c.topic in wanted}
+                   if wanted is not None and f.indexed and f.channels else None)
+            for s in f.segments:
+                if s.end < lo or s.start >= hi:
+                    continue
+                if ids is not None and s.channels is not None and not ids & s.channels:
+                    continue
+                segs.append((s.start, fi, s.offset, s))
+        segs.sort(key=lambda x: x[:3])
+        # k-way merge: a message is yielded once every segment that may hold an earlier one is loaded
+        heap: list[tuple[int, int, int, int, int, bytes]] = []
+        order = itertools.count()
+        i = 0
+        try:
+            while True:
+                if i < len(segs) and (not heap or segs[i][0] <= heap[0][0]):
+                    _, fi, _, seg = segs[i]
+                    i += 1
+                    for cid, t, pt, data in self._load(self._files[fi], seg, skipped):
+                        if lo <= t < hi:
+                            heapq.heappush(heap, (t, next(order), fi, cid, pt, data))
+                    continue
+                if not heap:
+                    return
+                t, _, fi, cid, pt, data = heapq.heappop(heap)
+                resolved = self._resolve(self._files[fi], cid, skipped)
+                if resolved is None or (wanted is not None and resolved[0] not in wanted):
+                    continue
+                yield RawMessage(resolved[0], resolved[1], t, pt, data)
+        finally:
+            if skipped:
+                log.warning("%s: skipped %s", self.path, dict(skipped))
+
+    def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
+                 end_ns: int | None = None) -> Iterator[BagMessage]:
+        """Deserialized ``(topic, type, log_time_ns, msg)`` in log-time order (filters as raw_messages)."""
+        for raw in self.raw_messages(topics, start_ns, end_ns):
+            cls = message_class(raw.type)
+            if cls is None:
+                self._problem(self.skipped, "unknown_type",
+                              f"{self.path}: type {raw.type} ({raw.topic}) is not installed; message skipped")
+                continue
+            try:
+                msg = deserialize_message(raw.data, cls)
+            except Exception as exc:  # noqa: BLE001 - rclpy raises RMWError and friends
+                self._problem(self.skipped, "deserialize_error", f"{self.path}: a {raw.type} message on "
+                              f"{raw.topic} at {raw.log_time_ns} ns does not deserialize ({exc}); skipped")
+                continue
+            yield BagMessage(raw.topic, raw.type, raw.log_time_ns, msg)
+
+    __iter__ = messages
+
+    # -- summary information ---------------------------------------------------------------------
+
+    @property
+    def topics(self) -> dict[str, TopicInfo]:
+        """Topics with type, message count and recorded QoS (one pass over the data without a summary)."""
+        if self._topics is None:
+            counts: Counter[tuple[int, int]] = Counter()
+            if all(f.indexed and f.counts is not None for f in self._files):
+                for fi, f in enumerate(self._files):
+                    for cid, n in (f.counts or {}).items():
+                        counts[fi, cid] += n
+            else:
+                scratch: Counter[str] = Counter()
+                for fi, f in enumerate(self._files):
+                    for s in f.segments:
+                        for cid, *_ in self._load(f, s, scratch):
+                            counts[fi, cid] += 1
+            out: dict[str, TopicInfo] = {}
+            for fi, f in enumerate(self._files):
+                for cid, ch in f.channels.items():
+                    schema = f.schemas.get(ch.schema_id)
+                    prev = out.get(ch.topic)
+                    out[ch.topic] = TopicInfo(
+                        ch.topic, schema.name if schema else "", counts[fi, cid] + (prev.count if prev else 0),
+                        prev.qos if prev else _parse_qos(ch.metadata.get("offered_qos_profiles", "")),
+                        ch.metadata.get("topic_type_hash", ""), ch.encoding)
+            self._topics = out
+        return self._topics
+
+    @property
+    def message_count(self) -> int:
+        return sum(t.count for t in self.topics.values())
+
+    @property
+    def time_range_ns(self) -> tuple[int, int] | None:
+        """(first, last) log time, from Statistics or chunk headers; None for an empty bag."""
+        ranges: list[tuple[int, int]] = []
+        for f in self._files:
+            if f.indexed and f.time_range is not None:
+                if sum((f.counts or {}).values()):
+                    ranges.append(f.time_range)
+            else:
+                ranges += [(s.start, s.end) for s in f.segments]
+        if not ranges:
+            return None
+        return min(r[0] for r in ranges), max(r[1] for r in ranges)
+
+    @property
+    def used_index(self) -> bool:
+        """True when every file was read through its summary/index (False: linear scan)."""
+        return all(f.indexed for f in self._files)
+
+    @property
+    def files(self) -> list[Path]:
+        return [f.path for f in self._files]
+
+    def close(self) -> None:
+        for f in self._files:
+            if isinstance(f.mm, mmap.mmap) and not f.mm.closed:
+                f.mm.close()
+
+    def __enter__(self) -> "BagReader":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

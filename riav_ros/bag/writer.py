@@ -1,0 +1,225 @@
+"""BagWriter, and the atexit hook that finishes writers still open, so no Python exit path leaves an unindexed file."""
+from __future__ import annotations
+
+import atexit
+import logging
+import os
+import threading
+import weakref
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import yaml
+from mcap.writer import CompressionType, Writer
+from rclpy.qos import QoSProfile
+from rclpy.serialization import serialize_message
+
+from .qos import _dump_qos, qos_to_dicts
+from .schema import message_class, message_definition, normalize_type_name, type_hash
+
+log = logging.getLogger("riav_ros.bag")  # the package's one documented logger
+
+LIBRARY = "riav_ros.bag/0.1"
+ROS_DISTRO = "jazzy"
+METADATA_VERSION = 9
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE,
+                "": CompressionType.NONE}
+_OPEN_WRITERS: "weakref.WeakSet[BagWriter]" = weakref.WeakSet()
+
+
+@atexit.register
+def _finish_open_writers() -> None:
+    """Finish every writer still open at interpreter exit, so no exit path leaves an unindexed file."""
+    for writer in list(_OPEN_WRITERS):
+        try:
+            writer.close()
+        except Exception as exc:  # noqa: BLE001 - best effort at exit
+            log.warning("could not finish %s at exit: %s", writer.path, exc)
+
+
+@dataclass
+class _WTopic:
+    name: str
+    type: str
+    msg_class: type | None
+    channel_id: int
+    qos: list[dict]
+    hash: str
+    count: int = 0
+
+
+class BagWriter:
+    """Writes one rosbag2-compatible MCAP: a bag directory (``ros2 bag record`` layout) or a bare file.
+
+    ``bare_file=None`` picks a bare file when ``path`` ends in '.mcap'. An existing output is refused
+    unless ``overwrite=True``; an existing *empty* directory is fine. ``close()`` (also run by ``with``,
+    at exit and on garbage collection) finishes the file and is idempotent. Thread-safe.
+    """
+
+    def __init__(self, path: str | os.PathLike, bare_file: bool | None = None, compression: str = "zstd",
+                 overwrite: bool = False, chunk_size: int = 4 << 20) -> None:
+        self.path = Path(path)
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', not {compression!r}")
+        self.bare_file = self.path.suffix == ".mcap" if bare_file is None else bool(bare_file)
+        self.mcap_path = self.path if self.bare_file else self.path / f"{self.path.name}_0.mcap"
+        self._prepare_output(overwrite)
+        self._lock = threading.RLock()
+        self._closed = False
+        self._file = open(self.mcap_path, "xb")  # exclusive: never clobber a file that appeared meanwhile
+        try:
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+            self._writer.start(profile="ros2", library=LIBRARY)
+        except BaseException:
+            self._file.close()
+            raise
+        self._topics: dict[str, _WTopic] = {}
+        self._schemas: dict[str, int] = {}
+        self._t_min: int | None = None
+        self._t_max: int | None = None
+        self.message_count = 0
+        _OPEN_WRITERS.add(self)
+
+    def _prepare_output(self, overwrite: bool) -> None:
+        out = self.path
+        if self.bare_file:
+            if out.is_dir():
+                raise IsADirectoryError(f"bag output {out} is a directory; pass a file path for a bare bag")
+            if out.exists():
+                if not overwrite:
+                    raise FileExistsError(f"bag output {out} already exists (pass overwrite=True to replace it)")
+                out.unlink()
+            out.parent.mkdir(parents=True, exist_ok=True)
+            return
+        if out.exists() and not out.is_dir():
+            raise FileExistsError(f"bag output {out} exists and is not a directory")
+        if out.is_dir() and any(out.iterdir()):
+            if not overwrite:
+                raise FileExistsError(f"bag output {out} already exists (pass overwrite=True to replace it)")
+            entries = list(out.iterdir())
+            if any(not (e.is_file() and (e.suffix == ".mcap" or e.name.startswith("metadata.yaml")))
+                   for e in entries):
+                raise FileExistsError(f"{out} holds more than a bag (metadata.yaml, *.mcap); not deleting it")
+            for e in entries:
+                e.unlink()
+        out.mkdir(parents=True, exist_ok=True)
+
+    # -- topics and messages ---------------------------------------------------------------------
+
+    def add_topic(self, topic: str, msg_type: str | type,
+                  qos: QoSProfile | dict | Sequence[QoSProfile | dict] | str | None = None) -> None:
+        """Declare a topic; ``qos`` is what the publisher offered (default: rclpy's default profile)."""
+        type_name = normalize_type_name(msg_type)
+        with self._lock:
+            self._check_open()
+            known = self._topics.get(topic)
+            if known is not None:
+                if known.type != type_name:
+                    raise ValueError(f"topic {topic} already has type {known.type}, not {type_name}")
+                return
+            if type_name not in self._schemas:
+                text = message_definition(type_name)
+                self._schemas[type_name] = self._writer.register_schema(
+                    name=type_name, encoding="ros2msg", data=text.encode("utf-8"))
+            profiles = qos_to_dicts(qos)
+            thash = type_hash(type_name)
+            cid = self._writer.register_channel(
+                topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name],
+                metadata={"offered_qos_profiles": _dump_qos(profiles), "topic_type_hash": thash})
+            cls = msg_type if isinstance(msg_type, type) else message_class(type_name)
+            self._topics[topic] = _WTopic(topic, type_name, cls, cid, profiles, thash)
+
+    def write(self, topic: str, msg: Any, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Append a message (rclpy object, or CDR ``bytes`` as received by a raw subscription)."""
+        raw = isinstance(msg, (bytes, bytearray, memoryview))
+        with self._lock:
+            self._check_open()
+            t = self._topics.get(topic)
+            if t is None:
+                if raw:
+                    raise KeyError(f"add_topic({topic!r}, type) before writing raw CDR bytes to it")
+                self.add_topic(topic, type(msg))
+                t = self._topics[topic]
+            if raw:
+                data = bytes(msg)
+            else:
+                if t.msg_class is not None and not isinstance(msg, t.msg_class):
+                    raise TypeError(f"topic {topic} has type {t.type}, got {type(msg).__name__}")
+                data = serialize_message(msg)
+            log_time = int(log_time_ns)
+            if log_time < 0:
+                raise ValueError(f"log_time_ns must be >= 0, got {log_time}")
+            self._writer.add_message(channel_id=t.channel_id, log_time=log_time, data=data,
+                                     publish_time=log_time if publish_time_ns is None else int(publish_time_ns),
+                                     sequence=t.count & 0xFFFFFFFF)
+            t.count += 1
+            self.message_count += 1
+            self._t_min = log_time if self._t_min is None else min(self._t_min, log_time)
+            self._t_max = log_time if self._t_max is None else max(self._t_max, log_time)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError(f"BagWriter for {self.path} is closed")
+
+    # -- finishing -------------------------------------------------------------------------------
+
+    def _metadata(self) -> dict[str, Any]:
+        """The rosbag2 BagMetadata (v9) fields, in rosbag2's order."""
+        start = self._t_min or 0
+        duration = (self._t_max - self._t_min) if self._t_min is not None else 0
+        name = self.mcap_path.name
+        return {
+            "version": METADATA_VERSION, "storage_identifier": "mcap",
+            "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": self.message_count,
+            "topics_with_message_count": [
+                {"topic_metadata": {"name": t.name, "type": t.type, "serialization_format": "cdr",
+                                    "offered_qos_profiles": t.qos, "type_description_hash": t.hash},
+                 "message_count": t.count} for t in self._topics.values()],
+            "compression_format": "", "compression_mode": "",
+            "relative_file_paths": [name],
+            "files": [{"path": name, "starting_time": {"nanoseconds_since_epoch": start},
+                       "duration": {"nanoseconds": duration}, "message_count": self.message_count}],
+            "custom_data": None, "ros_distro": ROS_DISTRO,
+        }
+
+    def close(self) -> None:
+        """Finish the file (metadata record, summary, indexes, Statistics) and metadata.yaml. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            _OPEN_WRITERS.discard(self)
+            meta = self._metadata()
+            try:
+                try:
+                    body = yaml.safe_dump(meta, sort_keys=False, default_flow_style=False)
+                    self._writer.add_metadata("rosbag2", {"serialized_metadata": body})
+                finally:
+                    self._writer.finish()
+            finally:
+                self._file.close()
+            if not self.bare_file:
+                tmp = self.path / "metadata.yaml.tmp"
+                tmp.write_text(yaml.safe_dump({"rosbag2_bagfile_information": meta}, sort_keys=False,
+                                              default_flow_style=False), encoding="utf-8")
+                tmp.replace(self.path / "metadata.yaml")
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> "BagWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if not getattr(self, "_closed", True):
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001 - never raise from a finaliser
+                pass
