@@ -27,6 +27,7 @@ from ..checkpoint import build_model, load_model, save_checkpoint
 from ..model import RIAVMVS
 from .augment import color_augment, scale_augment
 from .losses import LossConfig, total_loss
+from .batchnorm import recalibrate_batchnorm, set_batchnorm_momentum
 from .matching import matching_loss
 
 TRAIN_STATE_FORMAT = "riav_ros.train_state/1"
@@ -89,6 +90,12 @@ class TrainConfig:
     #: "paper": the authors' objective on the whole model. "matching": matching pre-training of F-Net alone
     #: (two-hot cross-entropy on the cost volume, see matching.py), the stand-in for an ImageNet start.
     objective: str = "paper"
+    #: BatchNorm momentum for F-Net while training (0 = keep MnasNet's 0.0003, right only for a pretrained
+    #: start; from scratch its running statistics lag far behind, see batchnorm.py).
+    feature_bn_momentum: float = 0.0
+    #: After a completed run, re-measure every BatchNorm's statistics over this many training samples before
+    #: the final checkpoint is written (0 = off).
+    bn_recalibration_samples: int = 0
     max_minutes: float = 0.0               #: stop (after checkpointing) when this wall time is used; 0 = no limit
 
     @classmethod
@@ -179,6 +186,8 @@ class Trainer:
                                      train_height=config.height, train_width=config.width,
                                      default_iters=max(config.iters, 12))
         self.model.to(self.device).train()
+        if config.feature_bn_momentum:
+            set_batchnorm_momentum(self.model.depth.feature_extractor, config.feature_bn_momentum)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.step = 0
         self.history: list[dict[str, float]] = []
@@ -298,11 +307,37 @@ class Trainer:
                     self._preview()
                 if cfg.max_minutes and time.monotonic() - start > 60 * cfg.max_minutes:
                     break
+            if self.step >= cfg.steps and cfg.bn_recalibration_samples and self.rank == 0:
+                self.recalibrate_batchnorm(cfg.bn_recalibration_samples)
         finally:
             self.save()
             if writer is not None:
                 writer[1].close()
         return self.history
+
+    def recalibrate_batchnorm(self, samples: int) -> int:
+        """Population BatchNorm statistics over `samples` training samples (fixed choice, no augmentation),
+        measured with the forward this run trains; the weights do not change."""
+        cfg = self.config
+        picks = torch.randperm(len(self.dataset), generator=torch.Generator().manual_seed(cfg.seed))[:samples]
+        depth_range = (cfg.min_depth, cfg.max_depth)
+
+        def batches():
+            for index in picks.tolist():
+                sample = self.dataset[index]
+                yield {k: v[None].to(self.device) for k, v in sample.items() if torch.is_tensor(v)}
+
+        def forward(model: RIAVMVS, batch: dict) -> None:
+            if cfg.objective == "matching":
+                model.matching_volume(batch["images"], batch["intrinsics"], batch["cam_to_world"], depth_range)
+            else:
+                model(batch["images"], batch["intrinsics"], batch.get("cam_to_world_noisy", batch["cam_to_world"]),
+                      iters=cfg.iters, depth_range=depth_range)
+
+        used = recalibrate_batchnorm(self.model, batches(), forward)
+        self.model.train()
+        print(f"riav-train: BatchNorm statistics re-measured over {used} samples", flush=True)
+        return used
 
     def _log(self, path: Path, window: list[dict[str, float]], writer):
         keys = (["step", "loss", "matching", "plane_error", "peak_probability"] if self.config.objective == "matching"
