@@ -22,3 +22,5 @@ checkpoint_every: 100
 preview_every: 250
 max_minutes: 8
 init_checkpoint: riav_core/weights/riav_default.pt
+feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
+bn_recalibration_samples: 300     # exact BatchNorm statistics before the final checkpoint

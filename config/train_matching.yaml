@@ -24,3 +24,5 @@ checkpoint_every: 200
 log_every: 20
 preview_every: 400
 out_dir: runs/matching
+feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
+bn_recalibration_samples: 300     # exact BatchNorm statistics before the final checkpoint

@@ -11,7 +11,7 @@ width: 160
 num_views: 3
 batch_size: 1
 iters: 4
-steps: 1500
+steps: 1800
 lr: 3.0e-4
 warmup_steps: 50
 lr_milestones: [0.7, 0.9]
@@ -34,3 +34,5 @@ log_every: 10
 preview_every: 250
 init_checkpoint: runs/matching/model.pt
 out_dir: runs/default_weights
+feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
+bn_recalibration_samples: 300     # exact BatchNorm statistics before the final checkpoint

@@ -83,7 +83,8 @@ def test_matching_steps_sharpen_the_volume_on_a_fixed_batch(tmp_path, single_tor
     data = SyntheticDataset([7], SyntheticDatasetConfig(num_frames=60, samples_per_sequence=1,
                                                         sample=SampleConfig(height=64, width=64)))
     batch = {k: v[None] for k, v in data[0].items()}
-    config = TrainConfig(objective="matching", height=64, width=64, steps=15, lr=1e-3, out_dir=str(tmp_path),
+    config = TrainConfig(objective="matching", height=64, width=64, steps=15, lr=1e-3, warmup_steps=2,
+                         lr_milestones=(0.8,), out_dir=str(tmp_path),
                          color_augment=False, scale_augment=False, preview_every=0, checkpoint_every=1000,
                          resume=False)
     torch.manual_seed(0)
@@ -91,6 +92,7 @@ def test_matching_steps_sharpen_the_volume_on_a_fixed_batch(tmp_path, single_tor
     before = trainer.model.state_dict()["depth.cnet.conv1.weight"].clone()
     rows = [trainer.train_step(batch) for _ in range(15)]
     assert all(math.isfinite(r["loss"]) for r in rows)
+    assert [rows[0]["lr"], rows[5]["lr"], rows[14]["lr"]] == pytest.approx([5e-4, 1e-3, 5e-4])   # the schedule
     assert rows[-1]["loss"] < 0.8 * rows[0]["loss"], [r["loss"] for r in rows]
     assert rows[-1]["peak_probability"] > 1.5 * rows[0]["peak_probability"]
     # only the matching features learn: the context net has no gradient in this stage

@@ -233,13 +233,13 @@ class Trainer:
         if cfg.scale_augment:
             batch = scale_augment(batch, (cfg.min_depth, cfg.max_depth))
         images = color_augment(batch["images"]) if cfg.color_augment else batch["images"]
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(cfg, self.step)
         if cfg.objective == "matching":
             return self._matching_step(batch, images)
         pose_input_depth = None
         if self.model.config.use_pose_net and random.random() < cfg.gt_pose_input_prob:
             pose_input_depth = batch["depth"]
-        for group in self.optimizer.param_groups:
-            group["lr"] = learning_rate(cfg, self.step)
         amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
         with torch.autocast(self.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
             out = self.net(images, batch["intrinsics"], batch.get("cam_to_world_noisy", batch["cam_to_world"]), iters=cfg.iters,
