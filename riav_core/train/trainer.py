@@ -26,8 +26,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from ..checkpoint import build_model, load_model, save_checkpoint
 from ..model import RIAVMVS
 from .augment import color_augment, scale_augment
-from .losses import LossConfig, total_loss
 from .batchnorm import recalibrate_batchnorm, set_batchnorm_momentum
+from .losses import LossConfig, total_loss
 from .matching import matching_loss
 
 TRAIN_STATE_FORMAT = "riav_ros.train_state/1"
@@ -240,7 +240,7 @@ class Trainer:
         pose_input_depth = None
         if self.model.config.use_pose_net and random.random() < cfg.gt_pose_input_prob:
             pose_input_depth = batch["depth"]
-        amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
+        amp_dtype = self._amp_dtype
         with torch.autocast(self.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
             out = self.net(images, batch["intrinsics"], batch.get("cam_to_world_noisy", batch["cam_to_world"]), iters=cfg.iters,
                            depth_range=(cfg.min_depth, cfg.max_depth), pose_input_depth=pose_input_depth)
@@ -253,6 +253,10 @@ class Trainer:
         self._last = (batch, final)
         return {"loss": float(loss.detach()), **parts, "grad_norm": float(grad_norm), "abs_rel": abs_rel,
                 "lr": self.optimizer.param_groups[0]["lr"]}
+
+    @property
+    def _amp_dtype(self) -> torch.dtype | None:
+        return {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.config.amp)
 
     def _optimise(self, loss: torch.Tensor, parts: dict[str, float]) -> torch.Tensor:
         """Backward, clip, step (skipped on a non-finite gradient, which `parts` records)."""
@@ -269,7 +273,7 @@ class Trainer:
     def _matching_step(self, batch: dict[str, torch.Tensor], images: torch.Tensor) -> dict[str, float]:
         """One step of matching pre-training, with the true poses (the pose net is not part of it)."""
         cfg = self.config
-        amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
+        amp_dtype = self._amp_dtype
         with torch.autocast(self.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
             volume, bins = self.net(images, batch["intrinsics"], batch["cam_to_world"], (cfg.min_depth, cfg.max_depth))
         loss, parts = matching_loss(volume, batch["depth"], bins)
