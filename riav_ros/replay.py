@@ -31,6 +31,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -367,6 +368,8 @@ class _Replay:
                         self.writer.add_topic(name, info.type, qos=info.qos or None)
                 try:
                     for topic, _, log_time_ns, msg in self.reader.messages(topics=wanted, start_ns=lo, end_ns=hi):
+                        if _STOP_REQUESTED.is_set():
+                            raise KeyboardInterrupt  # a signal whose own KeyboardInterrupt was swallowed
                         if topic == t.image and max_frames is not None and summary.frames >= max_frames:
                             break
                         first_ns = log_time_ns if first_ns is None else first_ns
@@ -476,7 +479,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    _STOP_REQUESTED.clear()
+    previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         summary = replay(args.input, args.output, params=params, start=args.start, duration=args.duration,
                          topics=ReplayTopics(args.image, args.camera_info, args.pose, args.gt_depth),
@@ -490,13 +494,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"riav-replay: {err}", file=sys.stderr)
         return 1
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     print(summary.format())
     return 130 if summary.interrupted else 0
 
 
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    """SIGTERM ends a replay like Ctrl-C: the output bag and the metrics are still finished."""
+#: Set by the CLI's SIGINT/SIGTERM handler. The handler also raises KeyboardInterrupt, which cuts a long
+#: prediction short, but CPython drops an exception raised while it runs certain internal callbacks (seen: an
+#: import lock's weakref callback, "Exception ignored in ... KeyboardInterrupt"), and the replay then ran to its
+#: end. The read loop checks this flag before each message, so a Ctrl-C is never lost.
+_STOP_REQUESTED = threading.Event()
+
+
+def _request_stop(signum: int, frame: Any) -> None:
+    """SIGINT and SIGTERM end a replay the same way: the output bag and the metrics are still finished."""
+    _STOP_REQUESTED.set()
     raise KeyboardInterrupt
 
 

@@ -392,3 +392,24 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
     assert sorted(live) == sorted(replayed)
     for stamp, depth in replayed.items():
         np.testing.assert_allclose(live[stamp], depth, rtol=1e-5, atol=1e-5)
+
+
+def test_a_stop_request_whose_interrupt_was_swallowed_still_stops_the_read_loop(input_bag, bag_dir, params,
+                                                                                tiny_model):
+    """The CLI's signal handler sets a flag besides raising KeyboardInterrupt: if CPython drops the exception
+    (it happens inside some internal callbacks), the next message still ends the replay, output finished."""
+    from riav_ros import replay as replay_module
+
+    out = bag_dir / "flagged.mcap"
+
+    def request_after_first_depth(key, msg):
+        if key == "depth":
+            replay_module._STOP_REQUESTED.set()    # as the handler does, minus the (lost) exception
+
+    try:
+        summary = replay(input_bag, out, topics=DEMO_TOPICS, params=params, model=tiny_model,
+                         on_output=request_after_first_depth)
+    finally:
+        replay_module._STOP_REQUESTED.clear()
+    assert summary.interrupted and summary.outputs["depth"] == 1
+    assert _open_with_rosbags(out)["/depth"] == 1
