@@ -123,3 +123,27 @@ def test_clamped_predictions_still_receive_gradient():
     loss = sequence_loss([pred.detach(), pred], gt, (0.25, 20.0), clamp_prediction=True)
     loss.backward()
     assert pred.grad is not None and bool((pred.grad < 0).all())   # gradient says: increase the depth
+
+
+def test_a_stop_request_ends_the_run_after_the_current_step_and_saves(tmp_path):
+    """riav-train's SIGTERM handler sets `stop_requested` besides raising SystemExit; the flag alone must end
+    the loop (if the exception is swallowed) with the state saved at that step."""
+    from riav_core.data.datasets import SampleConfig, SyntheticDataset, SyntheticDatasetConfig
+    from riav_core.train.trainer import TrainConfig, Trainer
+
+    data = SyntheticDataset([6], SyntheticDatasetConfig(num_frames=60, samples_per_sequence=4,
+                                                        sample=SampleConfig(height=64, width=64)))
+    config = TrainConfig(objective="matching", height=64, width=64, steps=50, out_dir=str(tmp_path),
+                         preview_every=0, checkpoint_every=1000, resume=False, log_every=1)
+    trainer = Trainer(config, dataset=data)
+    step = trainer.train_step
+
+    def step_then_request_stop(batch):
+        row = step(batch)
+        trainer.stop_requested = trainer.step >= 2
+        return row
+
+    trainer.train_step = step_then_request_stop
+    trainer.run()
+    assert trainer.step == 2
+    assert torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=False)["step"] == 2

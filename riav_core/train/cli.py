@@ -36,14 +36,19 @@ def main(argv: list[str] | None = None) -> int:
         values = yaml.safe_load(args.config.read_text()) or {}
     values.update(parse_overrides(args.set))
     config = TrainConfig.from_dict(values)
-    # SIGTERM (kill, a scheduler's stop) must end like Ctrl-C: through the trainer's `finally`, which saves
-    # last.pt and model.pt. Background jobs ignore SIGINT, so this is the one way to stop them cleanly.
-    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     trainer = Trainer(config)
+    # SIGTERM (kill, a scheduler's stop) must end like Ctrl-C: through the trainer's `finally`, which saves
+    # last.pt and model.pt. Background jobs ignore SIGINT, so this is the one way to stop them cleanly. The
+    # flag stops the loop even if CPython swallows the SystemExit inside an internal callback.
+    def stop(signum: int, frame) -> None:
+        trainer.stop_requested = True
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
     print(f"riav-train: {config.variant} at {config.height}x{config.width}, {config.iters} iterations, "
           f"steps {trainer.step}->{config.steps}, device {trainer.device}, out {config.out_dir}", flush=True)
     trainer.run()
-    return 0
+    return 128 + signal.SIGTERM if trainer.stop_requested else 0
 
 
 if __name__ == "__main__":

@@ -191,6 +191,8 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.step = 0
         self.history: list[dict[str, float]] = []
+        #: Set from a signal handler (riav-train's SIGTERM): the loop ends after the current step, then saves.
+        self.stop_requested = False
         self._resume()
         trained = MatchingStage(self.model) if config.objective == "matching" else self.model
         self.net = (DistributedDataParallel(trained, device_ids=[self.device.index] if self.device.type == "cuda"
@@ -295,7 +297,7 @@ class Trainer:
         window: list[dict[str, float]] = []
         batches = _batches(loader, sampler)
         try:
-            while self.step < cfg.steps:
+            while self.step < cfg.steps and not self.stop_requested:
                 tick = time.monotonic()
                 row = self.train_step(next(batches))
                 row["seconds"] = time.monotonic() - tick
