@@ -52,6 +52,20 @@ class _File:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     indexed: bool = False
 
+    def take_definition(self, op: int, b: _Buf) -> bool:
+        """Register a Schema or Channel record (first definition of an id wins); False for other records.
+
+        Both places that meet these records — the top-level scan and the chunk contents — go through here."""
+        if op == OP_SCHEMA:
+            schema = _parse_schema(b)
+            self.schemas.setdefault(schema.id, schema)
+        elif op == OP_CHANNEL:
+            channel = _parse_channel(b)
+            self.channels.setdefault(channel.id, channel)
+        else:
+            return False
+        return True
+
 
 class RawMessage(NamedTuple):
     topic: str
@@ -290,13 +304,9 @@ class BagReader:
     def _scan_record(f: _File, op: int, pos: int, end: int) -> bool:
         """Take what a record outside chunks offers; True at the end of the data section."""
         b = _Buf(f.mm, pos + 9, end)
-        if op == OP_SCHEMA:
-            s = _parse_schema(b)
-            f.schemas.setdefault(s.id, s)
-        elif op == OP_CHANNEL:
-            c = _parse_channel(b)
-            f.channels.setdefault(c.id, c)
-        elif op == OP_MESSAGE:
+        if f.take_definition(op, b):
+            return False
+        if op == OP_MESSAGE:
             b.u16(), b.u32()
             t = b.u64()
             b.u64()
@@ -365,12 +375,8 @@ class BagReader:
                 if op == OP_MESSAGE:
                     cid, _, t, pt = b.u16(), b.u32(), b.u64(), b.u64()
                     yield cid, t, pt, data[b.pos:end]
-                elif op == OP_SCHEMA:
-                    s = _parse_schema(b)
-                    f.schemas.setdefault(s.id, s)
-                elif op == OP_CHANNEL:
-                    c = _parse_channel(b)
-                    f.channels.setdefault(c.id, c)
+                else:
+                    f.take_definition(op, b)
             except _Corrupt:
                 break
             pos = end
