@@ -87,7 +87,11 @@ def warp_with_depth(src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K_s
 
 
 def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
-    """Rodrigues' formula, [..., 3] -> [..., 3, 3], with the axis normalised as v / (|v| + 1e-8)."""
+    """Rodrigues' formula, [..., 3] -> [..., 3, 3], with the axis normalised as v / (|v| + 1e-8).
+
+    The +1e-8 is the authors' (checkpoint parity needs it); it makes small rotations very slightly
+    non-orthonormal, which is why the synthetic renderer keeps its own exact version for ground-truth poses.
+    """
     angle = axis_angle.norm(dim=-1, keepdim=True)
     axis = axis_angle / (angle + 1e-8)
     x, y, z = axis.unbind(-1)

@@ -63,14 +63,17 @@ class RIAVMVS(nn.Module):
         Only F-Net, fusion and reference attention run: this is what matching pre-training supervises, and what
         one inspects to see whether the features match at all (the full pass starts its index field from it).
         """
-        depth_range = (self.config.min_depth, self.config.max_depth) if depth_range is None else depth_range
-        validate_inputs(images, intrinsics, cam_to_world, 1, depth_range)
-        bins, _ = self.bins(depth_range, images.device)
+        (bins, _), K_quarter, T = self._geometry(images, intrinsics, cam_to_world, 1, depth_range)
         ref, src = self.depth.view_features(images)
-        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
-        volume = plane_sweep_correlation(ref, src, relative_poses(cam_to_world), K_quarter, bins,
-                                         self.config.correlation_scale)
+        volume = plane_sweep_correlation(ref, src, T, K_quarter, bins, self.config.correlation_scale)
         return volume, bins
+
+    def _geometry(self, images, intrinsics, cam_to_world, iters, depth_range):
+        """Validated inputs -> ((coarse, fine) planes, 1/4-scale intrinsics, ref→src relative poses [B,V,4,4])."""
+        depth_range = (self.config.min_depth, self.config.max_depth) if depth_range is None else depth_range
+        validate_inputs(images, intrinsics, cam_to_world, iters, depth_range)
+        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
+        return self.bins(depth_range, images.device), K_quarter, relative_poses(cam_to_world)
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                 iters: int | None = None, depth_range: tuple[float, float] | None = None,
@@ -98,12 +101,8 @@ class RIAVMVS(nn.Module):
     def _forward(self, images, intrinsics, cam_to_world, iters, depth_range, return_iterations,
                  pose_input_depth, keep_debug) -> dict[str, torch.Tensor | list[torch.Tensor]]:
         iters = self.config.default_iters if iters is None else int(iters)
-        depth_range = (self.config.min_depth, self.config.max_depth) if depth_range is None else depth_range
-        validate_inputs(images, intrinsics, cam_to_world, iters, depth_range)
-        b, n, _, h, w = images.shape
-        bins, fine_bins = self.bins(depth_range, images.device)
-        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
-        T = relative_poses(cam_to_world)                                              # [B,V,4,4]
+        (bins, fine_bins), K_quarter, T = self._geometry(images, intrinsics, cam_to_world, iters, depth_range)
+        n = images.shape[1]
         all_iters = return_iterations or self.training
         encoding = self.depth.encode(images, keep_debug)
         out: dict[str, torch.Tensor | list[torch.Tensor]] = {"relative_pose": T}

@@ -3,6 +3,7 @@ and a few steps that sharpen the volume on a fixed batch."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -120,18 +121,27 @@ def test_total_loss_adds_the_weighted_matching_term_only_when_asked():
     assert weighted.item() == pytest.approx(0.5 * math.log(64), rel=1e-5)
 
 
-@pytest.mark.parametrize("name", ["train_matching.yaml", "train_synthetic.yaml", "train_gpu.yaml"])
-def test_shipped_training_configs_parse(name):
-    from pathlib import Path
+SHIPPED_TRAINING_CONFIGS = sorted(p.name for p in (Path(__file__).parents[1] / "config").glob("train_*.yaml"))
 
+
+def test_every_recipe_stage_is_shipped():
+    assert {"train_matching.yaml", "train_synthetic.yaml", "train_gpu.yaml", "train_matching_continue.yaml",
+            "train_synthetic_continue.yaml"} <= set(SHIPPED_TRAINING_CONFIGS)
+
+
+@pytest.mark.parametrize("name", SHIPPED_TRAINING_CONFIGS)
+def test_shipped_training_configs_parse_and_never_train_on_benchmark_seeds(name):
     import yaml
 
-    from riav_core.train.trainer import TrainConfig
+    from riav_core.evaluation.benchmark import TRAINING_SEED_LIMIT
+    from riav_core.train.trainer import TrainConfig, build_dataset
 
     values = yaml.safe_load((Path(__file__).parents[1] / "config" / name).read_text())
     config = TrainConfig.from_dict(values)
     assert config.steps > 0 and config.height % 32 == 0 and config.width % 32 == 0
-    if name == "train_matching.yaml":
-        assert config.objective == "matching" and config.synthetic_seed_offset < 10**6
+    if "matching" in name:
+        assert config.objective == "matching"
     else:
         assert config.objective == "paper" and config.matching_weight > 0
+    if config.data == "synthetic":
+        assert max(build_dataset(config).seeds) < TRAINING_SEED_LIMIT
