@@ -27,7 +27,7 @@ num_threads: 2
 checkpoint_every: 200
 log_every: 20
 preview_every: 700
-init_checkpoint: riav_core/weights/riav_default.pt
+init_checkpoint: riav_core/weights/riav_default.pt   # the packaged weights as of commit f7fd305 (session 2) when this ran
 out_dir: runs/matching_continue
 feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
 bn_recalibration_samples: 300     # exact BatchNorm statistics before the final checkpoint

@@ -9,7 +9,7 @@ width: 160
 num_views: 3
 batch_size: 1
 iters: 4
-steps: 1800
+steps: 1300
 lr: 2.0e-4
 warmup_steps: 30
 lr_milestones: [0.6, 0.85]
