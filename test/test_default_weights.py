@@ -1,4 +1,4 @@
-"""The packaged default weights: what they are, that their BatchNorm statistics were measured (the eval-mode
+"""The packaged default weights: what they are, that their BatchNorm statistics fit the features (the eval-mode
 bug this guards against left the cost volume flat), and that they read depth from the cost volume on unseen
 synthetic frames far better than the best constant depth per frame."""
 from __future__ import annotations
@@ -14,8 +14,9 @@ from riav_core.evaluation.metrics import MetricsAccumulator
 pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no packaged default weights")
 
 # Unseen scenes (the benchmark's range starts at 10**6; these seeds are past the 8 it uses by default).
-# Measured with the packaged weights (4 iterations, 1 thread): abs-rel 0.147, δ<1.25 0.79; the per-frame best
-# constant (GT median): 0.241 / 0.61; the session-1 weights (flat cost volume) scored abs-rel 0.58 elsewhere.
+# Measured with the packaged weights (4 iterations, 1 thread): abs-rel 0.137, δ<1.25 0.81 (session-2 weights:
+# 0.147 / 0.79); the per-frame best constant (GT median): 0.241 / 0.61; the session-1 weights (flat cost
+# volume) scored abs-rel 0.58 elsewhere.
 ABS_REL_BOUND, A1_BOUND = 0.25, 0.6
 HELD_OUT = bm.BenchmarkConfig(num_sequences=2, first_seed=bm.TRAINING_SEED_LIMIT + 50, num_frames=90,
                               height=128, width=160, max_predictions=8)
