@@ -11,8 +11,8 @@
     inference_height: 256
     # inference (changeable at runtime; applied to the next prediction)
     gru_iters: 12                 # 1..64
-    min_depth: 0.25               # metres
-    max_depth: 20.0
+    min_depth: 0.0                # metres; 0 = the checkpoint's trained range (official ScanNet: 0.25-20)
+    max_depth: 0.0
     # keyframes (DeepVideoMVS rules)
     keyframe_buffer_size: 30      # read-only
     keyframe_pose_distance: 0.1

@@ -119,10 +119,9 @@ class DepthNode(Node):
         if not changes:
             return SetParametersResult(successful=True)
         try:
-            updated = self.pipeline.params.with_changes(changes)
+            self.pipeline.update_params(self.pipeline.params.with_changes(changes))
         except ParamError as err:
             return SetParametersResult(successful=False, reason=str(err))
-        self.pipeline.update_params(updated)
         self.get_logger().info("parameters changed: " + ", ".join(f"{k}={v}" for k, v in changes.items()))
         return SetParametersResult(successful=True)
 

@@ -73,10 +73,10 @@ class NodeParams:
     inference_height: int = _p(256, "Model input height in pixels (multiple of 32)", min=32, max=2048, step=32)
     gru_iters: int = _p(12, "GRU refinement iterations per prediction (applied to the next prediction)",
                         runtime=True, min=1, max=64, step=1)
-    min_depth: float = _p(0.25, "Nearest depth hypothesis in metres (model depth range)", runtime=True,
-                          min=0.01, max=100.0)
-    max_depth: float = _p(20.0, "Farthest depth hypothesis in metres (model depth range)", runtime=True,
-                          min=0.1, max=1000.0)
+    min_depth: float = _p(0.0, "Nearest depth hypothesis in metres; 0 = the range the checkpoint was trained "
+                          "for", runtime=True, min=0.0, max=100.0)
+    max_depth: float = _p(0.0, "Farthest depth hypothesis in metres; 0 = the range the checkpoint was trained "
+                          "for", runtime=True, min=0.0, max=1000.0)
     # -- keyframes (DeepVideoMVS rules) ------------------------------------------------------------
     keyframe_buffer_size: int = _p(30, "Keyframes kept for measurement-frame selection", min=2, max=200, step=1)
     keyframe_pose_distance: float = _p(0.1, "Combined pose distance from the last keyframe that makes a new "
@@ -152,6 +152,20 @@ class NodeParams:
         """Defaults overridden by ``values`` (every key must be a parameter), validated."""
         return cls().with_changes(values, allow_read_only=True)
 
+    def depth_range(self, trained: tuple[float, float]) -> tuple[float, float]:
+        """The model's planes in metres: min_depth / max_depth where set, else the checkpoint's ``trained`` range.
+
+        Why a 0 default: a checkpoint's planes are part of what it learned (the official ScanNet models use
+        0.25-20 m, the packaged synthetic ones their own), so the node follows the loaded model unless told.
+        """
+        lo = self.min_depth if self.min_depth > 0 else float(trained[0])
+        hi = self.max_depth if self.max_depth > 0 else float(trained[1])
+        if not 0 < lo < hi:
+            raise ParamError(f"min_depth ({lo}) must be smaller than max_depth ({hi})"
+                             + ("" if self.min_depth > 0 and self.max_depth > 0 else
+                                f" (0 takes the checkpoint's {trained[0]}-{trained[1]} m)"))
+        return lo, hi
+
     # -- validation --------------------------------------------------------------------------------
 
     def with_changes(self, changes: dict[str, Any], *, allow_read_only: bool = False) -> "NodeParams":
@@ -182,8 +196,8 @@ class NodeParams:
                 raise ParamError(f"{spec.name}={value!r} must be one of {', '.join(spec.choices)}")
         if not _DEVICE.match(self.device):
             raise ParamError(f"device={self.device!r} must be cpu, cuda, cuda:N or mps")
-        if self.min_depth >= self.max_depth:
-            raise ParamError(f"min_depth ({self.min_depth}) must be smaller than max_depth ({self.max_depth})")
+        if self.min_depth > 0 and self.max_depth > 0:
+            self.depth_range((self.min_depth, self.max_depth))
         if self.points_min_depth >= self.points_max_depth:
             raise ParamError(f"points_min_depth ({self.points_min_depth}) must be smaller than "
                              f"points_max_depth ({self.points_max_depth})")

@@ -264,6 +264,7 @@ class DepthPipeline:
         self._log = _Throttled(logger or logging.getLogger("riav_ros.pipeline"), clock=clock)
         self.stats = PipelineStats(clock)
         self.model = model if model is not None else load_model_for(params)
+        params.depth_range(self.trained_depth_range)
         self.device = torch.device(params.device)
         self.wanted_outputs: frozenset[str] = frozenset(OUTPUT_KEYS)
         self._undistort = Undistorter()
@@ -283,6 +284,17 @@ class DepthPipeline:
     @property
     def params(self) -> NodeParams:
         return self._params
+
+    @property
+    def trained_depth_range(self) -> tuple[float, float]:
+        """The loaded checkpoint's plane range (metres); min_depth / max_depth = 0 select it."""
+        config = getattr(self.model, "config", None)
+        return (float(getattr(config, "min_depth", 0.25)), float(getattr(config, "max_depth", 20.0)))
+
+    @property
+    def depth_range(self) -> tuple[float, float]:
+        """The planes the next prediction uses (metres)."""
+        return self._params.depth_range(self.trained_depth_range)
 
     @property
     def model_info(self) -> dict[str, str]:
@@ -306,6 +318,7 @@ class DepthPipeline:
     def update_params(self, params: NodeParams) -> None:
         """Apply runtime-changeable parameters; the next prediction uses them (read-only ones must not differ)."""
         params.validate()
+        params.depth_range(self.trained_depth_range)  # a range crossed against the checkpoint's is refused too
         old, self._params = self._params, params
         self._sync.max_pose_gap = params.max_pose_gap
         self._sync.max_time_jump = params.max_time_jump
@@ -489,7 +502,7 @@ class DepthPipeline:
         poses = torch.from_numpy(np.stack([v.cam_to_world for v in views])[None]).to(self.device, torch.float32)
         with torch.inference_mode():
             out = self.model(images, intrinsics, poses, iters=params.gru_iters,
-                             depth_range=(params.min_depth, params.max_depth))
+                             depth_range=params.depth_range(self.trained_depth_range))
         depth = out["depth"][0, 0].float().cpu().numpy()
         confidence = out.get("confidence")
         if confidence is not None:

@@ -352,7 +352,7 @@ class _Replay:
             middle = None if self.reader.time_range_ns is None else (
                 (lo or self.reader.time_range_ns[0]) + int(span * 0.5e9))
             self.evaluator = DepthEvaluator(
-                MetricsConfig(min_depth=self.params.min_depth, max_depth=self.params.max_depth),
+                MetricsConfig(min_depth=self.pipeline.depth_range[0], max_depth=self.pipeline.depth_range[1]),
                 tolerance_s=self.gt_tolerance_s, middle_stamp_ns=middle,
                 preview_dir=output_stem(self.output).parent / f"{output_stem(self.output).name}_previews")
         wanted = [x for x in (t.image, t.camera_info, t.pose, t.gt_depth) if x is not None]

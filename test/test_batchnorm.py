@@ -61,3 +61,21 @@ def test_a_completed_run_recalibrates_before_the_final_checkpoint(tmp_path, sing
     assert int(trainer.model.state_dict()[f"{layer}.num_batches_tracked"]) == 3
     saved = load_model(tmp_path / "model.pt").state_dict()[f"{layer}.running_var"]
     assert torch.allclose(saved, trainer.model.state_dict()[f"{layer}.running_var"].to(saved.dtype), rtol=2e-3)
+
+
+def test_a_run_from_other_weights_records_its_own_plane_range(tmp_path, single_torch_thread):
+    """Stage 2c starts from 0.25-20 m weights and trains on 0.4-10 m planes: its checkpoints must say 0.4-10."""
+    import riav_core
+    from riav_core.data.datasets import SampleConfig, SyntheticDataset, SyntheticDatasetConfig
+    from riav_core.train.trainer import TrainConfig, Trainer
+
+    start = tmp_path / "start.pt"
+    riav_core.save_checkpoint(riav_core.build_model("base"), start)
+    data = SyntheticDataset([5], SyntheticDatasetConfig(num_frames=60, samples_per_sequence=1,
+                                                        sample=SampleConfig(height=64, width=64)))
+    config = TrainConfig(objective="matching", variant="base", height=64, width=64, steps=1, min_depth=0.4,
+                         max_depth=10.0, init_checkpoint=str(start), out_dir=str(tmp_path / "run"),
+                         preview_every=0, resume=False)
+    Trainer(config, dataset=data).run()
+    saved = riav_core.load_model(tmp_path / "run" / "model.pt").config
+    assert (saved.min_depth, saved.max_depth, saved.train_height, saved.train_width) == (0.4, 10.0, 64, 64)

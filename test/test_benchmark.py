@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import riav_core
 from riav_core import keyframes
 from riav_core.data import synthetic
 from riav_core.evaluation import benchmark as bm
@@ -146,6 +147,23 @@ def test_cli_prints_one_table_for_both_methods(tiny_checkpoint, tmp_path, capsys
     report = json.loads(out.read_text())
     assert set(report) == {"model", "plane_sweep"}
     assert report["model"]["overall"]["predictions"] == 2 == len(report["plane_sweep"]["rows"])
+    assert report["model"]["setup"]["plane_range"] == [0.25, 20.0]  # the tiny checkpoint's trained range
+
+
+def test_cli_sweeps_the_checkpoints_planes_for_both_methods(tmp_path, capsys):
+    torch.manual_seed(0)
+    checkpoint = tmp_path / "narrow.pt"
+    riav_core.save_checkpoint(riav_core.build_model("base", min_depth=0.5, max_depth=8.0), checkpoint)
+    common = ["--checkpoint", str(checkpoint), "--size", "96x64", "--sequences", "1", "--frames", "60",
+              "--max-predictions", "1", "--iters", "1", "--no-cache", "--quiet"]
+    out = tmp_path / "sweep.json"
+    assert cli.main([*common, "--methods", "plane_sweep", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["plane_sweep"]["setup"]["plane_range"] == [0.5, 8.0]
+    assert cli.main([*common, "--methods", "plane_sweep", "--plane-range", "0.3", "12", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["plane_sweep"]["setup"]["plane_range"] == [0.3, 12.0]
+    with pytest.raises(SystemExit, match="0 < MIN < MAX"):
+        cli.main([*common, "--plane-range", "5", "2"])
+    capsys.readouterr()
 
 
 def test_cli_bag_delegates_to_the_replay(tiny_checkpoint, tmp_path, capsys, monkeypatch):

@@ -126,7 +126,7 @@ SHIPPED_TRAINING_CONFIGS = sorted(p.name for p in (Path(__file__).parents[1] / "
 
 def test_every_recipe_stage_is_shipped():
     assert {"train_matching.yaml", "train_synthetic.yaml", "train_gpu.yaml", "train_matching_continue.yaml",
-            "train_synthetic_continue.yaml"} <= set(SHIPPED_TRAINING_CONFIGS)
+            "train_synthetic_continue.yaml", "train_synthetic_range.yaml"} <= set(SHIPPED_TRAINING_CONFIGS)
 
 
 @pytest.mark.parametrize("name", SHIPPED_TRAINING_CONFIGS)

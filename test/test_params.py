@@ -44,6 +44,7 @@ def test_runtime_flags_match_the_issue():
     ({"gru_iters": 2.5}, "expects int"),
     ({"gru_iters": True}, "expects int"),
     ({"min_depth": 5.0, "max_depth": 4.0}, "min_depth .* must be smaller than max_depth"),
+    ({"min_depth": -1.0}, "min_depth=-1.0 is outside"),
     ({"points_min_depth": 3.0, "points_max_depth": 2.0}, "points_min_depth"),
     ({"output_resolution": "half"}, "must be one of model, camera"),
     ({"publish_points": 1}, "expects bool"),
@@ -89,3 +90,12 @@ def test_ros_descriptors_carry_type_range_and_read_only():
     assert by_name["publish_points"].type == ParameterType.PARAMETER_BOOL
     assert by_name["camera_from_pose_frame"].type == ParameterType.PARAMETER_DOUBLE_ARRAY
     assert "one of model, camera" in by_name["output_resolution"].additional_constraints
+
+
+def test_depth_range_zero_takes_the_checkpoints_range_bound_by_bound():
+    trained = (0.4, 10.0)
+    assert NodeParams().depth_range(trained) == (0.4, 10.0)
+    assert NodeParams.from_dict({"max_depth": 6.0}).depth_range(trained) == (0.4, 6.0)
+    assert NodeParams.from_dict({"min_depth": 0.25, "max_depth": 20.0}).depth_range(trained) == (0.25, 20.0)
+    with pytest.raises(ParamError, match=r"min_depth \(12.0\) must be smaller than max_depth \(10.0\) \(0 takes"):
+        NodeParams.from_dict({"min_depth": 12.0}).depth_range(trained)

@@ -10,7 +10,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 
 from riav_ros import conversions as cv
 from riav_ros.diagnostics import DiagnosticsBuilder, values_of
-from riav_ros.params import NodeParams
+from riav_ros.params import NodeParams, ParamError
 from riav_ros.pipeline import DepthPipeline, load_model_for
 
 
@@ -21,7 +21,7 @@ class RecordingModel:
         self.model = model
         self.calls: list[dict] = []
         self.fail_on_calls = fail_on_calls
-        self.variant, self.has_confidence = model.variant, model.has_confidence
+        self.variant, self.has_confidence, self.config = model.variant, model.has_confidence, model.config
 
     def __call__(self, images, intrinsics, cam_to_world, **kwargs):
         self.calls.append(dict(kwargs, n_views=images.shape[1], size=tuple(images.shape[-2:])))
@@ -106,6 +106,7 @@ def test_gru_iters_and_depth_range_changes_apply_to_the_next_prediction(harness)
     h.pipeline.update_params(h.pipeline.params.with_changes({"gru_iters": 3, "max_depth": 8.0}))
     h.feed(range(2, 3))
     assert [c["iters"] for c in h.model.calls] == [2, 3]
+    assert h.model.calls[0]["depth_range"] == (0.25, 20.0)  # min/max_depth 0: the checkpoint's trained range
     assert h.model.calls[-1]["depth_range"] == (0.25, 8.0)
     last = h.pipeline.stats.snapshot().last_prediction
     assert last["gru_iters"] == 3 and last["n_measurement_frames"] == 1
@@ -317,3 +318,22 @@ def test_undistorter_is_identity_without_distortion_and_remaps_with_it(synthetic
         out = undistort(rgb, cv.camera_info_to_camera(s.camera_info(d=d, model=model)))
         assert out.shape == rgb.shape and not np.array_equal(out, rgb), model
         np.testing.assert_array_equal(out[64, 80], rgb[64, 80])  # the principal point does not move
+
+
+def test_depth_range_follows_the_checkpoint_unless_set_and_crossed_ranges_are_refused(tiny_checkpoint,
+                                                                                       synthetic_stream):
+    import riav_core
+
+    model = riav_core.build_model("base", min_depth=0.5, max_depth=8.0)  # a checkpoint trained on its own range
+    h = Harness(_params(tiny_checkpoint), model, synthetic_stream())
+    assert h.pipeline.depth_range == (0.5, 8.0)
+    h.feed(range(2))
+    assert h.model.calls[-1]["depth_range"] == (0.5, 8.0)
+    h.pipeline.update_params(h.pipeline.params.with_changes({"max_depth": 6.0}))
+    h.feed(range(2, 3))
+    assert h.model.calls[-1]["depth_range"] == (0.5, 6.0)
+    with pytest.raises(ParamError, match=r"min_depth \(9.0\) must be smaller than max_depth \(6.0\)"):
+        h.pipeline.update_params(h.pipeline.params.with_changes({"min_depth": 9.0}))
+    with pytest.raises(ParamError, match="0 takes the checkpoint's 0.5-8.0 m"):
+        h.pipeline.update_params(h.pipeline.params.with_changes({"max_depth": 0.0, "min_depth": 9.0}))
+    assert h.pipeline.depth_range == (0.5, 6.0)  # a refused change leaves the running range alone

@@ -59,7 +59,7 @@ class BenchmarkConfig:
     fps: float = 30.0
     height: int = 256
     width: int = 320
-    depth_range: tuple[float, float] = (0.25, 20.0)  # metres: the model's planes and the scored GT range
+    depth_range: tuple[float, float] = (0.25, 20.0)  # metres: ground truth scored (the paper's range; planes are the model's)
     n_measurement_frames: int = 2
     pose_rotation_deg: float = 0.0  # std of the rotation error of each given pose
     pose_translation_m: float = 0.0  # std per axis of the camera-centre error of each given pose
@@ -245,9 +245,12 @@ def _sequence_from_dict(d: dict) -> RenderedSequence:
 # --------------------------------------------------------------------------------------------------------
 
 
-def model_method(model: torch.nn.Module, iters: int = 12, depth_range: tuple[float, float] = (0.25, 20.0),
+def model_method(model: torch.nn.Module, iters: int = 12, depth_range: tuple[float, float] | None = None,
                  precision: str = "fp32") -> Method:
-    """The learned model as a method; runs on the model's device, returns CPU depth (so timing includes sync)."""
+    """The learned model as a method; runs on the model's device, returns CPU depth (so timing includes sync).
+
+    depth_range: the planes in metres; None = the range the checkpoint was trained with.
+    """
     device = next(model.parameters()).device
 
     def run(images: Tensor, intrinsics: Tensor, cam_to_world: Tensor) -> Tensor:

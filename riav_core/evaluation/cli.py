@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-noise", type=parse_pose_noise, default=(0.0, 0.0), metavar="DEG,METRES",
                    help="noise on the given synthetic poses (default 0,0)")
     p.add_argument("--planes", type=int, help="plane-sweep planes (default: the model's coarse bins, else 64)")
+    p.add_argument("--plane-range", type=float, nargs=2, metavar=("MIN", "MAX"),
+                   help="depth range of both methods' planes, metres (default: the checkpoint's trained range, "
+                        "else 0.25 20); ground truth is scored over 0.25-20 m either way")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
     p.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR, help="where rendered benchmarks are kept")
@@ -141,17 +144,36 @@ def _load(args: argparse.Namespace, device: torch.device) -> tuple[torch.nn.Modu
     return load_model(path, device=device), path
 
 
+def _plane_range(args: argparse.Namespace, model: torch.nn.Module | None) -> tuple[float, float]:
+    """Both methods sweep the same planes: --plane-range, else the checkpoint's trained range (read from the
+    checkpoint even when only the plane sweep runs, so its rows stay comparable), else the ScanNet 0.25-20 m."""
+    if args.plane_range is not None:
+        lo, hi = args.plane_range
+        if not 0 < lo < hi:
+            raise SystemExit(f"riav-eval: --plane-range needs 0 < MIN < MAX, got {lo} {hi}")
+        return float(lo), float(hi)
+    if model is None:
+        path = args.checkpoint or default_checkpoint()
+        model = load_model(path) if path is not None else None
+    if model is None:
+        return 0.25, 20.0
+    return float(model.config.min_depth), float(model.config.max_depth)
+
+
 def evaluate(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     """Per method: overall metrics, latency stats and per-prediction rows, on the chosen evaluation set."""
     device = _device(args.device)
     model, checkpoint = _load(args, device) if "model" in args.methods else (None, None)
     eval_set, setup = _eval_set(args)
     setup = dict(setup, checkpoint=None if checkpoint is None else str(checkpoint), device=str(device))
-    depth_range = (eval_set.metrics_config.min_depth, eval_set.metrics_config.max_depth)
+    plane_range = _plane_range(args, model)
+    setup["plane_range"] = list(plane_range)
     planes = args.planes or (model.config.num_bins if model is not None else 64)
+    _log(args, f"riav-eval: planes {plane_range[0]:g}-{plane_range[1]:g} m; ground truth scored over "
+               f"{eval_set.metrics_config.min_depth:g}-{eval_set.metrics_config.max_depth:g} m")
     methods = {
-        "model": lambda: model_method(model, args.iters, depth_range),
-        "plane_sweep": lambda: plane_sweep_method(depth_range, planes, device=device),
+        "model": lambda: model_method(model, args.iters, plane_range),
+        "plane_sweep": lambda: plane_sweep_method(plane_range, planes, device=device),
     }
     results: dict[str, dict[str, Any]] = {}
     for name in args.methods:

@@ -181,6 +181,9 @@ class Trainer:
 
         if config.init_checkpoint:
             self.model: RIAVMVS = load_model(config.init_checkpoint, variant=config.variant)
+            # The checkpoints this run writes must record the range and size it trains at, not the start's.
+            self.model.config = self.model.config.with_(min_depth=config.min_depth, max_depth=config.max_depth,
+                                                        train_height=config.height, train_width=config.width)
         else:
             self.model = build_model(config.variant, min_depth=config.min_depth, max_depth=config.max_depth,
                                      train_height=config.height, train_width=config.width,

@@ -1,0 +1,39 @@
+# Stage 2c: the whole model again, from the packaged stage-2b weights, with the inverse-depth planes spread over
+# 0.4-10 m instead of the ScanNet range 0.25-20 m. The procedural rooms (at most 8 x 7 x 3.2 m) put 99.8 % of
+# their depth between 0.6 and 7 m, where 0.25-20 m leaves only ~25 of the 64 planes; 0.4-10 m gives ~40, so a
+# plane step is 1.6x finer in depth where the scenes are. Running statistics are kept (no re-measurement).
+#   riav-train --config config/train_synthetic_range.yaml    # -> runs/synthetic_range/model.pt
+min_depth: 0.4
+max_depth: 10.0
+max_minutes: 95
+variant: full
+height: 128
+width: 160
+num_views: 3
+batch_size: 1
+iters: 4
+steps: 1500
+lr: 2.0e-4
+warmup_steps: 30
+lr_milestones: [0.85]
+lr_factor: 0.4
+weight_decay: 5.0e-5
+grad_clip: 1.0
+data: synthetic
+synthetic_seed_offset: 200000
+synthetic_frames: 120
+pose_noise_rotation_deg: 0.3
+pose_noise_translation_m: 0.01
+gt_pose_input_prob: 0.4
+color_augment: true
+scale_augment: true
+clamp_prediction: true
+matching_weight: 0.2
+num_threads: 2
+checkpoint_every: 100
+log_every: 10
+preview_every: 500
+init_checkpoint: riav_core/weights/riav_default.pt
+out_dir: runs/synthetic_range
+feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
+bn_recalibration_samples: 0       # stage 2b: the re-measured final checkpoint scored worse; keep the running statistics
