@@ -37,6 +37,9 @@ setup(
             "pytest-timeout",
             "rosbags>=0.10",
             "mcap-ros2-support",
+            "colcon-core",          # test_colcon.py: `colcon build` accepts the ament_python package
+            "colcon-ros",
+            "colcon-package-selection",
             "ros-jazzy-rclpy[fastrtps]",
             "ros-jazzy-common-interfaces",
         ],
