@@ -14,9 +14,10 @@ from riav_core.evaluation.metrics import MetricsAccumulator
 pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no packaged default weights")
 
 # Unseen scenes (the benchmark's range starts at 10**6; these seeds are past the 8 it uses by default).
-# Measured with the packaged weights (4 iterations, 1 thread): abs-rel 0.137, δ<1.25 0.81 (session-2 weights:
-# 0.147 / 0.79); the per-frame best constant (GT median): 0.241 / 0.61; the session-1 weights (flat cost
-# volume) scored abs-rel 0.58 elsewhere.
+# Measured with the packaged stage-2c weights (4 iterations, 1 thread): abs-rel 0.153, δ<1.25 0.75 (stage 2b:
+# 0.137 / 0.81, better on these 8 frames though worse on the 224-frame benchmark; session 2: 0.147 / 0.79); the
+# per-frame best constant (GT median): 0.241 / 0.61; the session-1 weights (flat cost volume) scored abs-rel 0.58
+# elsewhere. Eval/train-mode volume cross-entropy on frame 0: 2.10 / 1.86 (peak probability 0.23).
 ABS_REL_BOUND, A1_BOUND = 0.25, 0.6
 HELD_OUT = bm.BenchmarkConfig(num_sequences=2, first_seed=bm.TRAINING_SEED_LIMIT + 50, num_frames=90,
                               height=128, width=160, max_predictions=8)
@@ -30,7 +31,7 @@ def model():
 def test_default_weights_file_and_metadata(model):
     assert DEFAULT_WEIGHTS.stat().st_size <= 60 * 2**20
     assert model.variant == "full" and not model.training
-    assert (model.config.min_depth, model.config.max_depth) == (0.25, 20.0)
+    assert (model.config.min_depth, model.config.max_depth) == (0.4, 10.0)
 
 
 @pytest.fixture(scope="module")
