@@ -1,6 +1,8 @@
 # One lent-GPU session (about 10 minutes of device time): continue from the packaged default weights at a
 # larger resolution and batch. Run with scripts/train_on_device.sh, which writes the new checkpoint to $OUT.
 variant: full
+min_depth: 0.4                     # the packaged weights' planes (stage 2c); 0.25-20 m would undo that retraining
+max_depth: 10.0
 height: 256
 width: 320
 num_views: 3
@@ -11,7 +13,7 @@ lr: 1.0e-4
 warmup_steps: 50
 lr_milestones: [0.7, 0.9]
 data: synthetic
-synthetic_seed_offset: 200000      # fresh scenes, still disjoint from the benchmark's 10**6+ seeds
+synthetic_seed_offset: 300000      # scenes no CPU stage saw (stage 2c used 200,000+), disjoint from the benchmark's 10**6+
 pose_noise_rotation_deg: 0.3
 pose_noise_translation_m: 0.01
 clamp_prediction: true
