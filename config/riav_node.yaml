@@ -11,7 +11,7 @@
     inference_height: 256
     # inference (changeable at runtime; applied to the next prediction)
     gru_iters: 12                 # 1..64
-    min_depth: 0.0                # metres; 0 = the checkpoint's trained range (official ScanNet: 0.25-20)
+    min_depth: 0.0                # metres; 0 = the checkpoint's trained range (official ScanNet: 0.25-20; packaged: 0.4-10)
     max_depth: 0.0
     # keyframes (DeepVideoMVS rules)
     keyframe_buffer_size: 30      # read-only
