@@ -63,7 +63,7 @@ def test_a_completed_run_recalibrates_before_the_final_checkpoint(tmp_path, sing
     assert torch.allclose(saved, trainer.model.state_dict()[f"{layer}.running_var"].to(saved.dtype), rtol=2e-3)
 
 
-def test_a_run_from_other_weights_records_its_own_plane_range(tmp_path, single_torch_thread):
+def test_a_run_from_other_weights_records_its_own_plane_range(tmp_path, single_torch_thread, capsys):
     """Stage 2c starts from 0.25-20 m weights and trains on 0.4-10 m planes: its checkpoints must say 0.4-10."""
     import riav_core
     from riav_core.data.datasets import SampleConfig, SyntheticDataset, SyntheticDatasetConfig
@@ -79,3 +79,4 @@ def test_a_run_from_other_weights_records_its_own_plane_range(tmp_path, single_t
     Trainer(config, dataset=data).run()
     saved = riav_core.load_model(tmp_path / "run" / "model.pt").config
     assert (saved.min_depth, saved.max_depth, saved.train_height, saved.train_width) == (0.4, 10.0, 64, 64)
+    assert "was trained on 0.25-20 m planes; this run uses 0.4-10 m" in capsys.readouterr().out

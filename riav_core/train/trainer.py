@@ -181,6 +181,11 @@ class Trainer:
 
         if config.init_checkpoint:
             self.model: RIAVMVS = load_model(config.init_checkpoint, variant=config.variant)
+            started = (self.model.config.min_depth, self.model.config.max_depth)
+            if started != (config.min_depth, config.max_depth) and self.rank == 0:
+                # Said aloud: a config that forgot min/max_depth would otherwise retrain on other planes unnoticed.
+                print(f"riav-train: {config.init_checkpoint} was trained on {started[0]:g}-{started[1]:g} m planes; "
+                      f"this run uses {config.min_depth:g}-{config.max_depth:g} m (min_depth/max_depth)", flush=True)
             # The checkpoints this run writes must record the range and size it trains at, not the start's.
             self.model.config = self.model.config.with_(min_depth=config.min_depth, max_depth=config.max_depth,
                                                         train_height=config.height, train_width=config.width)
