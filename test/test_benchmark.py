@@ -63,6 +63,16 @@ def test_benchmark_is_deterministic_and_cached(tiny, tmp_path):
     assert TINY.frames_key() != dataclasses.replace(TINY, pose_rotation_deg=1.0).frames_key()
 
 
+def test_frames_key_follows_renderer_and_keyframe_sources(monkeypatch):
+    """A cache must not outlive an edit to the renderer or to the buffer that chose its predictions."""
+    key = TINY.frames_key()
+    monkeypatch.setattr(bm, "selection_fingerprint", lambda: "edited")
+    assert TINY.frames_key() != key
+    monkeypatch.undo()
+    monkeypatch.setattr(bm, "renderer_fingerprint", lambda: "edited")
+    assert TINY.frames_key() != key
+
+
 def test_seeds_are_disjoint_from_training():
     from riav_core.train.trainer import TrainConfig, build_dataset
 

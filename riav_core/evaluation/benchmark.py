@@ -87,16 +87,21 @@ class BenchmarkConfig:
         return MetricsConfig(min_depth=self.depth_range[0], max_depth=self.depth_range[1])
 
     def frames_key(self) -> str:
-        """Hash of what changes the rendered frames (the fields but `iters`, and the renderer's source)."""
+        """Hash of what changes the frames (the fields but `iters`, the renderer's and the keyframe buffer's source)."""
         fields = dataclasses.asdict(self)
         fields.pop("iters")
-        fields.update(version=CACHE_VERSION, renderer=renderer_fingerprint())
+        fields.update(version=CACHE_VERSION, renderer=renderer_fingerprint(), selection=selection_fingerprint())
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def renderer_fingerprint() -> str:
     """Hash of synthetic.py: an edited renderer must never be served frames cached from an older one."""
     return hashlib.sha256(Path(synthetic.__file__).read_bytes()).hexdigest()[:12]
+
+
+def selection_fingerprint() -> str:
+    """Hash of keyframes.py: the cached predictions were chosen by it, so an edited buffer must choose again."""
+    return hashlib.sha256(Path(keyframes.__file__).read_bytes()).hexdigest()[:12]
 
 
 @dataclass(frozen=True)
@@ -323,4 +328,4 @@ def relative_improvement(model_value: float, baseline_value: float) -> float:
 __all__ = ["TRAINING_SEED_LIMIT", "BenchmarkConfig", "EvalSample", "EvalSet", "SyntheticBenchmark",
            "RenderedSequence", "build_benchmark", "select_predictions", "cap_round_robin", "model_method",
            "plane_sweep_method", "evaluate_method", "latency_stats", "relative_improvement", "METRIC_NAMES",
-           "DEFAULT_CACHE_DIR", "renderer_fingerprint"]
+           "DEFAULT_CACHE_DIR", "renderer_fingerprint", "selection_fingerprint"]

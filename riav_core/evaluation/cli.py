@@ -25,7 +25,7 @@ import torch
 from riav_core.checkpoint import DEFAULT_WEIGHTS, load_model
 from riav_core.evaluation.benchmark import (
     DEFAULT_CACHE_DIR, BenchmarkConfig, EvalSet, build_benchmark, evaluate_method, model_method,
-    plane_sweep_method, relative_improvement, renderer_fingerprint,
+    plane_sweep_method, relative_improvement, renderer_fingerprint, selection_fingerprint,
 )
 from riav_core.evaluation.metrics import METRIC_NAMES
 
@@ -126,7 +126,8 @@ def _eval_set(args: argparse.Namespace) -> tuple[EvalSet, dict[str, Any]]:
     benchmark = build_benchmark(config, None if args.no_cache else args.cache_dir)
     _log(args, f"riav-eval: synthetic benchmark, seeds {config.seeds[0]}..{config.seeds[-1]}, "
                f"{len(benchmark)} predictions at {width}x{height} ({time.perf_counter() - start:.1f} s to prepare)")
-    return benchmark, {"benchmark": "synthetic", **dataclasses.asdict(config), "renderer": renderer_fingerprint()}
+    return benchmark, {"benchmark": "synthetic", **dataclasses.asdict(config), "renderer": renderer_fingerprint(),
+                       "selection": selection_fingerprint()}
 
 
 def _device(name: str) -> torch.device:
