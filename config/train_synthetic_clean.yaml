@@ -16,7 +16,7 @@ width: 160
 num_views: 3
 batch_size: 1
 iters: 4
-steps: 1600
+steps: 1150                        # planned 1,600; cut at step 134 when steps took ~5 s (not 3.7 s), so the lr drop lands inside the session
 lr: 2.0e-4
 warmup_steps: 30
 lr_milestones: [0.85]
