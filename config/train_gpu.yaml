@@ -13,9 +13,9 @@ lr: 1.0e-4
 warmup_steps: 50
 lr_milestones: [0.7, 0.9]
 data: synthetic
-synthetic_seed_offset: 300000      # scenes no CPU stage saw (stage 2c used 200,000+), disjoint from the benchmark's 10**6+
-pose_noise_rotation_deg: 0.3
-pose_noise_translation_m: 0.01
+synthetic_seed_offset: 300000      # scenes no CPU stage saw (2c: 200,000+, 2d: 400,000+), disjoint from the benchmark's 10**6+
+pose_noise_rotation_deg: 0.05      # as stage 2d: 1 cm per frame on ~10 cm baselines taught a per-frame scale error
+pose_noise_translation_m: 0.001
 clamp_prediction: true
 matching_weight: 0.2
 amp: bf16
