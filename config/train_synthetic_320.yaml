@@ -1,0 +1,42 @@
+# Stage 2e: fine-tune the packaged stage-2d weights at the node's default inference resolution, 320x256.
+# Why: measured with the stage-2d weights on validation scenes (benchmarks/error_sources.py --size 320x256), the
+# cost volume's winner-take-all depth is far better at 320x256 than at 160x128 (delta 0.562 -> 0.662), but the
+# final depth is not (0.798 -> 0.779): the GRU and the convex upsampling, trained at 160x128, do not pass the finer
+# matching on. Everything else as stage 2d (millimetre pose noise, 0.4-10 m planes); scenes from seeds 700,000+,
+# which no earlier stage used. A 320x256 step takes ~27 s on 2 CPU threads (5 s at 160x128), hence few steps and a
+# lower learning rate than stage 2d.
+#   riav-train --config config/train_synthetic_320.yaml    # -> runs/synthetic_320/model.pt
+min_depth: 0.4
+max_depth: 10.0
+max_minutes: 90
+variant: full
+height: 256
+width: 320
+num_views: 3
+batch_size: 1
+iters: 4
+steps: 200
+lr: 1.0e-4
+warmup_steps: 10
+lr_milestones: [0.75]
+lr_factor: 0.4
+weight_decay: 5.0e-5
+grad_clip: 1.0
+data: synthetic
+synthetic_seed_offset: 700000
+synthetic_frames: 120
+pose_noise_rotation_deg: 0.05
+pose_noise_translation_m: 0.001
+gt_pose_input_prob: 0.4
+color_augment: true
+scale_augment: true
+clamp_prediction: true
+matching_weight: 0.2
+num_threads: 2
+checkpoint_every: 20
+log_every: 5
+preview_every: 100
+init_checkpoint: riav_core/weights/riav_default.pt
+out_dir: runs/synthetic_320
+feature_bn_momentum: 0.01
+bn_recalibration_samples: 0
