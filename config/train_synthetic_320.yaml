@@ -3,9 +3,10 @@
 # cost volume's winner-take-all depth is far better at 320x256 than at 160x128 (delta 0.562 -> 0.662), but the
 # final depth is not (0.798 -> 0.779): the GRU and the convex upsampling, trained at 160x128, do not pass the finer
 # matching on. Everything else as stage 2d (millimetre pose noise, 0.4-10 m planes); scenes from seeds 700,000+,
-# which no earlier stage used. A 320x256 step takes ~27 s on 2 CPU threads (5 s at 160x128), hence few steps and a
+# which no earlier stage used. A 320x256 step takes ~23 s on 2 CPU threads (5 s at 160x128), hence few steps and a
 # lower learning rate than stage 2d.
 #   riav-train --config config/train_synthetic_320.yaml    # -> runs/synthetic_320/model.pt
+# Session 7: 200 steps, 77 min; the final checkpoint is the packaged stage-2e weights (MODEL_CARD.md).
 min_depth: 0.4
 max_depth: 10.0
 max_minutes: 90
