@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 
 import cv2
@@ -101,6 +102,31 @@ def test_selection_is_the_keyframe_buffer(tiny):
     assert torch.equal(sample.cam_to_world[0], direct.cam_to_world_noisy)
 
 
+def test_largest_baseline_is_the_farthest_measurement_camera():
+    poses = torch.eye(4).repeat(1, 3, 1, 1)                          # [1,3,4,4]: reference + 2 measurements
+    poses[0, 0, :3, 3] = torch.tensor([1.0, 2.0, 3.0])
+    poses[0, 1, :3, 3] = torch.tensor([1.03, 2.04, 3.0])              # 5 cm away
+    poses[0, 2, :3, 3] = torch.tensor([1.0, 2.0, 3.12])               # 12 cm away
+    poses[0, 2, :3, :3] = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # rotation: no effect
+    assert bm.largest_baseline(poses) == pytest.approx(0.12)
+    assert bm.largest_baseline(poses[:, :1]) == 0.0
+
+
+def test_metrics_by_baseline_bands_and_means():
+    def row(baseline, abs_rel, a1):
+        return {"baseline_m": baseline, "metrics": dict.fromkeys(bm.METRIC_NAMES, 0.0) | {"abs_rel": abs_rel, "a1": a1}}
+
+    rows = [row(0.01, 0.9, 0.2), row(0.029, 0.5, 0.4), row(0.03, 0.3, 0.6), row(0.2, 0.1, 0.9), row(0.5, 0.3, 0.7),
+            {"baseline_m": 0.1, "metrics": None}, {"metrics": {"abs_rel": 9.0}}]   # skipped frame; a bag row
+    bands = bm.metrics_by_baseline(rows, (0.03, 0.08))
+    assert [b["band"] for b in bands] == ["< 3 cm", "3-8 cm", ">= 8 cm"]
+    assert [b["predictions"] for b in bands] == [2, 1, 2]
+    assert [b["abs_rel"] for b in bands] == pytest.approx([0.7, 0.3, 0.2])
+    assert [b["a1"] for b in bands] == pytest.approx([0.3, 0.6, 0.8])
+    empty = bm.metrics_by_baseline([], (0.03,))
+    assert [b["predictions"] for b in empty] == [0, 0] and math.isnan(empty[0]["abs_rel"])
+
+
 def test_round_robin_cap():
     assert bm.cap_round_robin([[1, 2, 3], [4], [5, 6]], 4) == [[1, 2], [4], [5]]
     assert bm.cap_round_robin([[1, 2], [3]], None) == [[1, 2], [3]]
@@ -140,7 +166,7 @@ def test_scene_folders_use_the_same_path(tiny, tmp_path, capsys):
     overall = bm.evaluate_method(_ground_truth_oracle(eval_set), eval_set)[1]
     assert overall["abs_rel"] == 0.0 and overall["predictions"] == len(expected)
     assert cli.main(["--data", str(scene), "--methods", "plane_sweep", "--size", "96x64", "--quiet"]) == 0
-    lines = capsys.readouterr().out.strip().splitlines()
+    lines = capsys.readouterr().out.strip().split("\n\n")[0].splitlines()
     assert len(lines) == 3 and lines[2].startswith("| plane_sweep |") and f"| {len(expected)} |" in lines[2]
 
 
@@ -149,14 +175,19 @@ def test_cli_prints_one_table_for_both_methods(tiny_checkpoint, tmp_path, capsys
     code = cli.main(["--checkpoint", str(tiny_checkpoint), "--size", "96x64", "--sequences", "1", "--frames", "60",
                      "--max-predictions", "2", "--iters", "1", "--no-cache", "--quiet", "--json", str(out)])
     assert code == 0
-    lines = capsys.readouterr().out.strip().splitlines()
+    table, by_baseline = capsys.readouterr().out.strip().split("\n\n")
+    lines = table.splitlines()
     assert len(lines) == 4 and all(line.startswith("|") for line in lines)
+    band_lines = by_baseline.splitlines()       # header, rule, 3 bands per method
+    assert "largest baseline" in band_lines[0] and len(band_lines) == 2 + 2 * (len(bm.BASELINE_BANDS_M) + 1)
     assert "abs-rel" in lines[0] and "δ<1.25³" in lines[0] and "latency" in lines[0] and "gain" in lines[0]
     assert lines[2].startswith("| model |") and lines[2].endswith(" % |")
     assert lines[3].startswith("| plane_sweep |")
     report = json.loads(out.read_text())
     assert set(report) == {"model", "plane_sweep"}
     assert report["model"]["overall"]["predictions"] == 2 == len(report["plane_sweep"]["rows"])
+    assert sum(b["predictions"] for b in report["model"]["by_baseline"]) == 2
+    assert all(row["baseline_m"] >= 0 for row in report["model"]["rows"])
     assert report["model"]["setup"]["plane_range"] == [0.25, 20.0]  # the tiny checkpoint's trained range
 
 

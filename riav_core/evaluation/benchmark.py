@@ -24,12 +24,13 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import os
 import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Protocol, Sequence
+from typing import Any, Callable, Iterable, Iterator, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -288,12 +289,43 @@ def latency_stats(seconds: Sequence[float]) -> dict[str, float]:
             "p90_s": float(np.percentile(seconds, 90)), "total_s": float(sum(seconds)), "count": len(seconds)}
 
 
+#: Edges (metres) of the baseline bands riav-eval reports apart: below 3 cm a keyframe is nearly rotation-only
+#: and no method has geometry to match; above 8 cm the training samples' typical baseline.
+BASELINE_BANDS_M: tuple[float, ...] = (0.03, 0.08)
+
+
+def largest_baseline(cam_to_world: Tensor) -> float:
+    """[1,N,4,4] given poses, reference first -> the largest distance (m) from the reference's camera centre to a
+    measurement frame's: how much parallax the prediction can use at best."""
+    centres = cam_to_world[0, :, :3, 3]
+    if centres.shape[0] < 2:
+        return 0.0
+    return float((centres[1:] - centres[0]).norm(dim=-1).max())
+
+
+def metrics_by_baseline(rows: Sequence[dict], edges: Sequence[float] = BASELINE_BANDS_M) -> list[dict[str, Any]]:
+    """Per-frame means of the scored rows in each baseline band [lo, hi): label, lo, hi, predictions, metrics.
+
+    Rows without `baseline_m` (bag evaluations do not know the given poses' baselines) are left out."""
+    bounds = [0.0, *edges, math.inf]
+    bands = []
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        scored = [r["metrics"] for r in rows
+                  if r.get("metrics") is not None and r.get("baseline_m") is not None and lo <= r["baseline_m"] < hi]
+        label = f"< {100 * hi:g} cm" if lo == 0 else (f">= {100 * lo:g} cm" if hi == math.inf
+                                                       else f"{100 * lo:g}-{100 * hi:g} cm")
+        means = {m: statistics.fmean(f[m] for f in scored) if scored else float("nan") for m in METRIC_NAMES}
+        bands.append({"band": label, "lo_m": lo, "hi_m": hi, "predictions": len(scored), **means})
+    return bands
+
+
 def evaluate_method(method: Method, benchmark: EvalSet | Iterable[EvalSample],
                     metrics_config: MetricsConfig | None = None,
                     progress: Callable[[int, int], None] | None = None) -> tuple[list[dict], dict, dict]:
     """Run `method` on every sample: (per-prediction rows, overall means, latency stats).
 
-    A row holds the sequence, reference, measurement frames, the call's seconds and the metrics (None when
+    A row holds the sequence, reference, measurement frames, the largest baseline of the given poses
+    (`baseline_m`), the call's seconds and the metrics (None when
     the frame had too few valid GT pixels and is skipped, as test.py does). Overall = per-frame means
     plus `predictions` (scored) and `skipped`.
     """
@@ -312,7 +344,8 @@ def evaluate_method(method: Method, benchmark: EvalSet | Iterable[EvalSample],
         accumulator.update(depth[0], sample.depth[0])
         metrics = accumulator.frames[-1] if len(accumulator) > scored else None
         rows.append({"sequence": sample.sequence, "reference": sample.reference,
-                     "measurements": list(sample.measurements), "seconds": elapsed, "metrics": metrics})
+                     "measurements": list(sample.measurements), "baseline_m": largest_baseline(sample.cam_to_world),
+                     "seconds": elapsed, "metrics": metrics})
         seconds.append(elapsed)
         if progress is not None:
             progress(i + 1, total)
@@ -327,5 +360,6 @@ def relative_improvement(model_value: float, baseline_value: float) -> float:
 
 __all__ = ["TRAINING_SEED_LIMIT", "BenchmarkConfig", "EvalSample", "EvalSet", "SyntheticBenchmark",
            "RenderedSequence", "build_benchmark", "select_predictions", "cap_round_robin", "model_method",
-           "plane_sweep_method", "evaluate_method", "latency_stats", "relative_improvement", "METRIC_NAMES",
+           "plane_sweep_method", "evaluate_method", "latency_stats", "BASELINE_BANDS_M", "largest_baseline",
+           "metrics_by_baseline", "relative_improvement", "METRIC_NAMES",
            "DEFAULT_CACHE_DIR", "renderer_fingerprint", "selection_fingerprint"]

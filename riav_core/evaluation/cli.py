@@ -24,8 +24,8 @@ import torch
 
 from riav_core.checkpoint import DEFAULT_WEIGHTS, load_model
 from riav_core.evaluation.benchmark import (
-    DEFAULT_CACHE_DIR, BenchmarkConfig, EvalSet, build_benchmark, evaluate_method, model_method,
-    plane_sweep_method, relative_improvement, renderer_fingerprint, selection_fingerprint,
+    DEFAULT_CACHE_DIR, BenchmarkConfig, EvalSet, build_benchmark, evaluate_method, metrics_by_baseline,
+    model_method, plane_sweep_method, relative_improvement, renderer_fingerprint, selection_fingerprint,
 )
 from riav_core.evaluation.metrics import METRIC_NAMES
 
@@ -186,8 +186,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
                 _log(args, f"  {name}: {done}/{total} ({time.perf_counter() - start:.0f} s)")
 
         rows, overall, latency = evaluate_method(methods[name](), eval_set, progress=progress)
-        results[name] = {"overall": overall, "latency": latency, "rows": rows, "setup": setup,
-                         "wall_s": time.perf_counter() - start}
+        results[name] = {"overall": overall, "latency": latency, "by_baseline": metrics_by_baseline(rows),
+                         "rows": rows, "setup": setup, "wall_s": time.perf_counter() - start}
     return results
 
 
@@ -261,12 +261,27 @@ def format_table(results: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def format_baseline_table(results: dict[str, dict[str, Any]]) -> str:
+    """Abs-rel and δ<1.25 of each method per baseline band (empty when no result has bands, e.g. a bag)."""
+    banded = {name: r["by_baseline"] for name, r in results.items() if r.get("by_baseline")}
+    if not banded:
+        return ""
+    lines = ["| method | largest baseline | predictions | abs-rel | δ<1.25 |", "|---|---|---|---|---|"]
+    for name, bands in banded.items():
+        lines += [f"| {name} | {b['band']} | {b['predictions']} | {_cell(b['abs_rel'])} | {_cell(b['a1'])} |"
+                  for b in bands]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     results = evaluate_bag(args) if args.bag is not None else evaluate(args)
     print(format_table(results), flush=True)
+    by_baseline = format_baseline_table(results)
+    if by_baseline:
+        print("\n" + by_baseline, flush=True)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=1, default=str))
