@@ -296,11 +296,9 @@ BASELINE_BANDS_M: tuple[float, ...] = (0.03, 0.08)
 
 def largest_baseline(cam_to_world: Tensor) -> float:
     """[1,N,4,4] given poses, reference first -> the largest distance (m) from the reference's camera centre to a
-    measurement frame's: how much parallax the prediction can use at best."""
-    centres = cam_to_world[0, :, :3, 3]
-    if centres.shape[0] < 2:
-        return 0.0
-    return float((centres[1:] - centres[0]).norm(dim=-1).max())
+    measurement frame's (the keyframe buffer's translation measure): how much parallax the prediction can use."""
+    poses = cam_to_world[0].detach().double().cpu().numpy()
+    return max((keyframes.pose_distance(poses[0], pose)[2] for pose in poses[1:]), default=0.0)
 
 
 def metrics_by_baseline(rows: Sequence[dict], edges: Sequence[float] = BASELINE_BANDS_M) -> list[dict[str, Any]]:
@@ -325,8 +323,8 @@ def evaluate_method(method: Method, benchmark: EvalSet | Iterable[EvalSample],
     """Run `method` on every sample: (per-prediction rows, overall means, latency stats).
 
     A row holds the sequence, reference, measurement frames, the largest baseline of the given poses
-    (`baseline_m`), the call's seconds and the metrics (None when
-    the frame had too few valid GT pixels and is skipped, as test.py does). Overall = per-frame means
+    (`baseline_m`), the call's seconds and the metrics (None when the frame had too few valid GT pixels and is
+    skipped, as test.py does). Overall = per-frame means
     plus `predictions` (scored) and `skipped`.
     """
     config = metrics_config or getattr(benchmark, "metrics_config", MetricsConfig())
