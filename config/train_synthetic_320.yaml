@@ -7,6 +7,10 @@
 # lower learning rate than stage 2d.
 #   riav-train --config config/train_synthetic_320.yaml    # -> runs/synthetic_320/model.pt
 # Session 7: 200 steps, 77 min; the final checkpoint is the packaged stage-2e weights (MODEL_CARD.md).
+# Session 8, stage 2f: the same recipe from the stage-2e weights on new scenes, 240 steps, 89 min:
+#   riav-train --config config/train_synthetic_320.yaml -s init_checkpoint=stage2e.pt -s synthetic_seed_offset=800000 \
+#       -s out_dir=runs/stage2f -s steps=240 -s max_minutes=95 -s 'lr_milestones=[0.6]'
+# Its step-200 checkpoint is the packaged weights. Next: -s synthetic_seed_offset=900000 (0-800,000 are used).
 min_depth: 0.4
 max_depth: 10.0
 max_minutes: 90
