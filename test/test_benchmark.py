@@ -81,6 +81,11 @@ def test_seeds_are_disjoint_from_training():
     assert max(build_dataset(TrainConfig()).seeds) < bm.TRAINING_SEED_LIMIT
     with pytest.raises(ValueError, match="seeds"):
         bm.BenchmarkConfig(first_seed=bm.TRAINING_SEED_LIMIT - 1)
+    last_safe = TrainConfig(steps=80, synthetic_seed_offset=bm.TRAINING_SEED_LIMIT - 11)   # 80 // 8 + 1 = 11 scenes
+    assert max(build_dataset(last_safe).seeds) == bm.TRAINING_SEED_LIMIT - 1
+    for offset in (bm.TRAINING_SEED_LIMIT - 10, bm.TRAINING_SEED_LIMIT + 100, -1):
+        with pytest.raises(ValueError, match="training seeds"):
+            build_dataset(TrainConfig(steps=80, synthetic_seed_offset=offset))
 
 
 def test_selection_is_the_keyframe_buffer(tiny):

@@ -125,8 +125,13 @@ def learning_rate(config: TrainConfig, step: int) -> float:
 
 
 def build_dataset(config: TrainConfig) -> Dataset:
-    """Synthetic sequences (seeds offset + i) or every scene folder under `config.data`."""
+    """Synthetic sequences (seeds offset + i) or every scene folder under `config.data`.
+
+    Synthetic seeds must stay below the benchmark's first seed, or the held-out figures would be scored on
+    training scenes; an offset override that reaches it is refused rather than trained on.
+    """
     from ..data import datasets, synthetic
+    from ..evaluation.benchmark import TRAINING_SEED_LIMIT
 
     sample = datasets.SampleConfig(height=config.height, width=config.width)
     if config.data == "synthetic":
@@ -134,6 +139,10 @@ def build_dataset(config: TrainConfig) -> Dataset:
                                       pose_translation_m=config.pose_noise_translation_m)
         data_config = datasets.SyntheticDatasetConfig(num_frames=config.synthetic_frames, sample=sample, noise=noise)
         sequences = max(1, config.steps * config.batch_size // data_config.samples_per_sequence + 1)
+        if config.synthetic_seed_offset < 0 or config.synthetic_seed_offset + sequences > TRAINING_SEED_LIMIT:
+            raise ValueError(f"synthetic_seed_offset {config.synthetic_seed_offset} + {sequences} sequences leaves the "
+                             f"training seeds [0, {TRAINING_SEED_LIMIT}); seeds from {TRAINING_SEED_LIMIT} on are the "
+                             "held-out benchmark's and validation's")
         return datasets.SyntheticDataset(range(config.synthetic_seed_offset, config.synthetic_seed_offset + sequences),
                                          data_config)
     roots = sorted(p for p in Path(config.data).iterdir() if (p / "poses.txt").exists())
