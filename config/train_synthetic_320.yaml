@@ -10,7 +10,10 @@
 # Session 8, stage 2f: the same recipe from the stage-2e weights on new scenes, 240 steps, 89 min:
 #   riav-train --config config/train_synthetic_320.yaml -s init_checkpoint=stage2e.pt -s synthetic_seed_offset=800000 \
 #       -s out_dir=runs/stage2f -s steps=240 -s max_minutes=95 -s 'lr_milestones=[0.6]'
-# Its step-200 checkpoint is the packaged weights. Next: -s synthetic_seed_offset=900000 (0-800,000 are used).
+# Its step-200 checkpoint was packaged in session 8. Session 9, stage 2g: from the stage-2f weights, 250 steps, 92 min:
+#   riav-train --config config/train_synthetic_320.yaml -s init_checkpoint=stage2f.pt -s synthetic_seed_offset=900000 \
+#       -s out_dir=runs/stage2g -s steps=250 -s max_minutes=92 -s 'lr_milestones=[0.6]'
+# Its step-220 checkpoint is the packaged weights. Next: -s synthetic_seed_offset=950000 (seeds must stay < 10**6).
 min_depth: 0.4
 max_depth: 10.0
 max_minutes: 90
