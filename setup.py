@@ -54,6 +54,7 @@ setup(
             "riav-demo = riav_ros.demo:main",
             "riav-train = riav_core.train.cli:main",
             "riav-eval = riav_core.evaluation.cli:main",
+            "riav-average-checkpoints = riav_core.train.averaging:main",
         ],
     },
 )

@@ -21,6 +21,7 @@ matching_weight: 0.2
 amp: bf16
 num_workers: 6
 checkpoint_every: 100
+average_start: 0.7                 # SWA over the checkpoints after the first lr drop -> model_averaged.pt
 preview_every: 250
 max_minutes: 8
 init_checkpoint: riav_core/weights/riav_default.pt

@@ -2,10 +2,12 @@
 CSV log and preview images; CPU, CUDA (optional autocast) and torchrun (DistributedDataParallel).
 
 State lives in `out_dir`: `last.pt` (everything needed to resume), `model.pt` (the project's inference
-checkpoint, float16), `log.csv`, `previews/step_XXXXXX.png`.
+checkpoint, float16), `log.csv`, `previews/step_XXXXXX.png`, and with `average_start` set
+`model_averaged.pt` (the weight average of the checkpoints from that point of the run on, see averaging.py).
 """
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import math
@@ -26,6 +28,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from ..checkpoint import build_model, load_model, save_checkpoint
 from ..model import RIAVMVS
 from .augment import color_augment, scale_augment
+from .averaging import WeightAverage
 from .batchnorm import recalibrate_batchnorm, set_batchnorm_momentum
 from .losses import LossConfig, total_loss
 from .matching import matching_loss
@@ -97,6 +100,9 @@ class TrainConfig:
     #: the final checkpoint is written (0 = off).
     bn_recalibration_samples: int = 0
     max_minutes: float = 0.0               #: stop (after checkpointing) when this wall time is used; 0 = no limit
+    #: Weight averaging (SWA): from this fraction of `steps` on, every checkpoint written is added to a running
+    #: mean of the weights, saved as model_averaged.pt beside model.pt. None = off.
+    average_start: float | None = None
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
@@ -113,6 +119,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if self.average_start is not None and not 0.0 <= self.average_start <= 1.0:
+            raise ValueError(f"average_start is a fraction of the run (0-1) or None, got {self.average_start}")
 
 
 def learning_rate(config: TrainConfig, step: int) -> float:
@@ -208,6 +216,8 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.step = 0
         self.history: list[dict[str, float]] = []
+        self.average: WeightAverage | None = WeightAverage() if config.average_start is not None else None
+        self._averaged_step = -1                #: the step last added to `average` (never add one twice)
         #: Set from a signal handler (riav-train's SIGTERM): the loop ends after the current step, then saves.
         self.stop_requested = False
         self._resume()
@@ -231,19 +241,40 @@ class Trainer:
         self.step = int(state["step"])
         torch.set_rng_state(state["torch_rng"])
         random.setstate(state["python_rng"])
+        if self.average is not None and state.get("average"):
+            self.average = WeightAverage.restore(state["average"]["weights"])
+            self._averaged_step = int(state["average"]["step"])
 
     def save(self) -> None:
         if self.rank != 0:
             return
+        averaging = self._add_to_average()
         state = {"format": TRAIN_STATE_FORMAT, "model": self.model.state_dict(),
                  "optimizer": self.optimizer.state_dict(), "step": self.step,
                  "train_config": dataclasses.asdict(self.config), "torch_rng": torch.get_rng_state(),
                  "python_rng": random.getstate()}
+        if self.average is not None and self.average.count:
+            state["average"] = {"weights": self.average.export(), "step": self._averaged_step}
         tmp = self.out_dir / "last.pt.tmp"
         torch.save(state, tmp)
         os.replace(tmp, self.out_dir / "last.pt")       # never leave a half-written resume file
         save_checkpoint(self.model, self.out_dir / "model.pt",
                         metadata={"steps": self.step, "train_config": dataclasses.asdict(self.config)})
+        if averaging:
+            averaged = self.average.to_model(copy.deepcopy(self.model))
+            save_checkpoint(averaged, self.out_dir / "model_averaged.pt",
+                            metadata={"steps": self.step, "averaged_checkpoints": self.average.count,
+                                      "train_config": dataclasses.asdict(self.config)})
+
+    def _add_to_average(self) -> bool:
+        """Add the current weights to the running average when the run is past `average_start`; True if the
+        average changed (so model_averaged.pt is rewritten)."""
+        start = self.config.average_start
+        if self.average is None or self.step < start * self.config.steps or self.step == self._averaged_step:
+            return False
+        self.average.add(self.model.state_dict())
+        self._averaged_step = self.step
+        return True
 
     # ---------------------------------------------------------------------------------------------------------
     def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
