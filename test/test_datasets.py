@@ -195,3 +195,47 @@ def test_synthetic_dataset_items():
     assert (combined >= 0.125 * 0.666 - 1e-6).all() and (combined <= 0.325 * 1.5 + 1e-6).all()
     again = SyntheticDataset([0, 1], config)[1]
     assert torch.equal(item["images"], again["images"]) and torch.equal(item["frame_indices"], again["frame_indices"])
+
+
+def test_keyframe_share_picks_test_time_samples_for_a_seeded_share_of_sequences():
+    """keyframe_share=1: every item is a row of the DVMVS keyframe buffer (past sources, as the node picks
+    them); 0: the crawler's triplets; 0.5: a fixed mix of both, the same on every build."""
+    from riav_core.data import synthetic
+
+    seeds = list(range(40, 52))
+
+    def frames(share: float) -> dict[int, list[tuple[int, ...]]]:
+        dataset = SyntheticDataset(seeds, SyntheticDatasetConfig(num_frames=90, samples_per_sequence=3,
+                                                                 keyframe_share=share))
+        chosen: dict[int, list[tuple[int, ...]]] = {}
+        for index in range(len(dataset)):
+            seed, picked = dataset.frames_for(index)
+            chosen.setdefault(seed, []).append(tuple(picked))
+        return chosen
+
+    def test_time_rows(seed: int) -> set[tuple[int, ...]]:
+        config = SyntheticDatasetConfig(num_frames=90)
+        _, poses = synthetic.sequence_poses(seed, 90, config.fps, config.scene, config.trajectory)
+        return set(keyframe_samples(poses.double().numpy(), 2))
+
+    always, never, mixed = frames(1.0), frames(0.0), frames(0.5)
+    rows = {seed: test_time_rows(seed) for seed in seeds}
+    for seed in seeds:
+        assert set(always[seed]) <= rows[seed]
+        assert all(ref > max(sources) for ref, *sources in always[seed])        # sources from the past only
+        triplets = set(training_triplets(synthetic.sequence_poses(seed, 90)[1].double().numpy()))
+        assert set(never[seed]) <= triplets or not triplets
+    like_test_time = [seed for seed in seeds if mixed[seed] == always[seed]]
+    like_crawler = [seed for seed in seeds if mixed[seed] == never[seed]]
+    assert sorted(like_test_time + like_crawler) == seeds and like_test_time and like_crawler
+    assert frames(0.5) == mixed
+    with pytest.raises(ValueError, match="keyframe_share"):
+        SyntheticDatasetConfig(keyframe_share=1.5)
+
+
+def test_keyframe_sample_share_reaches_the_synthetic_dataset_and_is_refused_for_scene_folders(tmp_path):
+    from riav_core.train.trainer import TrainConfig, build_dataset
+
+    assert build_dataset(TrainConfig(steps=16, keyframe_sample_share=0.5)).config.keyframe_share == 0.5
+    with pytest.raises(ValueError, match="synthetic data only"):
+        build_dataset(TrainConfig(data=str(tmp_path), keyframe_sample_share=0.5))

@@ -18,7 +18,7 @@ Scene folder layout::
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -354,6 +354,15 @@ class SyntheticDatasetConfig:
     trajectory: synthetic.TrajectoryConfig = synthetic.TrajectoryConfig()
     noise: synthetic.NoiseConfig = synthetic.NoiseConfig()
     fov_x_deg: float = 58.0  # horizontal field of view of the square-pixel camera
+    #: Share of seeds whose samples are chosen the way the node chooses them at test time (DVMVS keyframe
+    #: buffer, past measurement frames, whatever their baseline, rotation-only keyframes included) instead of
+    #: by ``sample.selection``. Why: the paper's crawler only yields pairs with real baseline, so a model
+    #: trained on it never sees the little-baseline predictions a live camera produces.
+    keyframe_share: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.keyframe_share <= 1.0:
+            raise ValueError(f"keyframe_share is a fraction (0-1), got {self.keyframe_share}")
 
 
 class SyntheticDataset(Dataset):
@@ -380,7 +389,7 @@ class SyntheticDataset(Dataset):
         if seed not in self._selection_cache:
             _, poses = synthetic.sequence_poses(seed, self.config.num_frames, self.config.fps, self.config.scene, self.config.trajectory)
             poses_np = poses.double().numpy()
-            candidates = _select(poses_np, self.config.sample)
+            candidates = _select(poses_np, self._sample_config(seed))
             order = torch.randperm(len(candidates), generator=torch.Generator().manual_seed(seed)).tolist()
             candidates = [candidates[k] for k in order]
             if not candidates:
@@ -389,6 +398,13 @@ class SyntheticDataset(Dataset):
             self._selection_cache[seed] = candidates
         candidates = self._selection_cache[seed]
         return seed, candidates[slot % len(candidates)]
+
+    def _sample_config(self, seed: int) -> SampleConfig:
+        """The selection rule of this seed: test-time keyframes for a seeded ``keyframe_share`` of seeds."""
+        share = self.config.keyframe_share
+        if share and torch.rand((), generator=torch.Generator().manual_seed(seed)).item() < share:
+            return replace(self.config.sample, selection="keyframes")
+        return self.config.sample
 
     def __getitem__(self, index: int) -> dict[str, Tensor]:
         seed, frames = self.frames_for(index)

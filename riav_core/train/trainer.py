@@ -72,6 +72,9 @@ class TrainConfig:
     data: str = "synthetic"
     synthetic_seed_offset: int = 0         #: training seeds are offset + sample index (the benchmark uses 10**6+)
     synthetic_frames: int = 120            #: trajectory length a sample's views are drawn from
+    #: Share of synthetic sequences sampled like the node's test-time keyframe buffer instead of the paper's
+    #: crawler (see SyntheticDatasetConfig.keyframe_share); synthetic data only.
+    keyframe_sample_share: float = 0.0
     pose_noise_rotation_deg: float = 0.0   #: noise on the *given* poses (what the pose net learns to fix)
     pose_noise_translation_m: float = 0.0
     gt_pose_input_prob: float = 0.4        #: warp the pose-net input with ground truth this often (else pass 1)
@@ -145,7 +148,8 @@ def build_dataset(config: TrainConfig) -> Dataset:
     if config.data == "synthetic":
         noise = synthetic.NoiseConfig(pose_rotation_deg=config.pose_noise_rotation_deg,
                                       pose_translation_m=config.pose_noise_translation_m)
-        data_config = datasets.SyntheticDatasetConfig(num_frames=config.synthetic_frames, sample=sample, noise=noise)
+        data_config = datasets.SyntheticDatasetConfig(num_frames=config.synthetic_frames, sample=sample, noise=noise,
+                                                      keyframe_share=config.keyframe_sample_share)
         sequences = max(1, config.steps * config.batch_size // data_config.samples_per_sequence + 1)
         if config.synthetic_seed_offset < 0 or config.synthetic_seed_offset + sequences > TRAINING_SEED_LIMIT:
             raise ValueError(f"synthetic_seed_offset {config.synthetic_seed_offset} + {sequences} sequences leaves the "
@@ -153,6 +157,8 @@ def build_dataset(config: TrainConfig) -> Dataset:
                              "held-out benchmark's and validation's")
         return datasets.SyntheticDataset(range(config.synthetic_seed_offset, config.synthetic_seed_offset + sequences),
                                          data_config)
+    if config.keyframe_sample_share:
+        raise ValueError("keyframe_sample_share applies to synthetic data only; scene folders use the crawler")
     roots = sorted(p for p in Path(config.data).iterdir() if (p / "poses.txt").exists())
     if not roots:
         raise FileNotFoundError(f"no scene folders with poses.txt under {config.data}")
