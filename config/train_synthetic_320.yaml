@@ -13,7 +13,17 @@
 # Its step-200 checkpoint was packaged in session 8. Session 9, stage 2g: from the stage-2f weights, 250 steps, 92 min:
 #   riav-train --config config/train_synthetic_320.yaml -s init_checkpoint=stage2f.pt -s synthetic_seed_offset=900000 \
 #       -s out_dir=runs/stage2g -s steps=250 -s max_minutes=92 -s 'lr_milestones=[0.6]'
-# Its step-220 checkpoint is the packaged weights. Next: -s synthetic_seed_offset=950000 (seeds must stay < 10**6).
+# Session 10: the packaged weights became the weight average (SWA) of stage 2g's six checkpoints after the lr drop
+# (steps 160-250), written with riav-average-checkpoints; this file now keeps that average as it trains
+# (average_start: out_dir/model_averaged.pt beside model.pt). Stage 2h, from those weights, 180 steps, 60 min, half
+# the sequences sampled the way the node picks frames; worse on validation, not packaged:
+#   riav-train --config config/train_synthetic_320.yaml -s synthetic_seed_offset=950000 -s out_dir=runs/stage2h \
+#       -s steps=180 -s max_minutes=68 -s 'lr_milestones=[0.6]' -s keyframe_sample_share=0.5 -s checkpoint_every=10
+# Session 11, stage 2i: from the averaged weights at the low learning rate throughout, averaging every checkpoint:
+#   riav-train --config config/train_synthetic_320.yaml -s synthetic_seed_offset=970000 -s out_dir=runs/stage2i \
+#       -s steps=200 -s max_minutes=72 -s lr=4.0e-5 -s 'lr_milestones=[]' -s warmup_steps=5 -s average_start=0.0 \
+#       -s checkpoint_every=10
+# Seeds must stay < 10**6 (build_dataset refuses more).
 min_depth: 0.4
 max_depth: 10.0
 max_minutes: 90
@@ -42,6 +52,7 @@ clamp_prediction: true
 matching_weight: 0.2
 num_threads: 2
 checkpoint_every: 20
+average_start: 0.6               # SWA over the checkpoints after the learning-rate drop -> model_averaged.pt
 log_every: 5
 preview_every: 100
 init_checkpoint: riav_core/weights/riav_default.pt
