@@ -23,7 +23,8 @@
 #   riav-train --config config/train_synthetic_320.yaml -s synthetic_seed_offset=970000 -s out_dir=runs/stage2i \
 #       -s steps=200 -s max_minutes=72 -s lr=4.0e-5 -s 'lr_milestones=[]' -s warmup_steps=5 -s average_start=0.0 \
 #       -s checkpoint_every=10
-# Seeds must stay < 10**6 (build_dataset refuses more).
+# Worse on validation than its start, not packaged. Next: -s synthetic_seed_offset=980000. Seeds must stay < 10**6
+# (build_dataset refuses more).
 min_depth: 0.4
 max_depth: 10.0
 max_minutes: 90
