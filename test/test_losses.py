@@ -117,6 +117,62 @@ def test_a_few_training_steps_reduce_the_loss_on_a_fixed_batch(tmp_path):
                        trainer.model.state_dict()["depth.cnet.conv1.weight"])
 
 
+@pytest.mark.slow
+def test_gradient_accumulation_steps_on_the_mean_gradient_of_its_batches(tmp_path):
+    from riav_core.data.datasets import SampleConfig, SyntheticDataset, SyntheticDatasetConfig
+    from riav_core.train.trainer import TrainConfig, Trainer
+
+    data = SyntheticDataset([5], SyntheticDatasetConfig(num_frames=60, samples_per_sequence=2,
+                                                        sample=SampleConfig(height=64, width=64)))
+    first, second = ({k: v[None] for k, v in data[i].items()} for i in (0, 1))
+    config = TrainConfig(variant="full", height=64, width=64, iters=2, steps=10, out_dir=str(tmp_path),
+                         color_augment=False, scale_augment=False, preview_every=0, checkpoint_every=1000,
+                         resume=False, gt_pose_input_prob=1.0, grad_clip=1e9, grad_accumulation=2)
+    torch.manual_seed(0)
+    trainer = Trainer(config, dataset=data)
+    start = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+
+    def gradients_after(batch) -> dict[str, torch.Tensor]:
+        trainer.model.load_state_dict(start)
+        row = trainer.train_step(batch)
+        assert math.isfinite(row["loss"]) and "skipped_nonfinite" not in row
+        return {n: p.grad.clone() for n, p in trainer.model.named_parameters() if p.grad is not None}
+
+    accumulated = gradients_after([first, second])
+    alone = [gradients_after(first), gradients_after(second)]
+    assert trainer.step == 3                                  # one optimiser step per call, whatever its batches
+    names = sorted(accumulated)
+    assert names == sorted(alone[0]) and len(names) > 100
+    flat = lambda grads: torch.cat([grads[n].flatten() for n in names])
+    mean, one, other = flat(accumulated), flat(alone[0]), flat(alone[1])
+    assert (one - other).norm() > 0.1 * one.norm()           # the two batches pull differently...
+    assert (mean - (one + other) / 2).norm() < 1e-4 * mean.norm()   # ...and the step follows their mean
+
+
+def test_the_run_loop_feeds_grad_accumulation_batches_to_each_step(tmp_path):
+    from riav_core.data.datasets import SampleConfig, SyntheticDataset, SyntheticDatasetConfig
+    from riav_core.train.trainer import TrainConfig, Trainer, build_dataset
+
+    with pytest.raises(ValueError, match="grad_accumulation"):
+        TrainConfig(grad_accumulation=0)
+    small = TrainConfig(steps=10, grad_accumulation=4)                  # 40 samples at 8 per sequence
+    assert len(build_dataset(small).seeds) == 6
+    data = SyntheticDataset([6], SyntheticDatasetConfig(num_frames=60, samples_per_sequence=4,
+                                                        sample=SampleConfig(height=64, width=64)))
+    config = TrainConfig(objective="matching", height=64, width=64, steps=2, out_dir=str(tmp_path), preview_every=0,
+                         checkpoint_every=1000, resume=False, log_every=1, grad_accumulation=3)
+    trainer = Trainer(config, dataset=data)
+    step, sizes = trainer.train_step, []
+
+    def recording_step(batches):
+        sizes.append(len(batches))
+        return step(batches)
+
+    trainer.train_step = recording_step
+    trainer.run()
+    assert trainer.step == 2 and sizes == [3, 3]
+
+
 def test_clamped_predictions_still_receive_gradient():
     gt = torch.full((1, 1, 2, 2), 2.0)
     pred = torch.full((1, 1, 2, 2), 0.001, requires_grad=True)

@@ -7,6 +7,7 @@ checkpoint, float16), `log.csv`, `previews/step_XXXXXX.png`, and with `average_s
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import dataclasses
@@ -16,6 +17,7 @@ import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Mapping, Sequence
 from typing import Any, Iterator
 
 import numpy as np
@@ -57,6 +59,9 @@ class TrainConfig:
     width: int = 160
     num_views: int = 3                     #: reference + sources per sample
     batch_size: int = 1
+    #: Batches whose gradients one optimiser step averages (effective batch = batch_size × this); `steps`
+    #: counts optimiser steps. Why: a CPU or a small GPU holds one 320x256 sample, and batch-1 steps wander.
+    grad_accumulation: int = 1
     iters: int = 4                         #: GRU iterations per depth pass during training
     steps: int = 4000
     lr: float = 1e-4
@@ -122,6 +127,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if self.grad_accumulation < 1:
+            raise ValueError(f"grad_accumulation is a number of batches (>= 1), got {self.grad_accumulation}")
         if self.average_start is not None and not 0.0 <= self.average_start <= 1.0:
             raise ValueError(f"average_start is a fraction of the run (0-1) or None, got {self.average_start}")
 
@@ -150,7 +157,8 @@ def build_dataset(config: TrainConfig) -> Dataset:
                                       pose_translation_m=config.pose_noise_translation_m)
         data_config = datasets.SyntheticDatasetConfig(num_frames=config.synthetic_frames, sample=sample, noise=noise,
                                                       keyframe_share=config.keyframe_sample_share)
-        sequences = max(1, config.steps * config.batch_size // data_config.samples_per_sequence + 1)
+        samples = config.steps * config.batch_size * config.grad_accumulation
+        sequences = max(1, samples // data_config.samples_per_sequence + 1)
         if config.synthetic_seed_offset < 0 or config.synthetic_seed_offset + sequences > TRAINING_SEED_LIMIT:
             raise ValueError(f"synthetic_seed_offset {config.synthetic_seed_offset} + {sequences} sequences leaves the "
                              f"training seeds [0, {TRAINING_SEED_LIMIT}); seeds from {TRAINING_SEED_LIMIT} on are the "
@@ -283,16 +291,37 @@ class Trainer:
         return True
 
     # ---------------------------------------------------------------------------------------------------------
-    def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def train_step(self, batch: Mapping[str, torch.Tensor] | Sequence[Mapping[str, torch.Tensor]]) -> dict[str, float]:
+        """One optimiser step. Given a list of batches, their gradients are accumulated (the mean of their
+        losses) into one step, as one batch of all of them would give (up to BatchNorm's batch statistics)."""
+        batches = [batch] if isinstance(batch, Mapping) else list(batch)
+        if not batches:
+            raise ValueError("train_step needs at least one batch")
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(self.config, self.step)
+        self.optimizer.zero_grad(set_to_none=True)
+        rows = []
+        for index, one in enumerate(batches):
+            # DDP all-reduces gradients on every backward unless told not to: only the last one needs it.
+            last = index == len(batches) - 1
+            with self.net.no_sync() if self.distributed and not last else contextlib.nullcontext():
+                loss, row = self._loss(one)
+                (loss / len(batches)).backward()
+            rows.append(row)
+        row = {key: float(np.mean([r[key] for r in rows if key in r])) for key in rows[-1]}
+        row["grad_norm"] = float(self._optimise(row))
+        row["lr"] = self.optimizer.param_groups[0]["lr"]
+        return row
+
+    def _loss(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        """The training loss of one batch (augmented here) and its logged parts."""
         cfg = self.config
         batch = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in batch.items()}
         if cfg.scale_augment:
             batch = scale_augment(batch, (cfg.min_depth, cfg.max_depth))
         images = color_augment(batch["images"]) if cfg.color_augment else batch["images"]
-        for group in self.optimizer.param_groups:
-            group["lr"] = learning_rate(cfg, self.step)
         if cfg.objective == "matching":
-            return self._matching_step(batch, images)
+            return self._matching_loss(batch, images)
         pose_input_depth = None
         if self.model.config.use_pose_net and random.random() < cfg.gt_pose_input_prob:
             pose_input_depth = batch["depth"]
@@ -301,43 +330,37 @@ class Trainer:
             out = self.net(images, batch["intrinsics"], batch.get("cam_to_world_noisy", batch["cam_to_world"]), iters=cfg.iters,
                            depth_range=(cfg.min_depth, cfg.max_depth), pose_input_depth=pose_input_depth)
         loss, parts = total_loss(out, batch, (cfg.min_depth, cfg.max_depth), cfg.iters, self.loss_config)
-        grad_norm = self._optimise(loss, parts)
         final = out["depth"].detach()
         gt = batch["depth"]
         valid = (gt >= cfg.min_depth) & (gt <= cfg.max_depth)
         abs_rel = ((final - gt).abs() / gt.clamp(min=1e-6))[valid].mean().item() if valid.any() else float("nan")
         self._last = (batch, final)
-        return {"loss": float(loss.detach()), **parts, "grad_norm": float(grad_norm), "abs_rel": abs_rel,
-                "lr": self.optimizer.param_groups[0]["lr"]}
+        return loss, {"loss": float(loss.detach()), **parts, "abs_rel": abs_rel}
 
     @property
     def _amp_dtype(self) -> torch.dtype | None:
         return {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.config.amp)
 
-    def _optimise(self, loss: torch.Tensor, parts: dict[str, float]) -> torch.Tensor:
-        """Backward, clip, step (skipped on a non-finite gradient, which `parts` records)."""
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+    def _optimise(self, row: dict[str, float]) -> torch.Tensor:
+        """Clip the accumulated gradient and step (skipped on a non-finite gradient, which `row` records)."""
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
         if torch.isfinite(grad_norm):
             self.optimizer.step()
         else:
-            parts["skipped_nonfinite"] = 1.0
+            row["skipped_nonfinite"] = 1.0
         self.step += 1
         return grad_norm
 
-    def _matching_step(self, batch: dict[str, torch.Tensor], images: torch.Tensor) -> dict[str, float]:
-        """One step of matching pre-training, with the true poses (the pose net is not part of it)."""
+    def _matching_loss(self, batch: dict[str, torch.Tensor], images: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """Matching pre-training's loss on one batch, with the true poses (the pose net is not part of it)."""
         cfg = self.config
         amp_dtype = self._amp_dtype
         with torch.autocast(self.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
             volume, bins = self.net(images, batch["intrinsics"], batch["cam_to_world"], (cfg.min_depth, cfg.max_depth))
         loss, parts = matching_loss(volume, batch["depth"], bins)
-        grad_norm = self._optimise(loss, parts)
         winner = bins[volume.detach().argmax(1, keepdim=True)]                 # winner-take-all depth at 1/4
         self._last = (batch, torch.nn.functional.interpolate(winner, size=batch["depth"].shape[-2:], mode="nearest"))
-        return {"loss": float(loss.detach()), "matching": float(loss.detach()), **parts,
-                "grad_norm": float(grad_norm), "lr": self.optimizer.param_groups[0]["lr"]}
+        return loss, {"loss": float(loss.detach()), "matching": float(loss.detach()), **parts}
 
     def run(self) -> list[dict[str, float]]:
         cfg = self.config
@@ -353,7 +376,7 @@ class Trainer:
         try:
             while self.step < cfg.steps and not self.stop_requested:
                 tick = time.monotonic()
-                row = self.train_step(next(batches))
+                row = self.train_step([next(batches) for _ in range(cfg.grad_accumulation)])
                 row["seconds"] = time.monotonic() - tick
                 row["step"] = self.step
                 window.append(row)
