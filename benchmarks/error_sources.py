@@ -2,6 +2,7 @@
 
     python benchmarks/error_sources.py                                  # packaged weights, 80 validation predictions
     python benchmarks/error_sources.py --checkpoint runs/x/model.pt --max-predictions 40 --iters 12
+    python benchmarks/error_sources.py --size 320x256 --sequences 16 --baseline-band 0,0.08 --max-predictions 48
 
 Scored on *validation* scenes (seeds 10^6+100 ..., neither training nor benchmark), so that choosing what to
 train next does not tune to the benchmark. Rows, from the matching to the output:
@@ -14,6 +15,9 @@ train next does not tune to the benchmark. Rows, from the matching to the output
 - final, per-frame median scaled: the final depth times median(GT / prediction) of its frame, i.e. the error
   that is left once each frame's overall scale is right. A large gap to "final" means a per-frame scale error
   (in session 6 this traced back to training with 1 cm of per-frame pose noise on ~10 cm baselines).
+
+``--baseline-band LO,HI`` keeps only predictions whose largest baseline (m) is in [LO, HI): the unfiltered
+validation scenes have few below 8 cm (~19 %, the benchmark ~27 %), too few to compare checkpoints there.
 
 Below the table: the spread of the per-frame scale median(prediction / GT), and abs-rel on depth edges (a GT
 depth jump above 10 % within 2 px) against the rest.
@@ -49,6 +53,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--sequences", type=int, default=4)
     p.add_argument("--size", default="160x128", help="WIDTHxHEIGHT")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--baseline-band", default=None, metavar="LO,HI",
+                   help="keep predictions whose largest baseline (m) is in [LO, HI), e.g. 0,0.08")
     return p.parse_args(argv)
 
 
@@ -84,8 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
     width, height = (int(v) for v in args.size.lower().split("x"))
+    band = tuple(float(v) for v in args.baseline_band.split(",")) if args.baseline_band else None
     config = bm.BenchmarkConfig(num_sequences=args.sequences, first_seed=VALIDATION_FIRST_SEED, height=height,
-                                width=width, max_predictions=args.max_predictions)
+                                width=width, max_predictions=args.max_predictions, baseline_band_m=band)
     frames = bm.build_benchmark(config, bm.DEFAULT_CACHE_DIR)
     model = load_model(args.checkpoint).eval()
     scoring = frames.metrics_config
@@ -109,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
             flat_errors.append(float(relative[valid & ~edges].mean()))
 
     print(f"{args.checkpoint or 'packaged weights'}: {len(frames)} validation predictions "
-          f"(seeds {config.seeds[0]}..{config.seeds[-1]}), {width}x{height}, {args.iters} iterations\n")
+          f"(seeds {config.seeds[0]}..{config.seeds[-1]}), {width}x{height}, {args.iters} iterations"
+          f"{f', baselines {band[0]:g}-{band[1]:g} m' if band else ''}\n")
     print(f"| {'depth':32s} | abs-rel | rmse-log | δ<1.25 | δ<1.25² |")
     print(f"|{'-' * 34}|---------|----------|--------|---------|")
     for row in ROWS:

@@ -117,6 +117,27 @@ def test_largest_baseline_is_the_farthest_measurement_camera():
     assert bm.largest_baseline(poses[:, :1]) == 0.0
 
 
+def test_baseline_band_keeps_exactly_the_predictions_in_it(tiny):
+    """The filtered set is the full one minus the predictions outside [lo, hi), in the same order."""
+    band = (0.0, 0.08)
+    filtered = bm.build_benchmark(dataclasses.replace(TINY, baseline_band_m=band))
+    kept_total = 0
+    for seed, full, part in zip(TINY.seeds, tiny.sequences, filtered.sequences, strict=True):
+        _, poses = synthetic.sequence_poses(seed, TINY.num_frames, TINY.fps)
+        poses = poses.double().numpy()
+        baselines = [max(keyframes.pose_distance(poses[r], poses[m])[2] for m in meas) for r, meas in full.predictions]
+        assert part.predictions == [p for p, b in zip(full.predictions, baselines) if band[0] <= b < band[1]]
+        kept_total += len(part.predictions)
+    assert 0 < kept_total < len(tiny)       # the band is neither empty nor everything on these sequences
+    for sample in filtered:
+        assert bm.largest_baseline(sample.cam_to_world) < band[1]   # given = true poses here
+    # An unfiltered config keeps its old cache key; a band makes a new one; a reversed band is refused.
+    assert dataclasses.replace(TINY, baseline_band_m=None).frames_key() == TINY.frames_key()
+    assert dataclasses.replace(TINY, baseline_band_m=band).frames_key() != TINY.frames_key()
+    with pytest.raises(ValueError, match="baseline_band_m"):
+        bm.BenchmarkConfig(baseline_band_m=(0.08, 0.03))
+
+
 def test_metrics_by_baseline_bands_and_means():
     def row(baseline, abs_rel, a1):
         return {"baseline_m": baseline, "metrics": dict.fromkeys(bm.METRIC_NAMES, 0.0) | {"abs_rel": abs_rel, "a1": a1}}

@@ -67,6 +67,9 @@ class BenchmarkConfig:
     image_noise_std: float = 0.0  # additive pixel noise (images in [0, 1])
     iters: int = 12  # GRU iterations the learned model is evaluated with (not part of the frames)
     max_predictions: int | None = None  # cap, taken round-robin over sequences
+    #: Keep only predictions whose largest true baseline (m) lies in [lo, hi), before the cap: a validation set
+    #: that samples the rare little-parallax predictions densely enough to tell two checkpoints apart there.
+    baseline_band_m: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.first_seed < TRAINING_SEED_LIMIT:
@@ -78,6 +81,8 @@ class BenchmarkConfig:
             raise ValueError(f"max_predictions must be >= 1 or None, got {self.max_predictions}")
         if not 0 < self.depth_range[0] < self.depth_range[1]:
             raise ValueError(f"depth_range must satisfy 0 < min < max, got {self.depth_range}")
+        if self.baseline_band_m is not None and not 0 <= self.baseline_band_m[0] < self.baseline_band_m[1]:
+            raise ValueError(f"baseline_band_m must satisfy 0 <= lo < hi, got {self.baseline_band_m}")
 
     @property
     def seeds(self) -> tuple[int, ...]:
@@ -91,6 +96,8 @@ class BenchmarkConfig:
         """Hash of what changes the frames (the fields but `iters`, the renderer's and the keyframe buffer's source)."""
         fields = dataclasses.asdict(self)
         fields.pop("iters")
+        if fields["baseline_band_m"] is None:  # the unfiltered benchmark keeps the key (and cache) it always had
+            fields.pop("baseline_band_m")
         fields.update(version=CACHE_VERSION, renderer=renderer_fingerprint(), selection=selection_fingerprint())
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -214,6 +221,12 @@ def _render_sequence(config: BenchmarkConfig, seed: int, predictions: Selection)
                             K.float().cpu(), predictions)
 
 
+def _selection_baseline(cam_to_world: np.ndarray, reference: int, measurements: Sequence[int]) -> float:
+    """The largest camera-centre distance (m) from the reference to a measurement frame (true poses)."""
+    return max((keyframes.pose_distance(cam_to_world[reference], cam_to_world[m])[2] for m in measurements),
+               default=0.0)
+
+
 def build_benchmark(config: BenchmarkConfig = BenchmarkConfig(),
                     cache_dir: str | Path | None = None) -> SyntheticBenchmark:
     """Select and render the benchmark; with `cache_dir`, reuse (or write) `benchmark_<hash>.pt` there."""
@@ -228,7 +241,13 @@ def build_benchmark(config: BenchmarkConfig = BenchmarkConfig(),
     selections = []
     for seed in config.seeds:
         _, poses = synthetic.sequence_poses(seed, config.num_frames, config.fps)
-        selections.append(select_predictions(poses.double().cpu().numpy(), config.n_measurement_frames))
+        poses_np = poses.double().cpu().numpy()
+        selection = select_predictions(poses_np, config.n_measurement_frames)
+        if config.baseline_band_m is not None:
+            lo, hi = config.baseline_band_m
+            selection = [(ref, meas) for ref, meas in selection
+                         if lo <= _selection_baseline(poses_np, ref, meas) < hi]
+        selections.append(selection)
     selections = cap_round_robin(selections, config.max_predictions)
     sequences = [_render_sequence(config, seed, preds) for seed, preds in zip(config.seeds, selections)]
     if path is not None:
@@ -298,7 +317,7 @@ def largest_baseline(cam_to_world: Tensor) -> float:
     """[1,N,4,4] given poses, reference first -> the largest distance (m) from the reference's camera centre to a
     measurement frame's (the keyframe buffer's translation measure): how much parallax the prediction can use."""
     poses = cam_to_world[0].detach().double().cpu().numpy()
-    return max((keyframes.pose_distance(poses[0], pose)[2] for pose in poses[1:]), default=0.0)
+    return _selection_baseline(poses, 0, range(1, len(poses)))
 
 
 def metrics_by_baseline(rows: Sequence[dict], edges: Sequence[float] = BASELINE_BANDS_M) -> list[dict[str, Any]]:
