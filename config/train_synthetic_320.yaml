@@ -23,8 +23,12 @@
 #   riav-train --config config/train_synthetic_320.yaml -s synthetic_seed_offset=970000 -s out_dir=runs/stage2i \
 #       -s steps=200 -s max_minutes=72 -s lr=4.0e-5 -s 'lr_milestones=[]' -s warmup_steps=5 -s average_start=0.0 \
 #       -s checkpoint_every=10
-# Worse on validation than its start, not packaged. Next: -s synthetic_seed_offset=980000. Seeds must stay < 10**6
-# (build_dataset refuses more).
+# Worse on validation than its start, not packaged. Session 12, stage 2j: every sample chosen the way the node
+# chooses frames (72 min cap, 192 steps); worse on validation, not packaged:
+#   riav-train --config config/train_synthetic_320.yaml -s synthetic_seed_offset=980000 -s out_dir=runs/stage2j \
+#       -s steps=200 -s max_minutes=72 -s 'lr_milestones=[0.6]' -s keyframe_sample_share=1.0 -s checkpoint_every=10
+# Next: -s synthetic_seed_offset=990000 (200 steps use 26 sequences). Seeds must stay < 10**6 (build_dataset
+# refuses more).
 min_depth: 0.4
 max_depth: 10.0
 max_minutes: 90
