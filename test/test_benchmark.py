@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import sys
@@ -131,8 +132,12 @@ def test_baseline_band_keeps_exactly_the_predictions_in_it(tiny):
     assert 0 < kept_total < len(tiny)       # the band is neither empty nor everything on these sequences
     for sample in filtered:
         assert bm.largest_baseline(sample.cam_to_world) < band[1]   # given = true poses here
-    # An unfiltered config keeps its old cache key; a band makes a new one; a reversed band is refused.
-    assert dataclasses.replace(TINY, baseline_band_m=None).frames_key() == TINY.frames_key()
+    # An unfiltered config keeps the key it had before the field existed (so old caches stay valid); a band
+    # makes a new one; a reversed band is refused.
+    old_fields = {k: v for k, v in dataclasses.asdict(TINY).items() if k not in ("iters", "baseline_band_m")}
+    old_fields.update(version=bm.CACHE_VERSION, renderer=bm.renderer_fingerprint(),
+                      selection=bm.selection_fingerprint())
+    assert TINY.frames_key() == hashlib.sha256(json.dumps(old_fields, sort_keys=True).encode()).hexdigest()[:16]
     assert dataclasses.replace(TINY, baseline_band_m=band).frames_key() != TINY.frames_key()
     with pytest.raises(ValueError, match="baseline_band_m"):
         bm.BenchmarkConfig(baseline_band_m=(0.08, 0.03))
