@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -16,6 +17,9 @@ import numpy as np
 from sensor_msgs.msg import Image
 
 from riav_ros.bag import BagReader, BagWriter
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stamp import measurement_stamp  # noqa: E402
 
 H, W = 256, 320
 
@@ -50,6 +54,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     rgb, depth = _frames(args.frames)
     payload = sum(a.nbytes for a in rgb) + sum(a.nbytes for a in depth)
+    print(measurement_stamp())
     print(f"{args.frames} frames of rgb8 + 32FC1 {W}x{H}: {payload / 1e6:.1f} MB of pixels")
     print(f"{'compression':>11} | {'write MB/s':>10} {'pairs/s':>8} | {'file MB':>8} | {'read MB/s':>9} {'pairs/s':>8}")
     for comp in ("none", "lz4", "zstd"):

@@ -28,6 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from riav_core import build_model  # noqa: E402
 from riav_core.geometry import pose_from_axis_angle  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stamp import measurement_stamp  # noqa: E402
+
 # Authors' implementation, full / base at 320x256 on a 2-core AMD EPYC VM, torch 2.14.1, 2 threads (median of 3).
 OFFICIAL_SECONDS = {("full", 8): 8.8, ("full", 12): 10.9, ("full", 24): 15.3,
                     ("base", 8): 2.3, ("base", 12): 2.9, ("base", 24): 4.6}
@@ -160,6 +163,7 @@ def main() -> int:
                     continue
                 rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
                 print(f"  measured {variant} {iters} it {size}: {rows[-1]['seconds']:.2f} s", file=sys.stderr)
+    print(measurement_stamp(args.threads))
     print(f"device {args.device}, {args.threads} threads, torch {torch.__version__}, median of {args.repeats}\n")
     head = "| variant | iters | size | latency (s) | peak RSS (MB) |"
     sep = "|---|---|---|---|---|"

@@ -35,6 +35,9 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(20, 89)))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stamp import measurement_stamp  # noqa: E402
+
 
 def _summary(seconds: list[float]) -> str:
     ms = np.asarray(seconds) * 1e3
@@ -199,6 +202,7 @@ def main() -> None:
         for _ in range(args.warmup):
             bare_model()
         e2e, bare, diag, camera = node_latency(checkpoint, args, bare_model)
+    print(measurement_stamp())
     print(f"riav-depth-node latency: variant {args.variant}, inference {args.width}x{args.height}, "
           f"gru_iters {args.iters}, {1 + args.n_meas} views, camera {camera}, torch threads "
           f"{torch.get_num_threads()}, {os.cpu_count()} CPUs, torch {torch.__version__}")

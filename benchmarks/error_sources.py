@@ -39,6 +39,9 @@ from riav_core.depth_head import sample_bins  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.metrics import MetricsAccumulator  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stamp import measurement_stamp  # noqa: E402
+
 VALIDATION_FIRST_SEED = bm.TRAINING_SEED_LIMIT + 100
 ROWS = ("cost volume winner-take-all", "iteration 0 (soft-argmin)", "coarse index, last iteration",
         "fine plane at upsampled index", "final", "final, per-frame median scaled")
@@ -115,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         if (valid & ~edges).any():
             flat_errors.append(float(relative[valid & ~edges].mean()))
 
+    print(measurement_stamp())
     print(f"{args.checkpoint or 'packaged weights'}: {len(frames)} validation predictions "
           f"(seeds {config.seeds[0]}..{config.seeds[-1]}), {width}x{height}, {args.iters} iterations"
           f"{f', baselines {band[0]:g}-{band[1]:g} m' if band else ''}\n")
