@@ -19,6 +19,7 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
         ("share/" + PACKAGE + "/config", glob("config/*.yaml") + glob("config/*.xml")),
+        ("share/" + PACKAGE + "/config/train", glob("config/train/*.yaml")),
     ],
     python_requires=">=3.10",
     # torch is pinned in the setup command (`pip install torch==2.13.0` first) so pip never resolves a CUDA
@@ -53,7 +54,7 @@ setup(
             "riav-make-demo-bag = riav_ros.demo:make_demo_bag_main",
             "riav-demo = riav_ros.demo:main",
             "riav-train = riav_core.train.cli:main",
-            "riav-eval = riav_core.evaluation.cli:main",
+            "riav-eval = riav_ros.eval_cli:main",
             "riav-average-checkpoints = riav_core.train.averaging:main",
         ],
     },

@@ -219,7 +219,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(max(1, args.threads))
     if args.checkpoint is None and not DEFAULT_WEIGHTS.exists():
         print(f"riav-demo: no default weights are packaged yet ({DEFAULT_WEIGHTS} is missing).\n"
-              f"  Train them (see the README, riav-train --config config/train_synthetic.yaml) or pass a model:\n"
+              f"  Train them (docs/training.md) or pass a model:\n"
               f"  riav-demo --checkpoint PATH", file=sys.stderr)
         return 2
     if args.checkpoint is not None and not Path(args.checkpoint).is_file():

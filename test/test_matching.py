@@ -121,12 +121,20 @@ def test_total_loss_adds_the_weighted_matching_term_only_when_asked():
     assert weighted.item() == pytest.approx(0.5 * math.log(64), rel=1e-5)
 
 
-SHIPPED_TRAINING_CONFIGS = sorted(p.name for p in (Path(__file__).parents[1] / "config").glob("train_*.yaml"))
+TRAINING_CONFIG_DIR = Path(__file__).parents[1] / "config" / "train"
+SHIPPED_TRAINING_CONFIGS = sorted(p.name for p in TRAINING_CONFIG_DIR.glob("*.yaml"))
 
 
-def test_every_recipe_stage_is_shipped():
-    assert {"train_matching.yaml", "train_synthetic.yaml", "train_gpu.yaml", "train_matching_continue.yaml",
-            "train_synthetic_continue.yaml", "train_synthetic_range.yaml"} <= set(SHIPPED_TRAINING_CONFIGS)
+def test_every_recipe_stage_is_shipped_and_each_starts_from_the_previous_one():
+    import yaml
+
+    stages = ["1_matching.yaml", "2_whole_model.yaml", "3_matching_continue.yaml", "4_whole_model_continue.yaml",
+              "5_plane_range.yaml", "6_pose_noise.yaml", "7_finetune_320.yaml"]
+    assert set(stages) | {"gpu.yaml"} == set(SHIPPED_TRAINING_CONFIGS)
+    values = [yaml.safe_load((TRAINING_CONFIG_DIR / name).read_text()) for name in stages]
+    assert "init_checkpoint" not in values[0]
+    for previous, current in zip(values, values[1:]):
+        assert current["init_checkpoint"] == previous["out_dir"] + "/model.pt"
 
 
 @pytest.mark.parametrize("name", SHIPPED_TRAINING_CONFIGS)
@@ -136,7 +144,7 @@ def test_shipped_training_configs_parse_and_never_train_on_benchmark_seeds(name)
     from riav_core.evaluation.benchmark import TRAINING_SEED_LIMIT
     from riav_core.train.trainer import TrainConfig, build_dataset
 
-    values = yaml.safe_load((Path(__file__).parents[1] / "config" / name).read_text())
+    values = yaml.safe_load((TRAINING_CONFIG_DIR / name).read_text())
     config = TrainConfig.from_dict(values)
     assert config.steps > 0 and config.height % 32 == 0 and config.width % 32 == 0
     if "matching" in name:

@@ -1,6 +1,7 @@
-# Stage 1 of the default-weights recipe: matching pre-training of F-Net (riav_core/train/matching.py), the
-# stand-in for the ImageNet-initialised MnasNet the authors start from. Only F-Net, fusion and attention learn;
-# about 0.5 s per step on a 2-core CPU. Stage 2 (config/train_synthetic.yaml) starts from its model.pt.
+# Stage 1 of the recipe of the packaged weights: matching pre-training of F-Net, fusion and attention
+# (riav_core/train/matching.py: two-hot cross-entropy on the cost volume), the stand-in for the
+# ImageNet-initialised MnasNet the authors start from. About 0.5 s per step on a 2-core CPU.
+#   riav-train --config config/train/1_matching.yaml    # -> runs/recipe/1_matching/model.pt
 objective: matching
 variant: full
 height: 128
@@ -23,6 +24,6 @@ num_threads: 2
 checkpoint_every: 200
 log_every: 20
 preview_every: 400
-out_dir: runs/matching
+out_dir: runs/recipe/1_matching
 feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
 bn_recalibration_samples: 300     # exact BatchNorm statistics before the final checkpoint

@@ -1,10 +1,6 @@
-# Stage 2 of the default-weights recipe, sized for a 2-core CPU: the whole full-variant model with the authors'
-# objective, starting from stage 1 (config/train_matching.yaml: matching pre-training of F-Net, the stand-in for
-# the ImageNet weights the authors start from), plus a small matching term that keeps the features sharp while
-# the GRU learns to follow them. The authors' regime (ScanNet, 256x256, batch 32, 8 iterations, ~100k steps on
-# 4 GPUs) is in ARCHITECTURE_FACTS.md §7; on a GPU see config/train_gpu.yaml.
-#   riav-train --config config/train_matching.yaml      # stage 1 -> runs/matching/model.pt
-#   riav-train --config config/train_synthetic.yaml     # stage 2 -> runs/default_weights/model.pt
+# Stage 2: the whole full-variant model with the authors' objective, from stage 1, plus a small matching
+# term that keeps the features sharp while the GRU learns to follow them. ~2.7 s per step on a 2-core CPU.
+#   riav-train --config config/train/2_whole_model.yaml    # -> runs/recipe/2_whole_model/model.pt
 variant: full
 height: 128
 width: 160
@@ -32,7 +28,7 @@ num_threads: 2
 checkpoint_every: 100
 log_every: 10
 preview_every: 250
-init_checkpoint: runs/matching/model.pt
-out_dir: runs/default_weights
+init_checkpoint: runs/recipe/1_matching/model.pt
+out_dir: runs/recipe/2_whole_model
 feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
 bn_recalibration_samples: 300     # exact BatchNorm statistics before the final checkpoint

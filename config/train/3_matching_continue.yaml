@@ -1,10 +1,7 @@
-# Continuation of stage 1 (config/train_matching.yaml) from the packaged weights: more matching pre-training of
-# F-Net, fusion and attention on new scenes (seeds 600,000 +), batch 2 and a decaying learning rate (stage 1
-# of session 2 ran at a constant 5e-4). Why: on held-out frames the cost volume's winner-take-all depth was the
-# bottleneck (δ<1.25 0.44 at 1/4 resolution, while the final depth reached 0.59 and a quarter-resolution
-# ground truth upsampled reaches 0.97). Only F-Net/fusion/attention learn; the GRU weights pass through.
-#   riav-train --config config/train_matching_continue.yaml    # -> runs/matching_continue/model.pt
-#   riav-train --config config/train_synthetic_continue.yaml   # -> runs/synthetic_continue/model.pt
+# Stage 3: more matching pre-training from stage 2, on new scenes (seeds 600,000+), batch 2, a decaying learning
+# rate. Why: on held-out frames the cost volume's winner-take-all depth was the bottleneck (δ<1.25 0.44 at 1/4
+# resolution while the final depth reached 0.59). Only F-Net, fusion and attention learn; the GRU passes through.
+#   riav-train --config config/train/3_matching_continue.yaml    # -> runs/recipe/3_matching_continue/model.pt
 objective: matching
 variant: full
 height: 128
@@ -27,7 +24,7 @@ num_threads: 2
 checkpoint_every: 200
 log_every: 20
 preview_every: 700
-init_checkpoint: riav_core/weights/riav_default.pt   # the packaged weights as of commit f7fd305 (session 2) when this ran
-out_dir: runs/matching_continue
+init_checkpoint: runs/recipe/2_whole_model/model.pt
+out_dir: runs/recipe/3_matching_continue
 feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
 bn_recalibration_samples: 300     # exact BatchNorm statistics before the final checkpoint

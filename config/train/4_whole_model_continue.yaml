@@ -1,8 +1,7 @@
-# Continuation of stage 2 (config/train_synthetic.yaml): the whole model with the authors' objective plus the
-# matching term, on new scenes (seeds 100,000 +), starting from config/train_matching_continue.yaml's result,
-# so the GRU learns to follow the sharper cost volume. Same per-step cost as stage 2 (~2.7 s on 2 CPU cores).
-#   riav-train --config config/train_matching_continue.yaml    # -> runs/matching_continue/model.pt
-#   riav-train --config config/train_synthetic_continue.yaml   # -> runs/synthetic_continue/model.pt
+# Stage 4: the whole model again from stage 3, on new scenes (seeds 100,000+), so the GRU learns to follow the
+# sharper cost volume. The packaged lineage continues from this run's step-600 checkpoint (-s steps=600 stops
+# there; its later, low-learning-rate steps scored worse on validation).
+#   riav-train --config config/train/4_whole_model_continue.yaml    # -> runs/recipe/4_whole_model_continue/model.pt
 variant: full
 height: 128
 width: 160
@@ -30,7 +29,7 @@ num_threads: 2
 checkpoint_every: 100
 log_every: 10
 preview_every: 500
-init_checkpoint: runs/matching_continue/model.pt
-out_dir: runs/synthetic_continue
+init_checkpoint: runs/recipe/3_matching_continue/model.pt
+out_dir: runs/recipe/4_whole_model_continue
 feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
 bn_recalibration_samples: 300     # exact BatchNorm statistics before the final checkpoint

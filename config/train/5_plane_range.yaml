@@ -1,9 +1,8 @@
-# Stage 2c: the whole model again, from the packaged stage-2b weights, with the inverse-depth planes spread over
-# 0.4-10 m instead of the ScanNet range 0.25-20 m. The procedural rooms are at most 8 x 7 x 3.2 m: on the held-out
-# benchmark frames the 0.1 % / 99.9 % depth quantiles are 0.59 / 6.9 m, a span where 0.25-20 m leaves only ~25 of
-# the 64 planes; 0.4-10 m gives ~40, so a plane step is 1.6x finer in depth where the scenes are.
-# Running statistics are kept (no re-measurement).
-#   riav-train --config config/train_synthetic_range.yaml    # -> runs/synthetic_range/model.pt
+# Stage 5: the whole model with the inverse-depth planes over 0.4-10 m instead of the ScanNet 0.25-20 m. The
+# procedural rooms are at most 8 x 7 x 3.2 m (0.1 % / 99.9 % depth quantiles 0.59 / 6.9 m): 0.25-20 m leaves ~25
+# of the 64 planes there, 0.4-10 m ~40, so a plane step is 1.6x finer where the scenes are. Running BatchNorm
+# statistics are kept (re-measuring them scored worse after stage 4).
+#   riav-train --config config/train/5_plane_range.yaml    # -> runs/recipe/5_plane_range/model.pt
 min_depth: 0.4
 max_depth: 10.0
 max_minutes: 95
@@ -34,7 +33,7 @@ num_threads: 2
 checkpoint_every: 100
 log_every: 10
 preview_every: 500
-init_checkpoint: riav_core/weights/riav_default.pt
-out_dir: runs/synthetic_range
+init_checkpoint: runs/recipe/4_whole_model_continue/model.pt
+out_dir: runs/recipe/5_plane_range
 feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
-bn_recalibration_samples: 0       # stage 2b: the re-measured final checkpoint scored worse; keep the running statistics
+bn_recalibration_samples: 0       # re-measuring scored worse after stage 4: keep the running statistics

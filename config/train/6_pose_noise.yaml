@@ -1,12 +1,8 @@
-# Stage 2d: the whole model again, from the packaged stage-2c weights, with realistic (1 mm, 0.05 deg) instead of
-# 1 cm / 0.3 deg per-frame pose noise on the given poses.
-# Why: the training samples' baselines are ~10 cm, so 1 cm of independent noise per axis and frame changes the
-# given baseline by ~15 % per sample (measured: the stage-2c model's median depth/GT ratio on training samples
-# spreads 0.63-1.37 with the noisy poses, 0.68-1.04 with the true ones) while the supervision is the exact depth.
-# The cost volume is then often right and the label says otherwise, which teaches the network to distrust
-# matching. Relative poses from SLAM/VO between neighbouring keyframes err by millimetres, not centimetres.
-# Planes stay at 0.4-10 m (stage 2c); scenes are drawn from seeds no earlier stage used (400,000+).
-#   riav-train --config config/train_synthetic_clean.yaml    # -> runs/synthetic_clean/model.pt
+# Stage 6: realistic (1 mm, 0.05 deg) instead of 1 cm / 0.3 deg per-frame noise on the given poses.
+# Why: training baselines are ~10 cm, so 1 cm of independent noise per axis and frame changes the given baseline
+# by ~15 % while the supervision is the exact depth: the label contradicts a correct cost volume and teaches the
+# network to distrust matching. SLAM/VO poses between neighbouring keyframes err by millimetres.
+#   riav-train --config config/train/6_pose_noise.yaml    # -> runs/recipe/6_pose_noise/model.pt
 min_depth: 0.4
 max_depth: 10.0
 max_minutes: 100
@@ -16,7 +12,7 @@ width: 160
 num_views: 3
 batch_size: 1
 iters: 4
-steps: 1150                        # planned 1,600; cut at step 134 when steps took ~5 s (not 3.7 s), so the lr drop lands inside the session
+steps: 1150
 lr: 2.0e-4
 warmup_steps: 30
 lr_milestones: [0.85]
@@ -37,7 +33,7 @@ num_threads: 2
 checkpoint_every: 100
 log_every: 10
 preview_every: 500
-init_checkpoint: riav_core/weights/riav_default.pt
-out_dir: runs/synthetic_clean
+init_checkpoint: runs/recipe/5_plane_range/model.pt
+out_dir: runs/recipe/6_pose_noise
 feature_bn_momentum: 0.01          # MnasNet keeps 0.0003, right only for ImageNet weights (riav_core/train/batchnorm.py)
-bn_recalibration_samples: 0       # stage 2b: the re-measured final checkpoint scored worse; keep the running statistics
+bn_recalibration_samples: 0       # re-measuring scored worse after stage 4: keep the running statistics

@@ -1,7 +1,8 @@
-# One lent-GPU session (about 10 minutes of device time): continue from the packaged default weights at a
-# larger resolution and batch. Run with scripts/train_on_device.sh, which writes the new checkpoint to $OUT.
+# The GPU continuation: from the packaged weights at 256x320, batch 8, 8 GRU iterations, bf16, with weight
+# averaging after the first lr drop. scripts/train_on_device.sh runs it (about 10 minutes on one GPU) and writes
+# model.pt and model_averaged.pt to $OUT; score both on the validation scenes (benchmarks/error_sources.py).
 variant: full
-min_depth: 0.4                     # the packaged weights' planes (stage 2c); 0.25-20 m would undo that retraining
+min_depth: 0.4                     # the packaged weights' planes (stage 5); 0.25-20 m would undo that retraining
 max_depth: 10.0
 height: 256
 width: 320
@@ -13,8 +14,8 @@ lr: 1.0e-4
 warmup_steps: 50
 lr_milestones: [0.7, 0.9]
 data: synthetic
-synthetic_seed_offset: 300000      # scenes no CPU stage saw (2c: 200,000+, 2d: 400,000+), disjoint from the benchmark's 10**6+
-pose_noise_rotation_deg: 0.05      # as stage 2d: 1 cm per frame on ~10 cm baselines taught a per-frame scale error
+synthetic_seed_offset: 300000      # scenes no CPU stage saw, disjoint from the benchmark's 10**6+
+pose_noise_rotation_deg: 0.05      # as stage 6: 1 cm per frame on ~10 cm baselines taught a per-frame scale error
 pose_noise_translation_m: 0.001
 clamp_prediction: true
 matching_weight: 0.2
