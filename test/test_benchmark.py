@@ -240,14 +240,21 @@ def test_cli_sweeps_the_checkpoints_planes_for_both_methods(tmp_path, capsys):
 
 def test_cli_bag_delegates_to_the_replay(tiny_checkpoint, tmp_path, capsys, monkeypatch):
     demo = pytest.importorskip("riav_ros.demo")
+    from riav_ros import eval_cli
+
     bag = demo.make_demo_bag(tmp_path / "demo.mcap", frames=4, width=96, height=64, fps=5.0).path
     args = ["--bag", str(bag), "--gt-topic", demo.DEMO_TOPICS.gt_depth, "--checkpoint", str(tiny_checkpoint),
             "--size", "96x64", "--iters", "1", "--quiet", "--json", str(tmp_path / "bag.json")]
-    assert cli.main(args) == 0
+    assert eval_cli.main(args) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 3 and lines[2].startswith("| model |")
     report = json.loads((tmp_path / "bag.json").read_text())["model"]
     assert report["overall"]["predictions"] >= 1 and report["setup"]["params"]["gru_iters"] == 1
     monkeypatch.setitem(sys.modules, "riav_ros.replay", None)  # as if the ROS layer were not installed
     with pytest.raises(SystemExit, match="riav_ros.replay"):
-        cli.main(args)
+        eval_cli.main(args)
+
+
+def test_the_ros_free_cli_has_no_bag_source():
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["--bag", "x.mcap"])

@@ -1,24 +1,22 @@
 """`riav-eval`: score the learned model and the plane-sweep baseline on the same frames, print one table.
 
-    riav-eval [--checkpoint PATH] [--benchmark synthetic | --data FOLDER | --bag BAG --gt-topic TOPIC]
+    riav-eval [--checkpoint PATH] [--benchmark synthetic | --data FOLDER]
               [--iters 12] [--size 320x256] [--max-predictions N] [--methods model,plane_sweep] [--json out.json]
 
 stdout gets only the markdown table (method x metrics, median seconds per prediction, number of scored
-predictions, relative abs-rel gain over the plane sweep); progress goes to stderr. `--bag` delegates to the
-ROS layer's bag replay (`riav_ros.replay.replay` with its ground-truth evaluation), imported only then.
+predictions, relative abs-rel gain over the plane sweep); progress goes to stderr. The installed `riav-eval`
+is `riav_ros.eval_cli`, which adds `--bag` (a recorded bag through the node's replay) on top of this module.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import json
 import math
 import sys
-import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
@@ -30,17 +28,13 @@ from riav_core.evaluation.benchmark import (
 from riav_core.evaluation.metrics import METRIC_NAMES
 
 METHODS = ("model", "plane_sweep")
-FALLBACK_WEIGHTS = Path(__file__).resolve().parents[2] / "runs" / "default_weights" / "model.pt"
 HEADERS = {"abs_rel": "abs-rel", "abs": "abs", "sq_rel": "sq-rel", "rmse": "rmse", "rmse_log": "rmse-log",
            "a1": "δ<1.25", "a2": "δ<1.25²", "a3": "δ<1.25³"}
 
 
 def default_checkpoint() -> Path | None:
-    """The packaged default weights, else the training run's output while they are being trained."""
-    for path in (DEFAULT_WEIGHTS, FALLBACK_WEIGHTS):
-        if path.exists():
-            return path
-    return None
+    """The packaged default weights, or None if the installation has none."""
+    return DEFAULT_WEIGHTS if DEFAULT_WEIGHTS.exists() else None
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -71,20 +65,19 @@ def parse_pose_noise(text: str) -> tuple[float, float]:
     return rotation, translation
 
 
-def build_parser() -> argparse.ArgumentParser:
+#: Adds further mutually exclusive evaluation sources (the ROS layer's --bag) to the parser and its group.
+SourceHook = Callable[[argparse.ArgumentParser, Any], None]
+
+
+def build_parser(add_sources: SourceHook | None = None) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="riav-eval", description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", type=Path, help="model weights (default: packaged weights, else "
-                                                   "runs/default_weights/model.pt)")
+    p.add_argument("--checkpoint", type=Path, help="model weights (default: the packaged weights)")
     source = p.add_mutually_exclusive_group()
     source.add_argument("--benchmark", choices=["synthetic"], default="synthetic",
                         help="the held-out synthetic benchmark (default)")
     source.add_argument("--data", type=Path, help="a DeepVideoMVS-layout scene folder, or a folder of them")
-    source.add_argument("--bag", type=Path, help="an MCAP bag with ground-truth depth (needs riav_ros.replay)")
-    p.add_argument("--gt-topic", help="ground-truth depth topic of --bag")
-    p.add_argument("--image-topic", help="image topic of --bag (default: riav-replay's)")
-    p.add_argument("--camera-info-topic", help="camera_info topic of --bag (default: riav-replay's)")
-    p.add_argument("--pose-topic", help="pose topic of --bag (default: riav-replay's)")
-    p.add_argument("--bag-output", type=Path, help="keep the replayed depth bag here (default: a temporary file)")
+    if add_sources is not None:
+        add_sources(p, source)
     p.add_argument("--iters", type=int, default=12, help="GRU iterations per depth pass (default 12)")
     p.add_argument("--size", type=parse_size, default=(320, 256), help="WIDTHxHEIGHT (default 320x256)")
     p.add_argument("--max-predictions", type=int, help="cap, taken round-robin over sequences/scenes")
@@ -107,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _log(args: argparse.Namespace, message: str) -> None:
+def log_progress(args: argparse.Namespace, message: str) -> None:
     if not args.quiet:
         print(message, file=sys.stderr, flush=True)
 
@@ -124,13 +117,13 @@ def _eval_set(args: argparse.Namespace) -> tuple[EvalSet, dict[str, Any]]:
                              iters=args.iters, max_predictions=args.max_predictions)
     start = time.perf_counter()
     benchmark = build_benchmark(config, None if args.no_cache else args.cache_dir)
-    _log(args, f"riav-eval: synthetic benchmark, seeds {config.seeds[0]}..{config.seeds[-1]}, "
+    log_progress(args, f"riav-eval: synthetic benchmark, seeds {config.seeds[0]}..{config.seeds[-1]}, "
                f"{len(benchmark)} predictions at {width}x{height} ({time.perf_counter() - start:.1f} s to prepare)")
     return benchmark, {"benchmark": "synthetic", **dataclasses.asdict(config), "renderer": renderer_fingerprint(),
                        "selection": selection_fingerprint()}
 
 
-def _device(name: str) -> torch.device:
+def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
@@ -139,9 +132,9 @@ def _device(name: str) -> torch.device:
 def _load(args: argparse.Namespace, device: torch.device) -> tuple[torch.nn.Module, Path]:
     path = args.checkpoint or default_checkpoint()
     if path is None:
-        raise SystemExit("riav-eval: no model weights found (packaged or runs/default_weights/model.pt); "
-                         "pass --checkpoint PATH or use --methods plane_sweep")
-    _log(args, f"riav-eval: model {path}")
+        raise SystemExit("riav-eval: no packaged model weights found; pass --checkpoint PATH or use "
+                         "--methods plane_sweep")
+    log_progress(args, f"riav-eval: model {path}")
     return load_model(path, device=device), path
 
 
@@ -163,14 +156,14 @@ def _plane_range(args: argparse.Namespace, model: torch.nn.Module | None) -> tup
 
 def evaluate(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     """Per method: overall metrics, latency stats and per-prediction rows, on the chosen evaluation set."""
-    device = _device(args.device)
+    device = resolve_device(args.device)
     model, checkpoint = _load(args, device) if "model" in args.methods else (None, None)
     eval_set, setup = _eval_set(args)
     setup = dict(setup, checkpoint=None if checkpoint is None else str(checkpoint), device=str(device))
     plane_range = _plane_range(args, model)
     setup["plane_range"] = list(plane_range)
     planes = args.planes or (model.config.num_bins if model is not None else 64)
-    _log(args, f"riav-eval: planes {plane_range[0]:g}-{plane_range[1]:g} m; ground truth scored over "
+    log_progress(args, f"riav-eval: planes {plane_range[0]:g}-{plane_range[1]:g} m; ground truth scored over "
                f"{eval_set.metrics_config.min_depth:g}-{eval_set.metrics_config.max_depth:g} m")
     methods = {
         "model": lambda: model_method(model, args.iters, plane_range),
@@ -183,59 +176,12 @@ def evaluate(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
 
         def progress(done: int, total: int, name: str = name) -> None:
             if done % step == 0 or done == total:
-                _log(args, f"  {name}: {done}/{total} ({time.perf_counter() - start:.0f} s)")
+                log_progress(args, f"  {name}: {done}/{total} ({time.perf_counter() - start:.0f} s)")
 
         rows, overall, latency = evaluate_method(methods[name](), eval_set, progress=progress)
         results[name] = {"overall": overall, "latency": latency, "by_baseline": metrics_by_baseline(rows),
                          "rows": rows, "setup": setup, "wall_s": time.perf_counter() - start}
     return results
-
-
-def evaluate_bag(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
-    """Delegate to riav_ros.replay (the node's own pipeline and its bag metrics); nothing is re-implemented.
-
-    The latency column is the replay's model time per prediction (comparable with the synthetic rows, which
-    time the model call alone); the replay's full per-prediction latency is in the JSON.
-    """
-    if not args.gt_topic:
-        raise SystemExit("riav-eval: --bag needs --gt-topic (the ground-truth depth topic)")
-    try:
-        replay_module = importlib.import_module("riav_ros.replay")
-    except ImportError as exc:
-        raise SystemExit(f"riav-eval: --bag needs riav_ros.replay (the ROS layer's bag replay), which cannot be "
-                         f"imported here: {exc}") from None
-    width, height = args.size
-    values: dict[str, Any] = {"gru_iters": args.iters, "inference_width": width, "inference_height": height,
-                              "device": str(_device(args.device))}
-    checkpoint = args.checkpoint or default_checkpoint()
-    if checkpoint is not None:
-        values["checkpoint"] = str(checkpoint)
-    named = {"image": args.image_topic, "camera_info": args.camera_info_topic, "pose": args.pose_topic}
-    topics = dataclasses.replace(replay_module.ReplayTopics(), gt_depth=args.gt_topic,
-                                 **{k: v for k, v in named.items() if v})
-    if args.max_predictions is not None:
-        _log(args, "riav-eval: --max-predictions does not apply to --bag (riav-replay --max-frames does)")
-    start = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="riav-eval-") as tmp:
-        output = args.bag_output or Path(tmp) / "replay.mcap"
-        try:
-            params = replay_module.make_params(overrides=values)
-            summary = replay_module.replay(args.bag, output, topics=topics, params=params,
-                                           progress=None if args.quiet else sys.stderr)
-        except (RuntimeError, ValueError, OSError) as err:  # ReplayError, ParamError, BagError, missing files
-            raise SystemExit(f"riav-eval: bag replay failed: {err}") from None
-    evaluation = summary.evaluation
-    if evaluation is None:
-        raise SystemExit("riav-eval: the replay scored nothing (no ground-truth evaluation in its summary)")
-    scored = evaluation.scored
-    overall = dict(evaluation.overall, predictions=scored, skipped=len(evaluation.frames) - scored)
-    model_median_ms, model_p95_ms = summary.model_median_p95_ms
-    latency = {"median_s": model_median_ms / 1000.0, "p95_s": model_p95_ms / 1000.0,
-               "total_s": sum(summary.model_ms) / 1000.0, "count": len(summary.model_ms),
-               "pipeline_median_s": summary.latency_median_p95_ms[0] / 1000.0}
-    return {"model": {"overall": overall, "latency": latency, "rows": evaluation.to_json()["per_prediction"],
-                      "wall_s": time.perf_counter() - start,
-                      "setup": {"bag": str(args.bag), "topics": dataclasses.asdict(topics), "params": values}}}
 
 
 def _cell(value: Any, digits: int = 4) -> str:
@@ -273,11 +219,24 @@ def format_baseline_table(results: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+#: Evaluates another source when its argument was given; returns None to fall through to `evaluate`.
+SourceEvaluator = Callable[[argparse.Namespace], "dict[str, dict[str, Any]] | None"]
+
+
+def main(argv: list[str] | None = None, *, add_sources: SourceHook | None = None,
+         evaluate_source: SourceEvaluator | None = None) -> int:
+    args = build_parser(add_sources).parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    results = evaluate_bag(args) if args.bag is not None else evaluate(args)
+    results = evaluate_source(args) if evaluate_source is not None else None
+    if results is None:
+        results = evaluate(args)
+    report(args, results)
+    return 0
+
+
+def report(args: argparse.Namespace, results: dict[str, dict[str, Any]]) -> None:
+    """The table on stdout, the per-baseline table below it, and the JSON file if asked for."""
     print(format_table(results), flush=True)
     by_baseline = format_baseline_table(results)
     if by_baseline:
@@ -285,8 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=1, default=str))
-        _log(args, f"riav-eval: wrote {args.json}")
-    return 0
+        log_progress(args, f"riav-eval: wrote {args.json}")
 
 
 if __name__ == "__main__":
