@@ -7,7 +7,7 @@
 Each configuration runs in its own subprocess so its peak RSS is its own. `--naive` also times, in the same
 process and on the same inputs, an emulation of the authors' execution order (the whole depth pass recomputed
 for the corrected poses, the full 256-plane softmax, the whole attention matrix) to show what the restructuring
-saves; the authors' own timings on this machine type (ARCHITECTURE_FACTS.md §10) are printed alongside.
+saves; the authors' own timings on this machine type (torch 2.14.1, recorded apart) are printed alongside.
 """
 from __future__ import annotations
 

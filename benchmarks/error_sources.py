@@ -14,7 +14,7 @@ train next does not tune to the benchmark. Rows, from the matching to the output
 - final: the model's output;
 - final, per-frame median scaled: the final depth times median(GT / prediction) of its frame, i.e. the error
   that is left once each frame's overall scale is right. A large gap to "final" means a per-frame scale error
-  (in session 6 this traced back to training with 1 cm of per-frame pose noise on ~10 cm baselines).
+  (for example from training with 1 cm of per-frame pose noise on ~10 cm baselines).
 
 ``--baseline-band LO,HI`` keeps only predictions whose largest baseline (m) is in [LO, HI): the unfiltered
 validation scenes have few below 8 cm (~19 %, the benchmark ~27 %), too few to compare checkpoints there.

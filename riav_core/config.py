@@ -14,7 +14,7 @@ VARIANTS = ("base", "pose", "full")
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Architecture of one RIAV-MVS variant (ARCHITECTURE_FACTS.md §1)."""
+    """Architecture of one RIAV-MVS variant, with the constants of the authors' released configurations."""
 
     variant: str = "full"
     #: Asymmetric self-attention on the reference feature, 128-channel fusion ("asyatt_f1_att"); else 32 channels.

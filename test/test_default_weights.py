@@ -14,11 +14,9 @@ from riav_core.evaluation.metrics import MetricsAccumulator
 pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no packaged default weights")
 
 # Unseen scenes (the benchmark's range starts at 10**6; these seeds are past the 8 it uses by default).
-# Measured with the packaged weights, the average of stage 2g's last six checkpoints (4 iterations, 1 thread,
-# 160x128): abs-rel 0.115, δ<1.25 0.866 (stage 2g step 220: 0.115 / 0.864; stage 2f: 0.125 / 0.846; stage 2e:
-# 0.125 / 0.85; stage 2d: 0.129 / 0.83; stage 2c: 0.153 / 0.75; stage 2b: 0.137 / 0.81; session 2: 0.147 / 0.79);
-# the per-frame best constant (GT median): 0.241 / 0.61; the session-1 weights (flat cost volume) scored abs-rel
-# 0.58 elsewhere.
+# Measured with the packaged weights (4 iterations, 1 thread, 160x128): abs-rel 0.115, δ<1.25 0.866; the
+# per-frame best constant depth (the GT median) scores 0.241 / 0.61, and weights whose cost volume never learned
+# to match scored abs-rel 0.58, so the bounds below separate a matching model from a prior-only one.
 # Eval/train-mode volume cross-entropy on frame 0: 1.75 / 1.72 (peak probability 0.31).
 ABS_REL_BOUND, A1_BOUND = 0.2, 0.75
 HELD_OUT = bm.BenchmarkConfig(num_sequences=2, first_seed=bm.TRAINING_SEED_LIMIT + 50, num_frames=90,

@@ -10,7 +10,7 @@ from riav_core import build_model
 from riav_core.geometry import pose_from_axis_angle
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
-# Paper table rows, as the authors' code counts them (ARCHITECTURE_FACTS.md §8)
+# Paper table rows, as the authors' code counts them
 PAPER_BLOCKS = {
     "F-Net": ("depth.feature_extractor depth.feature_shrinker depth.spf depth.feature_fusion", 2_954_472),
     "C-Net": ("depth.cnet", 4_321_184),

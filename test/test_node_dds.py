@@ -40,7 +40,7 @@ _stream_bases = itertools.count(1000.0, 100.0)  # every test jumps the clock: th
 
 
 class NodeProcess:
-    """The console script in its own session; output is collected by a thread so the pipe never fills."""
+    """The console script in its own process group; output is collected by a thread so the pipe never fills."""
 
     def __init__(self, checkpoint: Path, *extra: str) -> None:
         cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),

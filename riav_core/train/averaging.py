@@ -1,8 +1,9 @@
 """Weight averaging (SWA, Izmailov et al. 2018): the mean of checkpoints taken along one run.
 
 Why: with batch-1 steps the weights wander around a minimum rather than settle in it; consecutive snapshots of
-a run differ on the validation scenes by more than a whole session's gain. Their mean sits nearer the centre of
-that region. Measured on stage 2g (MODEL_CARD.md): the mean of its last six snapshots beat every single one.
+a run differ on the validation scenes by more than a whole run's gain. Their mean sits nearer the centre of
+that region. The packaged weights are such a mean: on validation scenes the mean of the six checkpoints after
+the last run's learning-rate drop beat every single one of them.
 
 Floating-point tensors (weights and BatchNorm running statistics) are averaged; integer ones
 (`num_batches_tracked`) are taken from the last checkpoint added.

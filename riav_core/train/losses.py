@@ -1,4 +1,4 @@
-"""The paper's training objective, as the authors' code computes it (ARCHITECTURE_FACTS.md §7).
+"""The paper's training objective, as the authors' code computes it.
 
 total = Σ_t γ^(T−t−1) · L1inv(depth_t)            sequence loss over the T GRU iterations (off-by-one weights)
       + γ^(T−2) · L1inv(upsampled soft-argmin)     the cost volume's own depth, masked by gt > 0
