@@ -2,41 +2,39 @@
 
 RIAV-MVS is evaluated with the DeepVideoMVS keyframe buffer ("key" protocol): a 30 Hz stream is thinned to
 frames that moved enough, and each new keyframe is predicted from the older buffered keyframes whose baseline
-is closest to the optimum. This module re-implements those rules in pure NumPy so that a ROS node and an
-offline replay make exactly the same choices as the reference (see KEYFRAME_FACTS.md, sections 2 to 6).
+is closest to the optimum. This module re-implements those rules in pure NumPy, so that the ROS node, the
+offline replay, the benchmark and the training sampler make exactly the same choices as DeepVideoMVS.
 
 Conventions
 - Poses are 4x4 **camera-to-world** matrices (T_world_camera, the optical frame's pose in the map/world frame),
   in metres. Passing world-to-camera extrinsics silently changes the translation measure. Translations must be
   metric (not up-to-scale SLAM) because every threshold is metric; for other units, scale the thresholds.
-- A pose is invalid when any element is NaN or +/-inf (the reference's "pose not available").
+- A pose is invalid when any element is NaN or +/-inf (DeepVideoMVS's "pose not available").
 - Measures: rotation measure = sqrt(2 (1 - min(3, tr R) / 3)) = ||R - I||_F / sqrt(3) (dimensionless,
   ~0.8165 * angle in radians), translation measure = distance between the camera centres (metres),
   combined = sqrt(t^2 + R^2) (metres and the dimensionless measure added without weighting, as upstream).
+- Penalty of a measurement frame: w |t - optimal_t|^2 + |R - optimal_R|^2 with w = 5 for baselines shorter
+  than optimal_t and 1 otherwise; the n lowest penalties are chosen (the same np.argpartition set as
+  upstream), best first.
 
-Decision codes (`KeyframeDecision`; 0 to 5 are the reference `KeyframeBuffer.try_new_keyframe` return codes):
+Decision codes (`KeyframeDecision`; 0 to 5 are DeepVideoMVS's `try_new_keyframe` return codes):
     0 FIRST          valid pose, empty buffer: stored as the first keyframe, no prediction
     1 KEYFRAME       combined distance to the last keyframe >= threshold: stored, predict depth for it
-    2 SKIPPED        valid pose too close to the last keyframe: dropped (SimpleBuffer: not polled)
+    2 SKIPPED        valid pose too close to the last keyframe: dropped
     3 TRACKING_LOST  invalid pose that made tracking lost: buffer cleared, reset recurrent state
     4 STILL_LOST     invalid pose, tracking lost and buffer already empty: nothing
     5 INVALID        invalid pose, not (yet) lost: nothing, buffer kept
-    6 RESTARTED      (optional rules only) valid pose after a pose jump or a too-long silence: buffer cleared,
-                     frame stored as the new first keyframe, no prediction, reset recurrent state
-    7 KEYFRAME_NO_PREDICTION  (optional rules only) stored as a keyframe, but fewer than
-                     `min_measurement_frames` usable measurement frames: do not predict
+    6 RESTARTED      valid pose after more than `tracking_lost_timeout_s` without one (a silent topic):
+                     buffer cleared, frame stored as the new first keyframe, no prediction, reset state
+    7 KEYFRAME_NO_PREDICTION  stored as a keyframe, but fewer than `min_measurement_frames` measurement
+                     frames are available: do not predict
 
-Decisions the reference leaves open (KEYFRAME_FACTS.md section 12) and what this module does by default:
-- Measurement order (12.1): the selected *set* is always the reference's (same `np.argpartition` call on
-  bit-identical penalties, ties included); it is then sorted by penalty, best first
-  (`measurement_order="penalty"`). `"reference"` keeps argpartition order, reproducing upstream index files.
-- Pose jumps (12.2): no special handling (`jump_reset_distance=None`, `max_measurement_penalty=None`).
-- Tracking-loss timeout (12.3/12.4): frames, cleared on the 31st consecutive invalid pose
-  (`tracking_lost_frames=30`); a time rule `tracking_lost_timeout_s` (seconds without a valid pose, also
-  covering a silent topic) is off by default.
-- First prediction after a (re)start (12.7/12.8): predicted with 1 measurement frame
-  (`min_measurement_frames=1`); 2 reproduces RIAV's "key" rows, which all have exactly 2 sources.
-- Buffer contents (12.11): any payload (images, cached features, frame indices).
+Choices where DeepVideoMVS leaves room, and what this module does:
+- Tracking loss: on the 31st consecutive invalid pose (`tracking_lost_frames=30`, "over a second" at 30 Hz);
+  the optional time rule `tracking_lost_timeout_s` also covers streams that are not 30 Hz and silent topics.
+- The first prediction after a (re)start uses 1 measurement frame (`min_measurement_frames=1`); 2 reproduces
+  RIAV-MVS's "key" evaluation rows, which all have exactly 2 sources.
+- Buffer contents: any payload (images, cached features, frame indices).
 """
 from __future__ import annotations
 
@@ -44,7 +42,7 @@ import dataclasses
 import enum
 import math
 from collections import deque
-from typing import Any, Literal, NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
@@ -56,9 +54,6 @@ DEFAULT_OPTIMAL_R_SCORE = 0.0           # dimensionless rotation measure
 DEFAULT_SHORT_BASELINE_WEIGHT = 5.0     # penalty weight when the baseline is shorter than optimal
 DEFAULT_PENALTY_EXPONENT = 2.0          # the reference's "degree"
 DEFAULT_TRACKING_LOST_FRAMES = 30       # cleared when the consecutive invalid count exceeds this (31st)
-
-MeasurementOrder = Literal["penalty", "reference"]
-
 
 class KeyframeDecision(enum.IntEnum):
     """What `try_new_keyframe` did with a frame; 0-5 are numbered as the reference's return codes."""
@@ -87,16 +82,6 @@ class KeyframeDecision(enum.IntEnum):
         """True when the frame's payload was added to the buffer."""
         return self in (KeyframeDecision.FIRST, KeyframeDecision.KEYFRAME, KeyframeDecision.RESTARTED,
                         KeyframeDecision.KEYFRAME_NO_PREDICTION)
-
-
-# The reference SimpleBuffer numbers its codes differently (KEYFRAME_FACTS.md section 6).
-SIMPLE_BUFFER_REFERENCE_CODES: dict[KeyframeDecision, int] = {
-    KeyframeDecision.FIRST: 0,
-    KeyframeDecision.KEYFRAME: 1,
-    KeyframeDecision.TRACKING_LOST: 2,
-    KeyframeDecision.STILL_LOST: 3,
-    KeyframeDecision.INVALID: 4,
-}
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -190,18 +175,10 @@ class KeyframeConfig:
     tracking_lost_timeout_s: float | None = None
     """Optional time rule, seconds: tracking is lost when no valid pose arrived for more than this long. Checked
     on invalid poses (clears the buffer: TRACKING_LOST) and on the next valid pose after a silent gap
-    (RESTARTED). 1.0 is the reference's intent for topics that are not 30 Hz. Needs `stamp` on every call."""
-    jump_reset_distance: float | None = None
-    """Optional: a valid pose whose combined measure to the last keyframe exceeds this (relocalisation, loop
-    closure) restarts the buffer (RESTARTED) instead of being predicted from far-away frames. Must be larger
-    than `keyframe_pose_distance`; 0.5 is a reasonable value for a walking robot."""
-    max_measurement_penalty: float | None = None
-    """Optional: buffered keyframes with a larger penalty are never used as measurement frames."""
+    (RESTARTED). 1.0 is DeepVideoMVS's intent for topics that are not 30 Hz. Needs `stamp` on every call."""
     min_measurement_frames: int = 1
-    """A new keyframe is only predicted (KEYFRAME) with at least this many usable measurement frames, otherwise
-    it is stored without prediction (KEYFRAME_NO_PREDICTION). 2 reproduces RIAV's "key" evaluation rows."""
-    measurement_order: MeasurementOrder = "penalty"
-    """"penalty": best first (ties: older first). "reference": np.argpartition order, as upstream index files."""
+    """A new keyframe is only predicted (KEYFRAME) with at least this many measurement frames, otherwise it is
+    stored without prediction (KEYFRAME_NO_PREDICTION). 2 reproduces RIAV-MVS's "key" evaluation rows."""
 
     def __post_init__(self) -> None:
         if self.buffer_size < 1:
@@ -216,19 +193,13 @@ class KeyframeConfig:
             raise ValueError(f"tracking_lost_frames must be >= 0 or None, got {self.tracking_lost_frames}")
         if self.tracking_lost_timeout_s is not None and not self.tracking_lost_timeout_s > 0.0:
             raise ValueError(f"tracking_lost_timeout_s must be > 0 or None, got {self.tracking_lost_timeout_s}")
-        if self.jump_reset_distance is not None and not self.jump_reset_distance > self.keyframe_pose_distance:
-            raise ValueError("jump_reset_distance must exceed keyframe_pose_distance (every keyframe would reset)")
-        if self.max_measurement_penalty is not None and not self.max_measurement_penalty >= 0.0:
-            raise ValueError(f"max_measurement_penalty must be >= 0 or None, got {self.max_measurement_penalty}")
         if not 1 <= self.min_measurement_frames <= max(self.buffer_size - 1, 1):
             raise ValueError(f"min_measurement_frames must be in [1, buffer_size - 1], "
                              f"got {self.min_measurement_frames}")
-        if self.measurement_order not in ("penalty", "reference"):
-            raise ValueError(f"measurement_order must be 'penalty' or 'reference', got {self.measurement_order!r}")
 
 
 class _LossClock:
-    """Consecutive-invalid-pose bookkeeping shared by both buffers (frame rule and optional time rule)."""
+    """Consecutive-invalid-pose bookkeeping (the frame rule and the optional time rule)."""
 
     def __init__(self, frames_limit: int | None, timeout_s: float | None) -> None:
         self.frames_limit = frames_limit
@@ -287,17 +258,6 @@ class Measurement(NamedTuple):
 
 # --------------------------------------------------------------------------------------------------------------
 # Keyframe buffer
-
-
-def _invalid_pose_decision(buffer: "KeyframeBuffer | SimpleBuffer", stamp: float | None) -> "KeyframeDecision":
-    """The reference's invalid-pose rule, shared by both buffers: count it; clear the buffer once too many."""
-    if buffer._clock.on_invalid(stamp):
-        if buffer._entries:
-            buffer._entries.clear()
-            buffer.tracking_lost_count += 1
-            return KeyframeDecision.TRACKING_LOST
-        return KeyframeDecision.STILL_LOST
-    return KeyframeDecision.INVALID
 
 
 class KeyframeBuffer:
@@ -359,7 +319,7 @@ class KeyframeBuffer:
         cfg = self._config
         pose = _as_pose(cam_to_world)
         if not is_pose_valid(pose):
-            return _invalid_pose_decision(self, stamp)
+            return self._on_invalid_pose(stamp)
 
         silent_too_long = self._clock.on_valid(stamp)
         if not self._entries:
@@ -367,7 +327,7 @@ class KeyframeBuffer:
             return KeyframeDecision.FIRST
         # Upstream passes the new pose first; keep the order so the value is bit-identical.
         combined = _measures(pose, self._entries[-1].cam_to_world)[0]
-        if silent_too_long or (cfg.jump_reset_distance is not None and combined > cfg.jump_reset_distance):
+        if silent_too_long:
             self._entries.clear()
             self._entries.append(_Entry(pose, frame))
             self.restart_count += 1
@@ -375,12 +335,22 @@ class KeyframeBuffer:
         if not combined >= cfg.keyframe_pose_distance:
             return KeyframeDecision.SKIPPED
         self._entries.append(_Entry(pose, frame))
-        if len(self._candidates()) < cfg.min_measurement_frames:
+        if len(self._entries) - 1 < cfg.min_measurement_frames:
             return KeyframeDecision.KEYFRAME_NO_PREDICTION
         return KeyframeDecision.KEYFRAME
 
+    def _on_invalid_pose(self, stamp: float | None) -> KeyframeDecision:
+        """DeepVideoMVS's invalid-pose rule: count it; clear the buffer once tracking is lost."""
+        if self._clock.on_invalid(stamp):
+            if self._entries:
+                self._entries.clear()
+                self.tracking_lost_count += 1
+                return KeyframeDecision.TRACKING_LOST
+            return KeyframeDecision.STILL_LOST
+        return KeyframeDecision.INVALID
+
     def _candidates(self) -> list[tuple[int, np.float64, np.float64, np.float64]]:
-        """(buffer position, penalty, rotation, translation) of every usable measurement frame, oldest first."""
+        """(buffer position, penalty, rotation, translation) of every past keyframe, oldest first."""
         cfg = self._config
         if len(self._entries) < 2:
             return []
@@ -391,15 +361,14 @@ class KeyframeBuffer:
             _, rotation_measure, translation_measure = _measures(reference, entry.cam_to_world)
             penalty = _penalty(rotation_measure, translation_measure, cfg.optimal_t_score, cfg.optimal_R_score,
                                cfg.short_baseline_weight, cfg.penalty_exponent)
-            if cfg.max_measurement_penalty is None or penalty <= cfg.max_measurement_penalty:
-                candidates.append((position, penalty, rotation_measure, translation_measure))
+            candidates.append((position, penalty, rotation_measure, translation_measure))
         return candidates
 
     def get_best_measurements(self, n: int) -> list[Measurement]:
         """The min(n, candidates) lowest-penalty measurement frames for the newest keyframe, with their numbers.
 
-        The set is exactly the reference's `np.argpartition(penalties, n - 1)[:n]`; the order follows
-        `measurement_order`. Past keyframes only; the newest keyframe is the reference and never a candidate.
+        The set is exactly DeepVideoMVS's `np.argpartition(penalties, n - 1)[:n]`, sorted by penalty (ties: older
+        first). Past keyframes only; the newest keyframe is the reference and never a candidate.
         """
         if n < 0:
             raise ValueError(f"n must be >= 0, got {n}")
@@ -408,9 +377,8 @@ class KeyframeBuffer:
         if n_eff == 0:
             return []
         penalties = np.array([candidate[1] for candidate in candidates], dtype=np.float64)
-        chosen = [int(k) for k in np.argpartition(penalties, n_eff - 1)[:n_eff]]
-        if self._config.measurement_order == "penalty":
-            chosen.sort(key=lambda k: (penalties[k], k))
+        chosen = sorted((int(k) for k in np.argpartition(penalties, n_eff - 1)[:n_eff]),
+                        key=lambda k: (penalties[k], k))
         entries = list(self._entries)
         result = []
         for k in chosen:
@@ -421,84 +389,8 @@ class KeyframeBuffer:
         return result
 
     def get_best_measurement_frames(self, n: int) -> list[Any]:
-        """Payloads of `get_best_measurements(n)`: best (lowest penalty) first with the default order."""
+        """Payloads of `get_best_measurements(n)`, best (lowest penalty) first."""
         return [measurement.frame for measurement in self.get_best_measurements(n)]
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Simple (fixed-stride) buffer
-
-
-class SimpleBuffer:
-    """Causal DeepVideoMVS "simple<k>" selection: reference every `n_skip`-th frame, measurement frames are the
-    previous `n_measurement_frames` references (t-k, t-2k, ...). No geometry test; for comparisons only.
-
-    Upstream keeps the stride in its simulation loop; here the buffer is fed every frame and skips itself:
-    after a stored frame the next n_skip - 1 frames are SKIPPED without being looked at (their poses do not
-    count as invalid), after an invalid pose the very next frame is polled, so the grid shifts as upstream.
-    Returns `KeyframeDecision`s; `SIMPLE_BUFFER_REFERENCE_CODES` maps them to the reference's numbering.
-    """
-
-    def __init__(self, n_measurement_frames: int = 2, n_skip: int = 10, *,
-                 tracking_lost_frames: int | None = DEFAULT_TRACKING_LOST_FRAMES,
-                 min_measurement_frames: int = 1) -> None:
-        if n_measurement_frames < 1 or n_skip < 1:
-            raise ValueError("n_measurement_frames and n_skip must be >= 1")
-        if not 1 <= min_measurement_frames <= n_measurement_frames:
-            raise ValueError("min_measurement_frames must be in [1, n_measurement_frames]")
-        if tracking_lost_frames is not None and tracking_lost_frames < 0:
-            raise ValueError("tracking_lost_frames must be >= 0 or None")
-        self.n_measurement_frames = n_measurement_frames
-        self.n_skip = n_skip
-        self.min_measurement_frames = min_measurement_frames
-        self._entries: deque[_Entry] = deque(maxlen=n_measurement_frames + 1)
-        self._clock = _LossClock(tracking_lost_frames, None)
-        self._frames_to_skip = 0
-        self.tracking_lost_count = 0
-
-    @property
-    def invalid_count(self) -> int:
-        """Consecutive invalid poses among the polled frames."""
-        return self._clock.invalid_count
-
-    def __len__(self) -> int:
-        return len(self._entries)
-
-    def reset(self) -> None:
-        """Forget everything; the next frame is polled and becomes FIRST if its pose is valid."""
-        self._entries.clear()
-        self._clock.reset()
-        self._frames_to_skip = 0
-
-    def try_new_keyframe(self, cam_to_world: np.ndarray, frame: Any = None,
-                         stamp: float | None = None) -> KeyframeDecision:
-        """Offer the next frame of the stream (`stamp` is accepted for interface parity and ignored)."""
-        pose = _as_pose(cam_to_world)
-        if self._frames_to_skip > 0:
-            self._frames_to_skip -= 1
-            return KeyframeDecision.SKIPPED
-        if not is_pose_valid(pose):
-            return _invalid_pose_decision(self, None)
-        self._clock.on_valid(None)
-        was_empty = not self._entries
-        self._entries.append(_Entry(pose, frame))
-        self._frames_to_skip = self.n_skip - 1
-        if was_empty:
-            return KeyframeDecision.FIRST
-        if len(self._entries) - 1 < self.min_measurement_frames:
-            return KeyframeDecision.KEYFRAME_NO_PREDICTION
-        return KeyframeDecision.KEYFRAME
-
-    def get_measurement_frames(self) -> list[Any]:
-        """All stored frames except the newest, oldest first (the reference's order)."""
-        return [entry.frame for entry in list(self._entries)[:-1]]
-
-    def get_best_measurement_frames(self, n: int) -> list[Any]:
-        """The newest min(n, available) measurement frames, oldest first (interface parity with KeyframeBuffer)."""
-        if n < 0:
-            raise ValueError(f"n must be >= 0, got {n}")
-        frames = self.get_measurement_frames()
-        return frames[len(frames) - min(n, len(frames)):]
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -517,7 +409,8 @@ def _as_trajectory(cam_to_world: np.ndarray, stamps: Sequence[float] | None) -> 
 def simulate(cam_to_world: np.ndarray, n_measurement_frames: int = 2, *,
              stamps: Sequence[float] | None = None, **params: Any) -> list[tuple[int, list[int]]]:
     """Replay a trajectory through `KeyframeBuffer(**params)`: one (reference index, measurement indices) per
-    prediction, i.e. the rows of a DeepVideoMVS "keyframe" index file (TRACKING LOST lines omitted).
+    prediction, i.e. the rows of a DeepVideoMVS "keyframe" index file (TRACKING LOST lines omitted), with the
+    measurement frames best first.
 
     Invalid poses are NaN (or inf) matrices and keep their index. `stamps` (seconds, one per frame) are only
     needed with `tracking_lost_timeout_s`.
@@ -529,16 +422,4 @@ def simulate(cam_to_world: np.ndarray, n_measurement_frames: int = 2, *,
         stamp = None if stamps is None else float(stamps[index])
         if buffer.try_new_keyframe(pose, frame=index, stamp=stamp).predicts:
             predictions.append((index, [int(k) for k in buffer.get_best_measurement_frames(n_measurement_frames)]))
-    return predictions
-
-
-def simulate_simple(cam_to_world: np.ndarray, n_skip: int = 10, n_measurement_frames: int = 2,
-                    **params: Any) -> list[tuple[int, list[int]]]:
-    """Replay a trajectory through `SimpleBuffer`: the rows of a DeepVideoMVS "simple<n_skip>" index file."""
-    poses = _as_trajectory(cam_to_world, None)
-    buffer = SimpleBuffer(n_measurement_frames, n_skip, **params)
-    predictions: list[tuple[int, list[int]]] = []
-    for index, pose in enumerate(poses):
-        if buffer.try_new_keyframe(pose, frame=index).predicts:
-            predictions.append((index, [int(k) for k in buffer.get_measurement_frames()]))
     return predictions

@@ -1,5 +1,5 @@
 """DeepVideoMVS keyframe selection: the measures on hand-computed cases, the buffer rules, measurement-frame
-choice and order, the simple mode, and whole trajectories (walk, pan, jump, dropout) with expected rows.
+choice and order, and whole trajectories (walk, pan, jump, dropout) with expected rows.
 
 Trajectory conventions: camera-to-world 4x4 poses, metres; `walk` moves 0.4 m/s along world x at 30 Hz
 (1/75 m per frame), so 7 frames are 0.093 m (< 0.1) and 8 frames 0.107 m: a keyframe every 8th frame.
@@ -14,16 +14,13 @@ import numpy as np
 import pytest
 
 from riav_core.keyframes import (
-    SIMPLE_BUFFER_REFERENCE_CODES,
     KeyframeBuffer,
     KeyframeConfig,
     KeyframeDecision,
-    SimpleBuffer,
     is_pose_valid,
     measurement_penalty,
     pose_distance,
     simulate,
-    simulate_simple,
 )
 
 D = KeyframeDecision
@@ -250,13 +247,11 @@ def test_measurement_order_and_clipping():
     assert buf.get_best_measurement_frames(2) == ["d", "c"]
     assert buf.get_best_measurement_frames(1) == ["d"]
     assert buf.get_best_measurement_frames(0) == []
-    # "reference" order is argpartition's, same set
-    ref = buffer_at([0.0, 0.11, 0.22, 0.33, 0.48], measurement_order="reference")
+    # the chosen set is DeepVideoMVS's np.argpartition set (upstream index files list it in that order)
     penalties = [0.1089, 0.0484, 0.0121, 0.0]
     for n in (1, 2, 3, 4):
-        expected = ["abcd"[k] for k in np.argpartition(penalties, n - 1)[:n]]
-        assert ref.get_best_measurement_frames(n) == expected
-        assert sorted(expected) == sorted(buf.get_best_measurement_frames(n))
+        upstream = {"abcd"[k] for k in np.argpartition(penalties, n - 1)[:n]}
+        assert set(buf.get_best_measurement_frames(n)) == upstream
 
 
 def test_short_baseline_costs_five_times_more():
@@ -362,19 +357,6 @@ def test_jump_default_is_predicted_from_before_the_jump():
     check_rows_follow_rules(poses, simulate(poses, 2), 2)
 
 
-def test_jump_reset_option():
-    poses = np.array(walk(40) + walk(20, start=40 * WALK_STEP + 5.0))
-    buf = KeyframeBuffer(jump_reset_distance=1.0)
-    decisions = feed(buf, poses)
-    assert decisions[40] is D.RESTARTED and decisions[40].resets_state and buf.restart_count == 1
-    assert simulate(poses, 2, jump_reset_distance=1.0) == [(8, [0]), (16, [0, 8]), (24, [8, 16]),
-                                                           (32, [16, 24]), (48, [40]), (56, [40, 48])]
-    # penalty cap: the jump frame is stored but not predicted (no usable frame), the next one uses it
-    capped = dict(simulate(poses, 2, max_measurement_penalty=1.0))
-    assert 40 not in capped and capped[48] == [40]
-    assert feed(KeyframeBuffer(max_measurement_penalty=1.0), poses)[40] is D.KEYFRAME_NO_PREDICTION
-
-
 def test_short_dropout_keeps_buffer():
     poses = np.array(walk(60))
     poses[20:40] = np.nan  # 20 invalid frames (<= 30): ignored, next pose compared with keyframe 16
@@ -430,46 +412,17 @@ def test_min_measurement_frames_reproduces_riav_key_rows():
     assert decisions[8] is D.KEYFRAME_NO_PREDICTION and decisions[8].stored and not decisions[8].predicts
 
 
-# ------------------------------------------------------------------------------------------- simple mode
-
-def test_simple_mode_rows():
-    poses = np.array(walk(65))
-    assert simulate_simple(poses, 10, 2) == [(10, [0]), (20, [0, 10]), (30, [10, 20]), (40, [20, 30]),
-                                             (50, [30, 40]), (60, [40, 50])]
-    assert simulate_simple(poses, 20, 2) == [(20, [0]), (40, [0, 20]), (60, [20, 40])]
-    poses[30] = np.nan  # an invalid polled frame shifts the grid by one; skipped frames are never looked at
-    poses[45] = np.nan
-    assert simulate_simple(poses, 10, 2) == [(10, [0]), (20, [0, 10]), (31, [10, 20]), (41, [20, 31]),
-                                             (51, [31, 41]), (61, [41, 51])]
-
-
-def test_simple_mode_tracking_loss():
-    poses = np.array(walk(100))
-    poses[30:71] = np.nan  # polled 30, 31, ...: the 31st polled invalid frame is 60
-    buf = SimpleBuffer(2, 10)
-    decisions = feed(buf, poses)
-    assert decisions[30:60] == [D.INVALID] * 30 and decisions[60] is D.TRACKING_LOST
-    assert decisions[61:71] == [D.STILL_LOST] * 10 and decisions[71] is D.FIRST
-    assert decisions[72:81] == [D.SKIPPED] * 9 and decisions[81] is D.KEYFRAME
-    assert simulate_simple(poses, 10, 2) == [(10, [0]), (20, [0, 10]), (81, [71]), (91, [71, 81])]
-    assert simulate_simple(poses, 10, 2, min_measurement_frames=2) == [(20, [0, 10]), (91, [71, 81])]
-    assert buf.get_best_measurement_frames(1) == [81] and buf.get_measurement_frames() == [71, 81]
-
-
 # ------------------------------------------------------------------------------------------ configuration
 
 def test_reference_codes_and_defaults():
     assert [int(d) for d in (D.FIRST, D.KEYFRAME, D.SKIPPED, D.TRACKING_LOST, D.STILL_LOST, D.INVALID)] == \
         [0, 1, 2, 3, 4, 5]
-    assert [SIMPLE_BUFFER_REFERENCE_CODES[d] for d in (D.FIRST, D.KEYFRAME, D.TRACKING_LOST, D.STILL_LOST,
-                                                        D.INVALID)] == [0, 1, 2, 3, 4]
     assert [d for d in D if d.predicts] == [D.KEYFRAME]
     cfg = KeyframeConfig()
     assert (cfg.buffer_size, cfg.keyframe_pose_distance, cfg.optimal_t_score, cfg.optimal_R_score,
             cfg.short_baseline_weight, cfg.penalty_exponent, cfg.tracking_lost_frames) == (30, 0.1, 0.15, 0.0,
                                                                                           5.0, 2.0, 30)
-    assert (cfg.tracking_lost_timeout_s, cfg.jump_reset_distance, cfg.max_measurement_penalty,
-            cfg.min_measurement_frames, cfg.measurement_order) == (None, None, None, 1, "penalty")
+    assert (cfg.tracking_lost_timeout_s, cfg.min_measurement_frames) == (None, 1)
     signature = inspect.signature(KeyframeBuffer)
     for name in ("buffer_size", "keyframe_pose_distance", "optimal_t_score", "optimal_R_score"):
         assert signature.parameters[name].default == getattr(cfg, name)
@@ -479,8 +432,7 @@ def test_reference_codes_and_defaults():
 
 
 @pytest.mark.parametrize("options", [dict(buffer_size=0), dict(keyframe_pose_distance=-0.1),
-                                     dict(jump_reset_distance=0.05), dict(min_measurement_frames=30),
-                                     dict(tracking_lost_timeout_s=0.0), dict(measurement_order="newest")])
+                                     dict(min_measurement_frames=30), dict(tracking_lost_timeout_s=0.0)])
 def test_invalid_options_rejected(options):
     with pytest.raises(ValueError):
         KeyframeBuffer(**options)
