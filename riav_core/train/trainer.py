@@ -13,6 +13,7 @@ import csv
 import dataclasses
 import math
 import os
+import pickle
 import random
 import time
 from collections.abc import Mapping, Sequence
@@ -190,6 +191,23 @@ def _batches(loader: DataLoader, sampler: DistributedSampler | None) -> Iterator
         epoch += 1
 
 
+def load_train_state(path: Path) -> dict[str, Any]:
+    """Read `last.pt` without running code from it: tensors and plain Python data only (weights_only).
+
+    A training state is nothing else (state dicts, RNG states, the config as a dict), so no allow-list is
+    needed; a file holding any other object, e.g. one planted to run code when unpickled, is refused.
+    """
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        first_line = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{path}: refusing to load it: it holds more than tensors and plain data "
+                         f"({first_line})") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} is not a training state (a {type(state).__name__}, not a dict)")
+    return state
+
+
 class Trainer:
     """One training run; `run()` trains until `config.steps` (resuming where `last.pt` left off)."""
 
@@ -247,7 +265,7 @@ class Trainer:
         path = self.out_dir / "last.pt"
         if not (self.config.resume and path.exists()):
             return
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = load_train_state(path)
         if state.get("format") != TRAIN_STATE_FORMAT:
             raise ValueError(f"{path} is not a training state ({state.get('format')})")
         self.model.load_state_dict(state["model"])
