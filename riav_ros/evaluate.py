@@ -8,37 +8,45 @@ size, valid ground truth in [min_depth, max_depth], overall = mean of per-frame 
 
 Ground truth encodings: ``32FC1`` in metres (NaN/0 invalid) and ``16UC1`` in millimetres (0 invalid).
 
-Files, next to the output bag ``OUT`` (``<stem>`` = OUT without ``.mcap``)::
+Files, next to the output bag ``OUT`` (``<stem>`` = OUT without ``.mcap``; ``evaluation_paths``)::
 
     <stem>_metrics.json    config, counts, overall metrics, one entry per prediction
     <stem>_metrics.csv     one row per prediction (status, stamp, metrics), then an 'overall' row
     <stem>_previews/       reference | gt | prediction | |error| PNGs of the first, middle and last scored frame
+
+They follow the output rules of riav_ros.bag.output_safety: an existing file (or symlink) is refused unless
+``overwrite``, and every file is written to a temporary file and renamed into place, never through a link.
 """
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
+import re
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from sensor_msgs.msg import Image
 
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsAccumulator, MetricsConfig
-from riav_core.evaluation.preview import save_preview
+from riav_core.evaluation.preview import render_preview
+from riav_ros.bag.output_safety import prepare_output_dir, write_atomically
 from riav_ros.conversions import ConversionError, image_to_numpy, image_to_rgb8
 
 __all__ = ["GT_ENCODINGS", "FrameScore", "EvaluationResult", "DepthEvaluator", "ground_truth_metres",
-           "output_stem", "write_results"]
+           "output_stem", "evaluation_paths", "EvaluationPaths", "write_results"]
 
 GT_ENCODINGS = ("32FC1", "16UC1")
 # Unmatched messages kept (oldest evicted first): ground truth comes for every frame but predictions only for
 # keyframes, so these bound memory; 64 frames are 2-4 s of lag between a prediction and its ground truth.
 _GT_BUFFER = 64
 _IMAGE_BUFFER = 16  # the reference image is needed only until its prediction, which follows it closely
+_PREVIEW_NAME = re.compile(r"[0-2]_(first|middle|last)_\d+\.\d{9}\.png")  # what _write_previews names
 
 
 def ground_truth_metres(msg: Image) -> np.ndarray:
@@ -54,6 +62,20 @@ def output_stem(output: str | Path) -> Path:
     """``out/run.mcap`` or the bag directory ``out/run`` -> ``out/run`` (prefix of the metrics files)."""
     output = Path(output)
     return output.with_suffix("") if output.suffix == ".mcap" else output
+
+
+@dataclass(frozen=True)
+class EvaluationPaths:
+    metrics_json: Path
+    metrics_csv: Path
+    previews: Path  # a directory
+
+
+def evaluation_paths(output: str | Path) -> EvaluationPaths:
+    """Where the evaluation of the output bag ``output`` goes (see the module docstring)."""
+    stem = output_stem(output)
+    return EvaluationPaths(stem.parent / f"{stem.name}_metrics.json", stem.parent / f"{stem.name}_metrics.csv",
+                           stem.parent / f"{stem.name}_previews")
 
 
 def _stamp_ns(msg: Any) -> int:
@@ -121,12 +143,14 @@ class DepthEvaluator:
     Feed ``add_image`` (reference images, for previews), ``add_ground_truth`` and ``add_prediction`` in any
     order; ``finish()`` turns what is still unmatched into 'no_ground_truth' rows. ``middle_stamp_ns`` picks
     which scored prediction is the 'middle' preview (the one nearest to it; without it only the first and
-    the last are written).
+    the last are written). ``overwrite`` lets the previews replace those of an earlier run in ``preview_dir``.
     """
 
     def __init__(self, config: MetricsConfig = MetricsConfig(), *, tolerance_s: float = 1e-3,
-                 preview_dir: Path | None = None, middle_stamp_ns: int | None = None) -> None:
+                 preview_dir: Path | None = None, middle_stamp_ns: int | None = None,
+                 overwrite: bool = False) -> None:
         self.config = config
+        self.overwrite = overwrite
         self.tolerance_ns = int(round(tolerance_s * 1e9))
         self.preview_dir = preview_dir
         self.middle_stamp_ns = middle_stamp_ns
@@ -210,6 +234,7 @@ class DepthEvaluator:
     def _write_previews(self) -> list[Path]:
         if self.preview_dir is None or not self._previews:
             return []
+        prepare_output_dir(self.preview_dir, self.overwrite, replaced=_PREVIEW_NAME)
         paths, seen = [], set()
         for index, label in enumerate(("first", "middle", "last")):
             frame = self._previews.get(label)
@@ -218,8 +243,9 @@ class DepthEvaluator:
             seen.add(frame.stamp_ns)
             image = frame.rgb.transpose(2, 0, 1).astype(np.float32) / 255.0
             name = f"{index}_{label}_{FrameScore(frame.stamp_ns, '').stamp}.png"
-            paths.append(save_preview(self.preview_dir / name, image, frame.gt, frame.pred,
-                                      depth_range=(self.config.min_depth, self.config.max_depth)))
+            bgr = render_preview(image, frame.gt, frame.pred, depth_range=(self.config.min_depth, self.config.max_depth))
+            png = cv2.imencode(".png", bgr)[1].tobytes()
+            paths.append(write_atomically(self.preview_dir / name, png, overwrite=self.overwrite))
         return paths
 
 
@@ -241,20 +267,20 @@ def _nearest(buffer: OrderedDict, stamp: int, tolerance_ns: int) -> int | None:
 
 # -------------------------------------------------------------------------------------------- files
 
-def write_results(result: EvaluationResult, output: str | Path) -> list[Path]:
-    """``<stem>_metrics.json`` and ``<stem>_metrics.csv`` next to the output bag; returns their paths."""
-    stem = output_stem(output)
-    json_path = stem.parent / f"{stem.name}_metrics.json"
-    csv_path = stem.parent / f"{stem.name}_metrics.csv"
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(result.to_json(), indent=2) + "\n", encoding="utf-8")
-    with open(csv_path, "w", newline="", encoding="utf-8") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["row", "stamp", "status", *METRIC_NAMES])
-        for i, frame in enumerate(result.frames):
-            writer.writerow([i, frame.stamp, frame.status, *(_csv_value(frame.metrics.get(k)) for k in METRIC_NAMES)])
-        writer.writerow(["overall", "", f"{result.scored} scored", *(_csv_value(result.overall[k]) for k in METRIC_NAMES)])
-    return [json_path, csv_path]
+def write_results(result: EvaluationResult, output: str | Path, overwrite: bool = False) -> list[Path]:
+    """``<stem>_metrics.json`` and ``<stem>_metrics.csv`` next to the output bag; returns their paths.
+
+    An existing file is refused unless ``overwrite``; each file is replaced atomically, never written through."""
+    paths = evaluation_paths(output)
+    table = io.StringIO(newline="")
+    writer = csv.writer(table)
+    writer.writerow(["row", "stamp", "status", *METRIC_NAMES])
+    for i, frame in enumerate(result.frames):
+        writer.writerow([i, frame.stamp, frame.status, *(_csv_value(frame.metrics.get(k)) for k in METRIC_NAMES)])
+    writer.writerow(["overall", "", f"{result.scored} scored", *(_csv_value(result.overall[k]) for k in METRIC_NAMES)])
+    text = json.dumps(result.to_json(), indent=2) + "\n"
+    return [write_atomically(paths.metrics_json, text.encode("utf-8"), overwrite),
+            write_atomically(paths.metrics_csv, table.getvalue().encode("utf-8"), overwrite)]
 
 
 def _csv_value(value: float | None) -> str:

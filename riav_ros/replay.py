@@ -17,9 +17,13 @@ speed; there is no DDS, no clock and no thread, so two runs give identical bags.
   order, all validated through NodeParams. ``pose_msg_type`` follows the bag's pose topic type.
 * ``--gt-depth T`` scores every prediction (riav_ros.evaluate): ``<stem>_metrics.json/.csv`` and
   ``<stem>_previews/`` next to OUTPUT.
-* A damaged INPUT replays whatever BagReader salvages; the summary lists what was skipped. Ctrl-C
-  (or SIGTERM) stops the replay but still finishes OUTPUT and the metrics (exit 130); any other error
-  finishes OUTPUT too. OUTPUT is never replaced without ``--overwrite``.
+* A damaged INPUT replays whatever BagReader salvages; the summary lists what was skipped; an INPUT of
+  which nothing could be read is an error. Ctrl-C (or SIGTERM) stops the replay but still finishes OUTPUT
+  and the metrics (exit 130); any other error finishes OUTPUT too.
+* Nothing is lost: OUTPUT and the metrics are never replaced without ``--overwrite``, which replaces only
+  the files this run writes; an OUTPUT that is, contains or lies inside INPUT is refused (output_safety).
+  Each prediction is flushed to OUTPUT in a complete chunk as soon as it is made, so a replay killed by
+  SIGKILL or a power cut leaves every earlier prediction readable (BagReader, mcap's StreamReader).
 
 Exit status: 0 done, 1 input/topic/model problem, 2 usage or parameter error, 130 interrupted.
 """
@@ -46,7 +50,9 @@ from riav_core.checkpoint import CheckpointError
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
 from riav_ros.bag import BagError, BagReader, BagWriter, TopicInfo
-from riav_ros.evaluate import DepthEvaluator, EvaluationResult, output_stem, write_results
+from riav_ros.bag.output_safety import (UnsafeOutputError, bag_files, check_bag_output, refuse_existing,
+                                        refuse_overlap)
+from riav_ros.evaluate import DepthEvaluator, EvaluationResult, evaluation_paths, write_results
 from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError
 from riav_ros.pipeline import DepthPipeline
 
@@ -269,11 +275,28 @@ def _output_topics(namespace: str) -> dict[str, str]:
     return {key: f"{prefix}/{key}" for key in OUTPUT_KEYS}
 
 
-def _check_paths(input: Path, output: Path, overwrite: bool) -> None:
-    if output.resolve() == input.resolve():
-        raise ReplayError("OUTPUT must not be the INPUT bag")
-    if output.exists() and not (output.is_dir() and not any(output.iterdir())) and not overwrite:
-        raise FileExistsError(f"{output} already exists (pass --overwrite / overwrite=True to replace it)")
+def _check_paths(reader: BagReader, output: Path, evaluate: bool, overwrite: bool) -> None:
+    """Refuse, before anything is written, an OUTPUT (or metrics file) that would lose what the run did not write."""
+    bare = output.suffix == ".mcap"
+    planned = bag_files(output, bare)
+    if evaluate:
+        paths = evaluation_paths(output)
+        planned += [paths.metrics_json, paths.metrics_csv, paths.previews]
+    try:
+        refuse_overlap([reader.path, *reader.files], [output, *planned])
+    except UnsafeOutputError as err:
+        raise ReplayError(str(err)) from None
+    check_bag_output(output, bare, overwrite)
+    if evaluate:
+        refuse_existing([paths.metrics_json, paths.metrics_csv], overwrite)
+        if paths.previews.is_symlink() or (paths.previews.exists() and any(paths.previews.iterdir())):
+            refuse_existing([paths.previews], overwrite)
+
+
+def _refuse_unreadable(reader: BagReader) -> None:
+    """A bag of which nothing could be read is an error, not an empty replay."""
+    if not reader.topics and reader.problems:
+        raise ReplayError(f"nothing in {reader.path} could be read: {reader.problems[0]}")
 
 
 def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = ReplayTopics(),
@@ -290,10 +313,11 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
     OUTPUT and the metrics have been finished.
     """
     input, output = Path(input), Path(output)
-    _check_paths(input, output, overwrite)
     params = params or NodeParams()
     reader = BagReader(input)
     try:
+        _check_paths(reader, output, topics.gt_depth is not None, overwrite)
+        _refuse_unreadable(reader)
         topics = _resolve_topics(reader.topics, topics)
         pose_type = POSE_TYPES[reader.topics[topics.pose].type]
         if pose_type != params.pose_msg_type:
@@ -354,7 +378,7 @@ class _Replay:
             self.evaluator = DepthEvaluator(
                 MetricsConfig(min_depth=self.pipeline.depth_range[0], max_depth=self.pipeline.depth_range[1]),
                 tolerance_s=self.gt_tolerance_s, middle_stamp_ns=middle,
-                preview_dir=output_stem(self.output).parent / f"{output_stem(self.output).name}_previews")
+                preview_dir=evaluation_paths(self.output).previews, overwrite=self.overwrite)
         wanted = [x for x in (t.image, t.camera_info, t.pose, t.gt_depth) if x is not None]
         progress = Progress(self.progress_stream, span)
         summary, pipeline = self.summary, self.pipeline
@@ -386,6 +410,10 @@ class _Replay:
             progress.update(summary.bag_s, summary.frames, summary.predictions, force=True)
             progress.close()
             self._finish()
+        if first_ns is None and self.reader.skipped and not summary.interrupted:
+            damage = ", ".join(f"{k} {v}" for k, v in self.reader.skipped.items())
+            raise ReplayError(f"nothing in {self.reader.path} could be read (skipped: {damage}); "
+                              f"{self.output} holds no predictions")
         return summary
 
     def _dispatch(self, topic: str, msg: Any) -> None:
@@ -407,10 +435,11 @@ class _Replay:
         else:
             pipeline.on_pose(msg)
         pipeline.process_pending()  # a no-op with run_inline; kept so a slot job can never be left behind
-        elapsed_ms = (time.monotonic() - called) * 1e3
         snap = pipeline.stats.snapshot()
         ran = snap.predictions - before
         if ran:
+            self.writer.flush()  # the prediction is on disk, in a complete chunk, before the next input
+            elapsed_ms = (time.monotonic() - called) * 1e3
             self.summary.latency_ms.extend([elapsed_ms / ran] * ran)
             self.summary.model_ms.append(float(snap.last_prediction.get("model_ms", math.nan)))
         self.summary.predictions = snap.predictions
@@ -426,7 +455,7 @@ class _Replay:
             s.files.append(self.output)
         if self.evaluator is not None:
             s.evaluation = self.evaluator.finish()
-            s.files.extend(write_results(s.evaluation, self.output))
+            s.files.extend(write_results(s.evaluation, self.output, overwrite=self.overwrite))
             s.files.extend(s.evaluation.previews)
 
 
@@ -454,7 +483,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--namespace", default="", help="namespace of the output topics (default: none, /depth ...)")
     ap.add_argument("--gt-tolerance", type=float, default=1e-3,
                     help="largest stamp difference between a prediction and its ground truth, s (default 0.001)")
-    ap.add_argument("--overwrite", action="store_true", help="replace OUTPUT (and its metrics) if it exists")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace OUTPUT and its metrics if they exist (only the files this run writes)")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's choice; 1 is faster on an oversubscribed machine)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress line")

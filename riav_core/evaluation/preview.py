@@ -32,9 +32,10 @@ def colour_bar(height: int, lo: float, hi: float, label: str, width: int = 60) -
     return bar
 
 
-def save_preview(path: str | Path, image: torch.Tensor | np.ndarray, gt_depth, pred_depth,
-                 depth_range: tuple[float, float] | None = None) -> Path:
-    """image [3,H,W] RGB in [0,1]; depths [H,W] metres (0/NaN = invalid). Prediction resized to the gt size."""
+def render_preview(image: torch.Tensor | np.ndarray, gt_depth, pred_depth,
+                   depth_range: tuple[float, float] | None = None) -> np.ndarray:
+    """The preview as a BGR uint8 array. image [3,H,W] RGB in [0,1]; depths [H,W] metres (0/NaN = invalid);
+    the prediction is resized to the gt size."""
     img = _to_numpy(image)
     gt, pred = _to_numpy(gt_depth), _to_numpy(pred_depth)
     h, w = gt.shape
@@ -53,7 +54,13 @@ def save_preview(path: str | Path, image: torch.Tensor | np.ndarray, gt_depth, p
     err_hi = float(np.nanpercentile(err, 98)) if valid.any() else 1.0
     panels = [rgb, colorize(gt, lo, hi), colorize(pred, lo, hi), colour_bar(h, lo, hi, "m"),
               colorize(np.nan_to_num(err, nan=-1), 0, max(err_hi, 1e-3)), colour_bar(h, 0, max(err_hi, 1e-3), "|err| m")]
+    return np.concatenate(panels, 1)
+
+
+def save_preview(path: str | Path, image: torch.Tensor | np.ndarray, gt_depth, pred_depth,
+                 depth_range: tuple[float, float] | None = None) -> Path:
+    """render_preview written to ``path`` (any format OpenCV writes, by its extension)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), np.concatenate(panels, 1))
+    cv2.imwrite(str(path), render_preview(image, gt_depth, pred_depth, depth_range))
     return path

@@ -67,6 +67,23 @@ class _File:
         return True
 
 
+class _StaleIndex(_Corrupt):
+    """The summary parsed (and passed its CRC), but its index does not match the data section."""
+
+
+def _salvage_file(f: _File, exc: _Corrupt) -> _File:
+    """A fresh _File for a linear scan; it keeps the summary's schemas and channels when only the index failed.
+
+    Why: the writer stores each definition once, in the chunk that was open when it was registered; if
+    that chunk is damaged, the summary's copy is the only one left, and without it every later message
+    would be on an unknown channel.
+    """
+    salvaged = _File(f.path, f.mm, f.size)
+    if isinstance(exc, _StaleIndex):
+        salvaged.schemas, salvaged.channels = dict(f.schemas), dict(f.channels)
+    return salvaged
+
+
 class RawMessage(NamedTuple):
     topic: str
     type: str
@@ -179,9 +196,10 @@ class BagReader:
             self._read_summary(f)
             f.indexed = True
         except _Corrupt as exc:
-            f = _File(path, mm, size)  # forget whatever the unusable summary offered
+            f = _salvage_file(f, exc)
             if str(exc) != "unchunked":
-                self._problem(None, "no_summary", f"{path}: {exc}; reading it with a linear scan")
+                kept = " (schemas and channels from its summary)" if f.schemas or f.channels else ""
+                self._problem(None, "no_summary", f"{path}: {exc}; reading it with a linear scan{kept}")
             self._scan_linear(f)
         if "rosbag2" in f.metadata and not self.metadata:
             try:
@@ -243,12 +261,12 @@ class BagReader:
         for start, end, offset, clen, idx in chunk_indexes:
             if (_chunk_header(mm, offset, size) is None or offset + clen > size
                     or struct.unpack_from("<Q", mm, offset + 1)[0] != clen - 9):
-                raise _Corrupt(f"the chunk index points at no chunk (byte {offset})")
+                raise _StaleIndex(f"the chunk index points at no chunk (byte {offset})")
             f.segments.append(_Segment(offset, start, end, True, frozenset(idx), tuple(idx.values())))
         for offset in meta_offsets:
             r = _Buf(mm, offset, fp)
             if r.raw(1)[0] != OP_METADATA:
-                raise _Corrupt("the metadata index points at no metadata record")
+                raise _StaleIndex("the metadata index points at no metadata record")
             length = r.u64()
             r.end = min(fp, r.pos + length)
             name = r.string()

@@ -5,6 +5,7 @@ import atexit
 import logging
 import os
 import threading
+import time
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +16,7 @@ from mcap.writer import CompressionType, Writer
 from rclpy.qos import QoSProfile
 from rclpy.serialization import serialize_message
 
+from .output_safety import bag_files, check_bag_output, write_atomically
 from .qos import _dump_qos, qos_to_dicts
 from .schema import message_class, message_definition, normalize_type_name, type_hash
 
@@ -54,18 +56,27 @@ class BagWriter:
     """Writes one rosbag2-compatible MCAP: a bag directory (``ros2 bag record`` layout) or a bare file.
 
     ``bare_file=None`` picks a bare file when ``path`` ends in '.mcap'. An existing output is refused
-    unless ``overwrite=True``; an existing *empty* directory is fine. ``close()`` (also run by ``with``,
-    at exit and on garbage collection) finishes the file and is idempotent. Thread-safe.
+    unless ``overwrite=True``, which replaces only the files this writer writes (``bag_files``); an
+    existing empty directory is fine, one holding other files is refused (see output_safety).
+    ``close()`` (also run by ``with``, at exit and on garbage collection) finishes the file and is
+    idempotent. Thread-safe.
+
+    Crash safety: messages wait in an open chunk (at most ``chunk_size`` bytes) until it is closed. A
+    chunk is closed, written and fsynced by ``flush()``, and by the first write that finds its oldest
+    message ``flush_period_s`` old, so after a kill -9 or a power cut the file holds every message
+    flushed before it, in complete chunks that streaming readers (and BagReader) read without a summary.
     """
 
     def __init__(self, path: str | os.PathLike, bare_file: bool | None = None, compression: str = "zstd",
-                 overwrite: bool = False, chunk_size: int = 4 << 20) -> None:
+                 overwrite: bool = False, chunk_size: int = 4 << 20, flush_period_s: float = 1.0) -> None:
         self.path = Path(path)
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', not {compression!r}")
         self.bare_file = self.path.suffix == ".mcap" if bare_file is None else bool(bare_file)
-        self.mcap_path = self.path if self.bare_file else self.path / f"{self.path.name}_0.mcap"
+        self.mcap_path = bag_files(self.path, self.bare_file)[0]
         self._prepare_output(overwrite)
+        self.flush_period_s = float(flush_period_s)
+        self._unflushed_since: float | None = None  # monotonic time of the oldest message not yet flushed
         self._lock = threading.RLock()
         self._closed = False
         self._file = open(self.mcap_path, "xb")  # exclusive: never clobber a file that appeared meanwhile
@@ -83,28 +94,12 @@ class BagWriter:
         _OPEN_WRITERS.add(self)
 
     def _prepare_output(self, overwrite: bool) -> None:
-        out = self.path
-        if self.bare_file:
-            if out.is_dir():
-                raise IsADirectoryError(f"bag output {out} is a directory; pass a file path for a bare bag")
-            if out.exists():
-                if not overwrite:
-                    raise FileExistsError(f"bag output {out} already exists (pass overwrite=True to replace it)")
-                out.unlink()
-            out.parent.mkdir(parents=True, exist_ok=True)
-            return
-        if out.exists() and not out.is_dir():
-            raise FileExistsError(f"bag output {out} exists and is not a directory")
-        if out.is_dir() and any(out.iterdir()):
-            if not overwrite:
-                raise FileExistsError(f"bag output {out} already exists (pass overwrite=True to replace it)")
-            entries = list(out.iterdir())
-            if any(not (e.is_file() and (e.suffix == ".mcap" or e.name.startswith("metadata.yaml")))
-                   for e in entries):
-                raise FileExistsError(f"{out} holds more than a bag (metadata.yaml, *.mcap); not deleting it")
-            for e in entries:
-                e.unlink()
-        out.mkdir(parents=True, exist_ok=True)
+        """Refuse an unsafe output; with overwrite, remove this writer's own files of an earlier run."""
+        check_bag_output(self.path, self.bare_file, overwrite)
+        for own in bag_files(self.path, self.bare_file):
+            if os.path.lexists(own):
+                own.unlink()  # a symlink is removed, never followed
+        (self.path.parent if self.bare_file else self.path).mkdir(parents=True, exist_ok=True)
 
     # -- topics and messages ---------------------------------------------------------------------
 
@@ -158,6 +153,21 @@ class BagWriter:
             self.message_count += 1
             self._t_min = log_time if self._t_min is None else min(self._t_min, log_time)
             self._t_max = log_time if self._t_max is None else max(self._t_max, log_time)
+            now = time.monotonic()
+            if self._unflushed_since is None:
+                self._unflushed_since = now
+            elif now - self._unflushed_since >= self.flush_period_s:
+                self.flush()
+
+    def flush(self) -> None:
+        """Close the open chunk, write it and fsync the file: what was written survives a kill -9 from now on."""
+        with self._lock:
+            self._check_open()
+            if self._unflushed_since is None:
+                return
+            self._writer.flush()
+            os.fsync(self._file.fileno())
+            self._unflushed_since = None
 
     def _check_open(self) -> None:
         if self._closed:
@@ -202,10 +212,9 @@ class BagWriter:
             finally:
                 self._file.close()
             if not self.bare_file:
-                tmp = self.path / "metadata.yaml.tmp"
-                tmp.write_text(yaml.safe_dump({"rosbag2_bagfile_information": meta}, sort_keys=False,
-                                              default_flow_style=False), encoding="utf-8")
-                tmp.replace(self.path / "metadata.yaml")
+                text = yaml.safe_dump({"rosbag2_bagfile_information": meta}, sort_keys=False,
+                                      default_flow_style=False)
+                write_atomically(self.path / "metadata.yaml", text.encode("utf-8"), overwrite=True)
 
     @property
     def closed(self) -> bool:
