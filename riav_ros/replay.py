@@ -50,8 +50,8 @@ from riav_core.checkpoint import CheckpointError
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
 from riav_ros.bag import BagError, BagReader, BagWriter, TopicInfo
-from riav_ros.bag.output_safety import (UnsafeOutputError, bag_files, check_bag_output, refuse_existing,
-                                        refuse_overlap)
+from riav_ros.bag.output_safety import (UnsafeOutputError, bag_files, check_bag_output, check_output_dir,
+                                        refuse_existing, refuse_overlap)
 from riav_ros.evaluate import DepthEvaluator, EvaluationResult, evaluation_paths, write_results
 from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError
 from riav_ros.pipeline import DepthPipeline
@@ -289,8 +289,7 @@ def _check_paths(reader: BagReader, output: Path, evaluate: bool, overwrite: boo
     check_bag_output(output, bare, overwrite)
     if evaluate:
         refuse_existing([paths.metrics_json, paths.metrics_csv], overwrite)
-        if paths.previews.is_symlink() or (paths.previews.exists() and any(paths.previews.iterdir())):
-            refuse_existing([paths.previews], overwrite)
+        check_output_dir(paths.previews, overwrite)
 
 
 def _refuse_unreadable(reader: BagReader) -> None:

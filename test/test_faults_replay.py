@@ -18,6 +18,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+from geometry_msgs.msg import PoseStamped
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message
@@ -25,7 +26,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image
 
-from riav_ros.bag import BagReader
+from riav_ros.bag import BagReader, BagWriter
 from riav_ros.demo import DEMO_TOPICS, make_demo_bag
 from riav_ros.replay import main as replay_main
 
@@ -108,26 +109,43 @@ def test_overwrite_replaces_only_the_files_the_run_writes(demo_bag, tmp_path, ti
 
 # ----------------------------------------------------------------------------------------------- kill -9
 
-def _depth_by_stream_reader(path: Path) -> list[Image]:
-    """The /depth messages the mcap library's streaming reader gets from a file that may end mid-record."""
+def _stream_messages(path: Path) -> list[tuple[str, int, bytes]]:
+    """(topic, log time, CDR) of what the mcap library's streaming reader gets from a file that may end mid-record."""
     topics: dict[int, str] = {}
-    depth: list[Image] = []
+    out: list[tuple[str, int, bytes]] = []
     with open(path, "rb") as fh:
         try:
             for record in StreamReader(fh).records:
                 if isinstance(record, Channel):
                     topics[record.id] = record.topic
-                elif isinstance(record, Message) and topics.get(record.channel_id) == "/depth":
-                    depth.append(deserialize_message(record.data, Image))
-        except McapError:  # the end of a killed writer's file: a record cut short, no footer
+                elif isinstance(record, Message):
+                    out.append((topics[record.channel_id], record.log_time, record.data))
+        except McapError:  # the end of an unfinished file: a record cut short, no footer
             pass
-    return depth
+    return out
+
+
+def test_the_writer_puts_each_flushed_chunk_on_disk_before_it_is_closed(tmp_path):
+    out = tmp_path / "open.mcap"
+    writer = BagWriter(out, chunk_size=64 << 20, flush_period_s=0.0)  # a chunk never fills; time closes it
+    try:
+        on_disk = []
+        for i in range(3):
+            writer.write("/pose", PoseStamped(), 1000 + i)
+            on_disk.append(len(_stream_messages(out)))
+        writer.flush()
+        on_disk.append(len(_stream_messages(out)))
+    finally:
+        writer.close()
+    # the first message opens a chunk; the next write finds it flush_period_s old and closes it; flush() too
+    assert on_disk == [0, 2, 2, 3]
+    assert [t for _, t, _ in _stream_messages(out)] == [1000, 1001, 1002]
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_a_replay_killed_with_sigkill_keeps_every_prediction_it_reported(tmp_path, tiny_checkpoint):
-    bag = make_demo_bag(tmp_path / "long.mcap", frames=80, width=WIDTH, height=HEIGHT, fps=FPS,
+    bag = make_demo_bag(tmp_path / "long.mcap", frames=120, width=WIDTH, height=HEIGHT, fps=FPS,
                         chunk_size=CHUNK_SIZE).path
     with BagReader(bag) as reader:
         image_stamps = [_stamp_ns(m.msg) for m in reader.messages(topics=[DEMO_TOPICS.image])]
@@ -150,7 +168,7 @@ def test_a_replay_killed_with_sigkill_keeps_every_prediction_it_reported(tmp_pat
             proc.wait(5)
     assert proc.returncode == -signal.SIGKILL
 
-    by_mcap = _depth_by_stream_reader(out)
+    by_mcap = [deserialize_message(data, Image) for topic, _, data in _stream_messages(out) if topic == "/depth"]
     assert len(by_mcap) >= reported
     with BagReader(out) as reader:
         ours = [m.msg for m in reader.messages(topics=["/depth"])]
@@ -192,6 +210,13 @@ def test_metrics_and_previews_are_never_written_through_existing_files_or_links(
     assert rows[0].startswith("row,stamp,status") and len(rows) == report["predictions"] + 2
     assert report["previews"] and sorted(report["previews"]) == sorted(os.listdir(tmp_path / "run_previews"))
     assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+    # a rerun replaces the previews it wrote before (others' files stay), so no stale preview is left behind
+    stale = tmp_path / "run_previews" / "2_last_1.000000000.png"
+    stale.write_bytes(b"an earlier run's preview")
+    (tmp_path / "run_previews" / "notes.txt").write_text("mine")
+    assert replay_main(_args(tiny_checkpoint, demo_bag, "-o", out, *scored, "--overwrite")) == 0
+    assert sorted(os.listdir(tmp_path / "run_previews")) == sorted(report["previews"] + ["notes.txt"])
 
 
 # ------------------------------------------------------------------------------------------------ salvage

@@ -9,6 +9,7 @@ Writing (``ros2 bag record`` layout by default)::
         w.write('/cam/pose', pose_msg, log_time_ns)         # add_topic is implicit for messages
     BagWriter('run1.mcap')                               # one bare file (a '.mcap' path means bare_file)
     BagWriter(path, overwrite=True)                      # replace an existing output (refused otherwise)
+    w.flush()                                            # close the open chunk and fsync: survives kill -9
 
 Reading (a bag directory with or without metadata.yaml, or a bare .mcap)::
 
@@ -40,8 +41,14 @@ dropped chunks, when the index can count them), ``garbage_bytes``, ``truncated_r
 
 Open writers are finished at interpreter exit (atexit) and when a ``with`` block ends by an exception,
 KeyboardInterrupt included. A SIGTERM only gets there if the program turns it into an exception (rclpy's
-handler does: ``ExternalShutdownException`` out of ``spin``); a SIGKILLed writer leaves a file without
-summary, which the reader still reads up to the last complete message.
+handler does: ``ExternalShutdownException`` out of ``spin``). A SIGKILLed writer (or a power cut) leaves a
+file without summary that holds every chunk flushed before: ``flush()`` and the first write after
+``flush_period_s`` (default 1 s) close the open chunk and fsync the file; BagReader and mcap's
+StreamReader read such a file up to its last complete chunk (BagReader also salvages a chunk cut short).
+
+Overwriting (output_safety): ``overwrite=True`` replaces only the files the writer writes (the bare
+file, or ``<dir>/<dir>_0.mcap`` and ``metadata.yaml``); a bag directory holding anything else is refused,
+and a symlink at an output path is replaced, never written through.
 """
 from __future__ import annotations
 

@@ -20,8 +20,8 @@ import tempfile
 from pathlib import Path
 from typing import Iterable
 
-__all__ = ["UnsafeOutputError", "bag_files", "check_bag_output", "refuse_existing", "refuse_overlap",
-           "prepare_output_dir", "write_atomically"]
+__all__ = ["UnsafeOutputError", "bag_files", "check_bag_output", "check_output_dir", "refuse_existing",
+           "refuse_overlap", "prepare_output_dir", "write_atomically"]
 
 _SHOWN = 3  # names listed in a refusal; the rest is counted
 
@@ -79,20 +79,25 @@ def refuse_overlap(inputs: Iterable[Path], outputs: Iterable[Path]) -> None:
                                         f"(it resolves to {target}, the input to {source})")
 
 
-def prepare_output_dir(path: Path, overwrite: bool, replaced: re.Pattern[str] | None = None) -> Path:
-    """Make ``path`` a real directory to write into; refuse an existing non-empty one unless overwrite.
+def check_output_dir(path: Path, overwrite: bool) -> None:
+    """Raise unless files may be written into the directory ``path``: it is missing, empty, or overwrite."""
+    if path.is_symlink() or (path.exists() and (not path.is_dir() or any(path.iterdir()))):
+        refuse_existing([path], overwrite)
 
-    With ``overwrite`` a symlink at ``path`` is replaced by a directory (its target is not touched) and the
-    files whose names match ``replaced`` (those a previous run of the same tool wrote) are removed; any
-    other file stays.
+
+def prepare_output_dir(path: Path, overwrite: bool, replaced: re.Pattern[str] | None = None) -> Path:
+    """Make ``path`` a real directory to write into (check_output_dir first).
+
+    With ``overwrite`` a symlink or file at ``path`` is replaced by a directory (a link's target is not
+    touched) and, in an existing directory, the files whose names match ``replaced`` (those an earlier run
+    of the same tool wrote) are removed; any other file stays.
     """
+    check_output_dir(path, overwrite)
     if path.is_symlink() or (path.exists() and not path.is_dir()):
-        refuse_existing([path], overwrite)
         path.unlink()
-    elif path.is_dir() and any(path.iterdir()):
-        refuse_existing([path], overwrite)
+    elif path.is_dir() and replaced is not None:
         for entry in path.iterdir():
-            if replaced is not None and replaced.fullmatch(entry.name) and not entry.is_dir():
+            if replaced.fullmatch(entry.name) and not entry.is_dir():
                 entry.unlink()
     path.mkdir(parents=True, exist_ok=True)
     return path
