@@ -247,11 +247,13 @@ def test_a_damaged_first_chunk_is_salvaged_with_the_schemas_and_channels_of_the_
     assert chunks[0][0] == zeroed.start  # the damage hits the first chunk, which holds every definition
     intact = sum((counts for offset, length, counts in chunks
                   if offset >= zeroed.stop or offset + length <= zeroed.start), Counter())
-    assert 0 < intact.total() < sum((counts for *_, counts in chunks), Counter()).total()
+    lost = sum((counts for *_, counts in chunks), Counter()).total() - intact.total()
+    assert intact.total() > 0 and lost > 0
 
     with BagReader(damaged) as reader:
         assert Counter(m.topic for m in reader.messages()) == intact
         assert reader.skipped["garbage_bytes"] > 0
+        assert (reader.skipped["corrupt_chunk"], reader.skipped["lost_messages"]) == (1, lost)  # from its index
     out = tmp_path / "out.mcap"
     assert replay_main(_args(tiny_checkpoint, damaged, "-o", out)) == 0
     text = capsys.readouterr().out

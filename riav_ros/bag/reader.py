@@ -71,17 +71,29 @@ class _StaleIndex(_Corrupt):
     """The summary parsed (and passed its CRC), but its index does not match the data section."""
 
 
-def _salvage_file(f: _File, exc: _Corrupt) -> _File:
-    """A fresh _File for a linear scan; it keeps the summary's schemas and channels when only the index failed.
+def _salvage_file(f: _File, exc: _Corrupt) -> tuple[_File, list[_Segment]]:
+    """A fresh _File for a linear scan, and the chunks the summary indexed (none unless only the index failed).
 
-    Why: the writer stores each definition once, in the chunk that was open when it was registered; if
-    that chunk is damaged, the summary's copy is the only one left, and without it every later message
-    would be on an unknown channel.
+    When only the index failed, the fresh file keeps the summary's schemas and channels. Why: the writer
+    stores each definition once, in the chunk that was open when it was registered; if that chunk is
+    damaged, the summary's copy is the only one left, and without it every later message would be on an
+    unknown channel.
     """
     salvaged = _File(f.path, f.mm, f.size)
-    if isinstance(exc, _StaleIndex):
-        salvaged.schemas, salvaged.channels = dict(f.schemas), dict(f.channels)
-    return salvaged
+    if not isinstance(exc, _StaleIndex):
+        return salvaged, []
+    salvaged.schemas, salvaged.channels = dict(f.schemas), dict(f.channels)
+    return salvaged, list(f.segments)
+
+
+def _has_message_index(f: _File, seg: _Segment) -> bool:
+    """True if a message index record of one of the chunk's channels is where the summary says it is."""
+    for off in seg.index_offsets:
+        if off + 11 <= f.size and f.mm[off] == OP_MESSAGE_INDEX:
+            (cid,) = struct.unpack_from("<H", f.mm, off + 9)
+            if seg.channels is None or cid in seg.channels:
+                return True
+    return False
 
 
 class RawMessage(NamedTuple):
@@ -196,11 +208,12 @@ class BagReader:
             self._read_summary(f)
             f.indexed = True
         except _Corrupt as exc:
-            f = _salvage_file(f, exc)
+            f, indexed = _salvage_file(f, exc)
             if str(exc) != "unchunked":
                 kept = " (schemas and channels from its summary)" if f.schemas or f.channels else ""
                 self._problem(None, "no_summary", f"{path}: {exc}; reading it with a linear scan{kept}")
             self._scan_linear(f)
+            self._count_unfound_chunks(f, indexed)
         if "rosbag2" in f.metadata and not self.metadata:
             try:
                 self.metadata = yaml.safe_load(f.metadata["rosbag2"].get("serialized_metadata", "")) or {}
@@ -258,11 +271,12 @@ class BagReader:
             pos = r.end
         if stats is not None and stats[0] > 0 and not chunk_indexes:
             raise _Corrupt("unchunked")  # messages outside chunks: only a scan finds them
-        for start, end, offset, clen, idx in chunk_indexes:
+        f.segments = [_Segment(offset, start, end, True, frozenset(idx), tuple(idx.values()))
+                      for start, end, offset, _, idx in chunk_indexes]
+        for _, _, offset, clen, _ in chunk_indexes:
             if (_chunk_header(mm, offset, size) is None or offset + clen > size
                     or struct.unpack_from("<Q", mm, offset + 1)[0] != clen - 9):
                 raise _StaleIndex(f"the chunk index points at no chunk (byte {offset})")
-            f.segments.append(_Segment(offset, start, end, True, frozenset(idx), tuple(idx.values())))
         for offset in meta_offsets:
             r = _Buf(mm, offset, fp)
             if r.raw(1)[0] != OP_METADATA:
@@ -317,6 +331,17 @@ class BagReader:
             if nxt is None:
                 return
             pos = nxt
+
+    def _count_unfound_chunks(self, f: _File, indexed: list[_Segment]) -> None:
+        """Count as lost the indexed chunks the scan did not find, where their message index is intact.
+
+        An intact message index at the summary's offset shows the data was not shifted, so the chunk
+        there really is damaged; its index records tell how many messages it held."""
+        found = {s.offset for s in f.segments}
+        for seg in indexed:
+            if seg.offset not in found and _has_message_index(f, seg):
+                self._drop_chunk(f, seg, f"{f.path}: chunk at byte {seg.offset} is corrupt (damaged header)",
+                                 self._open_skipped)
 
     @staticmethod
     def _scan_record(f: _File, op: int, pos: int, end: int) -> bool:
