@@ -295,7 +295,7 @@ def _check_paths(reader: BagReader, output: Path, evaluate: bool, overwrite: boo
 def _refuse_unreadable(reader: BagReader) -> None:
     """A bag of which nothing could be read is an error, not an empty replay."""
     if not reader.topics and reader.problems:
-        raise ReplayError(f"nothing in {reader.path} could be read: {reader.problems[0]}")
+        raise ReplayError(f"nothing in {reader.path} could be read: " + "; ".join(reader.problems[:3]))
 
 
 def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = ReplayTopics(),
