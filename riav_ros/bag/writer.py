@@ -72,6 +72,8 @@ class BagWriter:
         self.path = Path(path)
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', not {compression!r}")
+        if not flush_period_s >= 0:
+            raise ValueError(f"flush_period_s must be >= 0 seconds, not {flush_period_s!r}")
         self.bare_file = self.path.suffix == ".mcap" if bare_file is None else bool(bare_file)
         self.mcap_path = bag_files(self.path, self.bare_file)[0]
         self._prepare_output(overwrite)
