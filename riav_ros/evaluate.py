@@ -6,7 +6,8 @@ this module pairs a prediction with the ground truth whose stamp equals the pred
 math is riav_core.evaluation.metrics (nearest-neighbour resize of the prediction to the ground truth's
 size, valid ground truth in [min_depth, max_depth], overall = mean of per-frame metrics), never redone here.
 
-Ground truth encodings: ``32FC1`` in metres (NaN/0 invalid) and ``16UC1`` in millimetres (0 invalid).
+Ground truth encodings: ``32FC1`` in metres (NaN/0 invalid) and ``16UC1`` in millimetres (0 invalid), as raw
+Images or as ``compressedDepth`` PNG CompressedImages (riav_ros.image_codec).
 
 Files, next to the output bag ``OUT`` (``<stem>`` = OUT without ``.mcap``)::
 
@@ -29,7 +30,8 @@ from sensor_msgs.msg import Image
 
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsAccumulator, MetricsConfig
 from riav_core.evaluation.preview import save_preview
-from riav_ros.conversions import ConversionError, image_to_numpy, image_to_rgb8
+from riav_ros.conversions import ConversionError, image_to_numpy
+from riav_ros.image_codec import any_image_to_rgb8, compressed_depth_to_metres, is_compressed
 
 __all__ = ["GT_ENCODINGS", "FrameScore", "EvaluationResult", "DepthEvaluator", "ground_truth_metres",
            "output_stem", "write_results"]
@@ -41,8 +43,10 @@ _GT_BUFFER = 64
 _IMAGE_BUFFER = 16  # the reference image is needed only until its prediction, which follows it closely
 
 
-def ground_truth_metres(msg: Image) -> np.ndarray:
-    """32FC1 metres or 16UC1 millimetres -> float32 metres, invalid pixels NaN."""
+def ground_truth_metres(msg: Image | Any) -> np.ndarray:
+    """32FC1 metres or 16UC1 millimetres (raw, or compressedDepth PNG) -> float32 metres, invalid pixels NaN."""
+    if is_compressed(msg):
+        return compressed_depth_to_metres(msg)
     if msg.encoding not in GT_ENCODINGS:
         raise ConversionError("gt_encoding", f"ground truth must be 32FC1 (m) or 16UC1 (mm), not {msg.encoding!r}")
     raw = image_to_numpy(msg)
@@ -187,7 +191,7 @@ class DepthEvaluator:
         if self.preview_dir is None or stamp not in self._images:
             return
         try:
-            rgb = image_to_rgb8(self._images[stamp])
+            rgb = any_image_to_rgb8(self._images[stamp])
         except ConversionError:
             return
         frame = _Preview(stamp, rgb, gt, pred)

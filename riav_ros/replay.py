@@ -1,6 +1,6 @@
 """riav-replay: a bag through the live node's own DepthPipeline, offline, in bag order, deterministically.
 
-    riav-replay INPUT -o OUTPUT [--image T] [--camera-info T] [--pose T] [--gt-depth T]
+    riav-replay INPUT -o OUTPUT [--image T] [--camera-info T] [--pose T | --pose-frames WORLD CAMERA] [--gt-depth T]
                 [--params-file config/riav_node.yaml] [-p name:=value ...] [--start S] [--duration S]
                 [--max-frames N] [--copy-inputs] [--namespace NS] [--threads N] [--overwrite] [--quiet]
 
@@ -13,6 +13,10 @@ speed; there is no DDS, no clock and no thread, so two runs give identical bags.
 * Outputs go to OUTPUT (a '.mcap' path: one bare file; otherwise a bag directory) under the node's topic
   names (``<namespace>/depth``, ``depth/camera_info``, ``points``, ``confidence``), stamped with the
   reference image's header and logged at the log time of the input message that completed them.
+* Inputs (riav_ros.replay_inputs): MCAP or sqlite3 bags; images as ``sensor_msgs/Image`` or
+  ``CompressedImage`` (JPEG/PNG); the image topic must carry colour, and a missing default name falls back
+  only to a single colour candidate (several: exit 1 listing them). ``--pose-frames WORLD CAMERA`` takes
+  the poses from ``/tf`` + ``/tf_static`` (riav_ros.tf_poses) instead of a pose topic.
 * Parameters are the node's: ``--params-file`` (node YAML, keys ``/**`` or the node name) then ``-p`` in
   order, all validated through NodeParams. ``pose_msg_type`` follows the bag's pose topic type.
 * ``--gt-depth T`` scores every prediction (riav_ros.evaluate): ``<stem>_metrics.json/.csv`` and
@@ -45,10 +49,12 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from riav_core.checkpoint import CheckpointError
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
-from riav_ros.bag import BagError, BagReader, BagWriter, TopicInfo
+from riav_ros.bag import BagError, BagReader, BagWriter
 from riav_ros.evaluate import DepthEvaluator, EvaluationResult, output_stem, write_results
 from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError
 from riav_ros.pipeline import DepthPipeline
+from riav_ros.replay_inputs import POSE_TYPES, ReplayError, ReplayTopics, resolve_topics
+from riav_ros.tf_poses import TfPoses, TransformLookupError, load_transform_tree
 
 __all__ = ["ReplayTopics", "ReplaySummary", "ReplayError", "replay", "load_params_file", "parse_overrides",
            "make_params", "main", "NODE_NAME", "POSE_TYPES"]
@@ -56,22 +62,6 @@ __all__ = ["ReplayTopics", "ReplaySummary", "ReplayError", "replay", "load_param
 log = logging.getLogger(__name__)
 
 NODE_NAME = "riav_depth_node"  # riav_ros.node.NODE_NAME; params-file keys are matched against it
-POSE_TYPES = {"geometry_msgs/msg/PoseStamped": "PoseStamped", "nav_msgs/msg/Odometry": "Odometry"}
-IMAGE_TYPE, CAMERA_INFO_TYPE = "sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo"
-
-
-class ReplayError(RuntimeError):
-    """The bag cannot be replayed as asked (missing topic, wrong type, output equals input, ...)."""
-
-
-@dataclass(frozen=True)
-class ReplayTopics:
-    """Input topic names; the defaults are the demo bag's (riav-make-demo-bag)."""
-
-    image: str = "/camera/image_raw"
-    camera_info: str = "/camera/camera_info"
-    pose: str = "/camera/pose"
-    gt_depth: str | None = None  # ground-truth depth (32FC1 m or 16UC1 mm); enables the evaluation
 
 
 # ------------------------------------------------------------------------------------------ parameters
@@ -235,35 +225,6 @@ class Progress:
 
 # -------------------------------------------------------------------------------------------- replay
 
-def _resolve_topics(available: dict[str, TopicInfo], topics: ReplayTopics) -> ReplayTopics:
-    """Check names and types; a default name missing from the bag falls back to the only topic of its type."""
-    defaults = ReplayTopics()
-    listing = ", ".join(f"{t} [{i.type}]" for t, i in sorted(available.items())) or "(none)"
-
-    def pick(role: str, name: str, default: str | None, types: set[str], exclude: set[str]) -> str:
-        if name in available:
-            if available[name].type not in types:
-                raise ReplayError(f"{role} topic {name} has type {available[name].type}, "
-                                  f"expected {' or '.join(sorted(types))}")
-            return name
-        if name == default:
-            candidates = [t for t, i in available.items() if i.type in types and t not in exclude]
-            if len(candidates) == 1:
-                log.info("%s topic %s not in the bag; using %s", role, name, candidates[0])
-                return candidates[0]
-        raise ReplayError(f"no {role} topic {name!r} in the bag (topics: {listing}); name it with --{role}")
-
-    gt = topics.gt_depth
-    if gt is not None:
-        gt = pick("gt-depth", gt, None, {IMAGE_TYPE}, set())
-    image = pick("image", topics.image, defaults.image, {IMAGE_TYPE}, {gt} if gt else set())
-    if gt == image:
-        raise ReplayError("--gt-depth must differ from --image")
-    info = pick("camera-info", topics.camera_info, defaults.camera_info, {CAMERA_INFO_TYPE}, set())
-    pose = pick("pose", topics.pose, defaults.pose, set(POSE_TYPES), set())
-    return ReplayTopics(image, info, pose, gt)
-
-
 def _output_topics(namespace: str) -> dict[str, str]:
     prefix = "/" + namespace.strip("/") if namespace.strip("/") else ""
     return {key: f"{prefix}/{key}" for key in OUTPUT_KEYS}
@@ -294,12 +255,20 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
     params = params or NodeParams()
     reader = BagReader(input)
     try:
-        topics = _resolve_topics(reader.topics, topics)
-        pose_type = POSE_TYPES[reader.topics[topics.pose].type]
+        topics, tf_topics = resolve_topics(reader, topics)
+        tf_poses = None
+        if topics.pose_frames is not None:
+            try:
+                tf_poses = TfPoses(load_transform_tree(reader, tf_topics)[0], *topics.pose_frames)
+            except TransformLookupError as err:
+                raise ReplayError(f"--pose-frames {' '.join(topics.pose_frames)}: {err.detail}") from None
+            pose_type = "PoseStamped"
+        else:
+            pose_type = POSE_TYPES[reader.topics[topics.pose].type]
         if pose_type != params.pose_msg_type:
             params = params.with_changes({"pose_msg_type": pose_type}, allow_read_only=True)
         return _Replay(reader, output, topics, params, model, namespace, copy_inputs, overwrite, progress,
-                       gt_tolerance_s, on_output).run(start, duration, max_frames)
+                       gt_tolerance_s, on_output, tf_poses).run(start, duration, max_frames)
     finally:
         reader.close()
 
@@ -309,8 +278,11 @@ class _Replay:
 
     def __init__(self, reader: BagReader, output: Path, topics: ReplayTopics, params: NodeParams, model: Any,
                  namespace: str, copy_inputs: bool, overwrite: bool, progress: TextIO | None,
-                 gt_tolerance_s: float, on_output: Callable[[str, Any], None] | None) -> None:
+                 gt_tolerance_s: float, on_output: Callable[[str, Any], None] | None,
+                 tf_poses: TfPoses | None = None) -> None:
         self.reader, self.output, self.topics, self.params = reader, output, topics, params
+        self.tf_poses = tf_poses
+        self._tf_warned = 0
         self.copy_inputs, self.overwrite, self.progress_stream = copy_inputs, overwrite, progress
         self.on_output = on_output
         self.summary = ReplaySummary(str(reader.path), str(output))
@@ -355,7 +327,8 @@ class _Replay:
                 MetricsConfig(min_depth=self.pipeline.depth_range[0], max_depth=self.pipeline.depth_range[1]),
                 tolerance_s=self.gt_tolerance_s, middle_stamp_ns=middle,
                 preview_dir=output_stem(self.output).parent / f"{output_stem(self.output).name}_previews")
-        wanted = [x for x in (t.image, t.camera_info, t.pose, t.gt_depth) if x is not None]
+        pose = t.pose if self.tf_poses is None else None
+        wanted = [x for x in (t.image, t.camera_info, pose, t.gt_depth) if x is not None]
         progress = Progress(self.progress_stream, span)
         summary, pipeline = self.summary, self.pipeline
         first_ns: int | None = None
@@ -403,7 +376,8 @@ class _Replay:
             self.summary.frames += 1
             if self.evaluator is not None:
                 self.evaluator.add_image(msg)
-            pipeline.on_image(msg, receipt_time=called)
+            if self.tf_poses is None or self._pose_from_tf(msg):
+                pipeline.on_image(msg, receipt_time=called)
         else:
             pipeline.on_pose(msg)
         pipeline.process_pending()  # a no-op with run_inline; kept so a slot job can never be left behind
@@ -414,6 +388,19 @@ class _Replay:
             self.summary.latency_ms.extend([elapsed_ms / ran] * ran)
             self.summary.model_ms.append(float(snap.last_prediction.get("model_ms", math.nan)))
         self.summary.predictions = snap.predictions
+
+    def _pose_from_tf(self, image: Any) -> bool:
+        """--pose-frames: give the pipeline the camera pose at the image stamp; False (a counted drop) if TF cannot."""
+        try:
+            pose = self.tf_poses.pose_at(image, self.pipeline.params.max_pose_gap)
+        except TransformLookupError as err:
+            self.pipeline.stats.drop(err.reason)
+            if self._tf_warned < 5:
+                self._tf_warned += 1
+                log.warning("no camera pose from TF, image dropped (%s): %s", err.reason, err.detail)
+            return False
+        self.pipeline.on_pose(pose)
+        return True
 
     def _finish(self) -> None:
         """Fill the summary from the pipeline and the reader; write the metrics files (also after an error)."""
@@ -443,7 +430,11 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     help=f"camera_info topic (default {defaults.camera_info})")
     ap.add_argument("--pose", default=defaults.pose, help=f"pose topic, PoseStamped or Odometry "
                     f"(detected from the bag; default {defaults.pose})")
-    ap.add_argument("--gt-depth", help="ground-truth depth topic (32FC1 m or 16UC1 mm): score the predictions")
+    ap.add_argument("--pose-frames", nargs=2, metavar=("WORLD", "CAMERA"),
+                    help="take the camera poses from /tf and /tf_static: the pose of frame CAMERA (the optical "
+                    "frame) in WORLD at each image stamp, instead of --pose")
+    ap.add_argument("--gt-depth", help="ground-truth depth topic (32FC1 m or 16UC1 mm, raw or compressedDepth): "
+                    "score the predictions")
     ap.add_argument("--params-file", help="node parameters YAML (e.g. config/riav_node.yaml)")
     ap.add_argument("-p", dest="overrides", action="append", default=[], metavar="NAME:=VALUE",
                     help="node parameter (after --params-file; repeatable)")
@@ -483,7 +474,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         summary = replay(args.input, args.output, params=params, start=args.start, duration=args.duration,
-                         topics=ReplayTopics(args.image, args.camera_info, args.pose, args.gt_depth),
+                         topics=ReplayTopics(args.image, args.camera_info, args.pose, args.gt_depth,
+                                             tuple(args.pose_frames) if args.pose_frames else None),
                          max_frames=args.max_frames, copy_inputs=args.copy_inputs, overwrite=args.overwrite,
                          namespace=args.namespace, gt_tolerance_s=args.gt_tolerance,
                          progress=None if args.quiet else sys.stderr)

@@ -20,8 +20,9 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from riav_ros.conversions import (CameraModel, ConversionError, camera_info_to_camera, check_rigid_transform,
-                                  copy_header, image_to_rgb8, matrix_to_quaternion, pose_msg_to_cam_to_world,
+                                  copy_header, matrix_to_quaternion, pose_msg_to_cam_to_world,
                                   quaternion_to_matrix, stamp_to_seconds)
+from riav_ros.image_codec import any_image_to_rgb8
 
 __all__ = ["SyncedFrame", "PoseLookupError", "slerp", "interpolate_pose", "PoseBuffer", "CameraInfoCache",
            "TimeJumpDetector", "FrameSynchronizer"]
@@ -264,9 +265,10 @@ class FrameSynchronizer:
             return
         self.cameras.add(stamp_to_seconds(msg.header.stamp), camera)
 
-    def add_image(self, msg: Image, receipt_time: float = 0.0) -> list[SyncedFrame]:
+    def add_image(self, msg: Image | Any, receipt_time: float = 0.0) -> list[SyncedFrame]:
+        """A raw Image or a CompressedImage (decoded here, once)."""
         try:
-            rgb = image_to_rgb8(msg)
+            rgb = any_image_to_rgb8(msg)
         except ConversionError as err:
             self._on_drop(err.reason, err.detail)
             return []

@@ -21,6 +21,7 @@ from .mcap_records import (_CHUNK_HEADER_MAX, _DATA_END_HEADER, _FOOTER_LEN, MAG
                            OP_CHUNK_INDEX, OP_DATA_END, OP_FOOTER, OP_MESSAGE, OP_MESSAGE_INDEX, OP_METADATA,
                            OP_METADATA_INDEX, OP_SCHEMA, OP_STATISTICS, _Buf, _Channel, _chunk_header,
                            _Corrupt, _decompress, _is_opcode, _parse_channel, _parse_schema, _Schema)
+from .dynamic_types import SchemaDecoders
 from .qos import _parse_qos
 from .schema import message_class
 
@@ -106,7 +107,26 @@ class BagReader:
     few descriptions per reason; ``used_index`` says whether the summary/index could be used.
     """
 
+    def __new__(cls, path: str | os.PathLike, *args: Any, **kwargs: Any) -> "BagReader":
+        """``BagReader(path)`` opens a sqlite3 bag too: it returns a RosbagsReader (riav_ros.bag.rosbags_reader)."""
+        if cls is BagReader:
+            from .rosbags_reader import RosbagsReader, is_sqlite3_bag
+            if is_sqlite3_bag(Path(path)):
+                return super().__new__(RosbagsReader)
+        return super().__new__(cls)
+
     def __init__(self, path: str | os.PathLike) -> None:
+        self._init_state(path)
+        try:
+            for p in self._storage_paths():
+                self._files.append(self._open_file(p))
+        except BaseException:
+            self.close()
+            raise
+        self.skipped: Counter[str] = Counter(self._open_skipped)
+
+    def _init_state(self, path: str | os.PathLike) -> None:
+        """What every reader of this interface keeps, whatever its storage."""
         self.path = Path(path)
         self.problems: list[str] = []
         self.metadata: dict[str, Any] = {}
@@ -115,13 +135,7 @@ class BagReader:
         self._seen: set[str] = set()
         self._files: list[_File] = []
         self._topics: dict[str, TopicInfo] | None = None
-        try:
-            for p in self._storage_paths():
-                self._files.append(self._open_file(p))
-        except BaseException:
-            self.close()
-            raise
-        self.skipped: Counter[str] = Counter(self._open_skipped)
+        self._decoders = SchemaDecoders()
 
     # -- opening ---------------------------------------------------------------------------------
 
@@ -458,15 +472,20 @@ class BagReader:
 
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
                  end_ns: int | None = None) -> Iterator[BagMessage]:
-        """Deserialized ``(topic, type, log_time_ns, msg)`` in log-time order (filters as raw_messages)."""
+        """Deserialized ``(topic, type, log_time_ns, msg)`` in log-time order (filters as raw_messages).
+
+        Types without an installed rclpy class (e.g. tf2_msgs) are decoded from the bag's own schema
+        (riav_ros.bag.dynamic_types) into rosbags objects with the same field names.
+        """
         for raw in self.raw_messages(topics, start_ns, end_ns):
             cls = message_class(raw.type)
-            if cls is None:
-                self._problem(self.skipped, "unknown_type",
-                              f"{self.path}: type {raw.type} ({raw.topic}) is not installed; message skipped")
+            decode = None if cls is not None else self._decoders.get(raw.type, *self.schema_text(raw.type))
+            if cls is None and decode is None:
+                self._problem(self.skipped, "unknown_type", f"{self.path}: type {raw.type} ({raw.topic}) is not "
+                              "installed and the bag does not define it; message skipped")
                 continue
             try:
-                msg = deserialize_message(raw.data, cls)
+                msg = deserialize_message(raw.data, cls) if cls is not None else decode(raw.data)
             except Exception as exc:  # noqa: BLE001 - rclpy raises RMWError and friends
                 self._problem(self.skipped, "deserialize_error", f"{self.path}: a {raw.type} message on "
                               f"{raw.topic} at {raw.log_time_ns} ns does not deserialize ({exc}); skipped")
@@ -474,6 +493,14 @@ class BagReader:
             yield BagMessage(raw.topic, raw.type, raw.log_time_ns, msg)
 
     __iter__ = messages
+
+    def schema_text(self, type_name: str) -> tuple[str, str]:
+        """(schema encoding, definition text) the bag records for a type; ('', '') when it has none."""
+        for f in self._files:
+            for schema in f.schemas.values():
+                if schema.name == type_name:
+                    return schema.encoding, schema.data.decode("utf-8", "replace")
+        return "", ""
 
     # -- summary information ---------------------------------------------------------------------
 
