@@ -103,8 +103,10 @@ def camera_info(t_ns: int, K: np.ndarray, width: int, height: int, d=(0.0,) * 5,
 def write_robot_bag(path: Path, *, storage: str = "sqlite3", frames: int = 6, width: int = 96, height: int = 64,
                     fps: float = 3.0, image_format: str = "png", gt: str | None = None,
                     image_topic: str = "/camera/image_raw/compressed", d=(0.0,) * 5,
-                    P: np.ndarray | None = None, tf: bool = True) -> RobotBag:
-    """Render the demo scene and write it with rosbags; ``gt`` is None, 'raw' (32FC1) or 'compressedDepth'."""
+                    P: np.ndarray | None = None, tf: bool = True, image_stamp_offset_ns: int = 0) -> RobotBag:
+    """Render the demo scene and write it with rosbags; ``gt`` is None, 'raw' (32FC1) or 'compressedDepth'.
+
+    ``image_stamp_offset_ns`` stamps camera_info, images and ground truth that much after the transforms."""
     seq = make_sequence(DEMO_SEED, frames, height=height, width=width, fps=fps)
     K = seq.K.double().numpy()
     rgb = (seq.images * 255.0).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
@@ -132,10 +134,11 @@ def write_robot_bag(path: Path, *, storage: str = "sqlite3", frames: int = 6, wi
         elif gt == "compressedDepth":
             topics["gt"] = "/camera/depth/image_raw/compressedDepth"
             conn["gt"] = w.add_connection(topics["gt"], "sensor_msgs/msg/CompressedImage", typestore=STORE)
-        for i, t_ns in enumerate(stamps):
+        for i, tf_ns in enumerate(stamps):
+            t_ns = tf_ns + image_stamp_offset_ns
             if tf:
-                w.write(conn["tf"], t_ns, STORE.serialize_cdr(_tf(_transform(t_ns, ODOM, BASE, odom_from_base[i])),
-                                                              "tf2_msgs/msg/TFMessage"))
+                w.write(conn["tf"], tf_ns, STORE.serialize_cdr(_tf(_transform(tf_ns, ODOM, BASE, odom_from_base[i])),
+                                                               "tf2_msgs/msg/TFMessage"))
             w.write(conn["camera_info"], t_ns, STORE.serialize_cdr(camera_info(t_ns, K, width, height, d, P),
                                                                    "sensor_msgs/msg/CameraInfo"))
             if gt == "raw":
@@ -148,7 +151,7 @@ def write_robot_bag(path: Path, *, storage: str = "sqlite3", frames: int = 6, wi
                      else _raw_image(t_ns, rgb[i], "rgb8"))
             w.write(conn["image"], t_ns, STORE.serialize_cdr(image, image_type))
             if tf and i + 1 < frames:  # a transform half-way to the next frame (not at an image stamp)
-                mid = (t_ns + stamps[i + 1]) // 2
+                mid = (tf_ns + stamps[i + 1]) // 2
                 w.write(conn["tf"], mid, STORE.serialize_cdr(
                     _tf(_transform(mid, ODOM, BASE, odom_from_base[i])), "tf2_msgs/msg/TFMessage"))
-    return RobotBag(Path(path), stamps, rgb, depth, poses, K, topics)
+    return RobotBag(Path(path), [t + image_stamp_offset_ns for t in stamps], rgb, depth, poses, K, topics)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import os
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -305,23 +306,28 @@ def test_unknown_types_channels_and_bad_cdr_are_skipped(tmp_path: Path, caplog) 
         w.start(profile="ros2", library="test")
         good = w.register_schema("sensor_msgs/msg/Image", "ros2msg",
                                  message_definition("sensor_msgs/msg/Image").encode())
-        alien = w.register_schema("alien_msgs/msg/Saucer", "ros2msg", b"float64 speed\n")
+        alien = w.register_schema("alien_msgs/msg/Saucer", "ros2msg", b"float64 speed\n")  # only the bag has it
+        ghost = w.register_schema("ghost_msgs/msg/Nothing", "ros2msg", b"")  # no definition anywhere
         c_img = w.register_channel("/img", "cdr", good)
         c_alien = w.register_channel("/alien", "cdr", alien)
         c_json = w.register_channel("/json", "json", good)
-        for i, (cid, data) in enumerate([(c_img, serialize_message(img)), (c_alien, b"\x00\x01\x00\x00" + bytes(8)),
+        c_ghost = w.register_channel("/ghost", "cdr", ghost)
+        saucer = b"\x00\x01\x00\x00" + struct.pack("<d", 2.5)
+        for i, (cid, data) in enumerate([(c_img, serialize_message(img)), (c_alien, saucer),
                                          (c_img, b"\x00\x01\x00\x00junk"), (c_json, b"{}"), (99, b"x"),
-                                         (c_img, serialize_message(img))]):
+                                         (c_img, serialize_message(img)), (c_ghost, bytes(8))]):
             w.add_message(channel_id=cid, log_time=T0 + i, publish_time=T0 + i, data=data)
         w.finish()
     with caplog.at_level(logging.WARNING, logger="riav_ros.bag"):
         r = BagReader(path)
-        assert [m.topic for m in r.raw_messages()] == ["/img", "/alien", "/img", "/img"]
+        assert [m.topic for m in r.raw_messages()] == ["/img", "/alien", "/img", "/img", "/ghost"]
         assert r.skipped == {"unsupported_encoding": 1, "unknown_channel": 1}
         got = list(r.messages())
-    assert [(m.topic, m.log_time_ns) for m in got] == [("/img", T0), ("/img", T0 + 5)]
+    # a type with no installed class is decoded from the bag's schema; one without a definition is skipped
+    assert [(m.topic, m.log_time_ns) for m in got] == [("/img", T0), ("/alien", T0 + 1), ("/img", T0 + 5)]
+    assert got[1].msg.speed == 2.5
     assert r.skipped == {"unsupported_encoding": 1, "unknown_channel": 1, "unknown_type": 1, "deserialize_error": 1}
-    assert "alien_msgs/msg/Saucer" in caplog.text and "does not deserialize" in caplog.text
+    assert "ghost_msgs/msg/Nothing" in caplog.text and "does not deserialize" in caplog.text
 
 
 def test_unchunked_file_and_directory_without_metadata(tmp_path: Path) -> None:
