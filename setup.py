@@ -29,13 +29,13 @@ setup(
         "opencv-python-headless",
         "mcap>=1.1",
         "pyyaml",
+        "rosbags>=0.10",        # sqlite3 bags, and message types only a bag defines (riav_ros.bag)
     ],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         "test": [
             "pytest",
             "pytest-timeout",
-            "rosbags>=0.10",
             "mcap-ros2-support",
             "colcon-core",          # test_colcon.py: `colcon build` accepts the ament_python package
             "colcon-ros",

@@ -3,6 +3,8 @@ pip install lacks (tf2_msgs, a type only the bag defines), compressed images, TF
 BagReader and replayed by riav-replay, compared with a replay of the same scene as a plain demo bag."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -200,3 +202,15 @@ def test_image_topic_choice_never_takes_depth_and_refuses_ambiguity(tmp_path, ti
     with pytest.raises(ReplayError, match="a depth image, not colour"):
         replay(bag, tmp_path / "three.mcap", params=params, model=tiny_model, topics=ReplayTopics(image="/depth/image"))
     assert not (tmp_path / "two.mcap").exists() and not (tmp_path / "three.mcap").exists()
+
+
+@pytest.mark.slow
+def test_riav_eval_scores_a_sqlite3_bag_with_tf_poses(bags, tmp_path, capsys):
+    from riav_core.evaluation import cli
+    sqlite3 = bags["sqlite3"]
+    code = cli.main(["--bag", str(sqlite3.path), "--gt-topic", sqlite3.topics["gt"], "--pose-frames", *TF_FRAMES,
+                     "--size", "96x64", "--iters", "2", "--quiet", "--json", str(tmp_path / "eval.json")])
+    assert code == 0
+    report = json.loads((tmp_path / "eval.json").read_text())["model"]
+    assert report["overall"]["predictions"] >= 2 and report["setup"]["topics"]["pose_frames"] == list(TF_FRAMES)
+    assert 0.0 < report["overall"]["abs_rel"] < 0.35

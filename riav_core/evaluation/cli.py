@@ -79,11 +79,14 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--benchmark", choices=["synthetic"], default="synthetic",
                         help="the held-out synthetic benchmark (default)")
     source.add_argument("--data", type=Path, help="a DeepVideoMVS-layout scene folder, or a folder of them")
-    source.add_argument("--bag", type=Path, help="an MCAP bag with ground-truth depth (needs riav_ros.replay)")
+    source.add_argument("--bag", type=Path, help="an MCAP or sqlite3 (.db3) bag with ground-truth depth (needs "
+                        "riav_ros.replay)")
     p.add_argument("--gt-topic", help="ground-truth depth topic of --bag")
     p.add_argument("--image-topic", help="image topic of --bag (default: riav-replay's)")
     p.add_argument("--camera-info-topic", help="camera_info topic of --bag (default: riav-replay's)")
     p.add_argument("--pose-topic", help="pose topic of --bag (default: riav-replay's)")
+    p.add_argument("--pose-frames", nargs=2, metavar=("WORLD", "CAMERA"),
+                   help="camera poses of --bag from /tf + /tf_static instead of a pose topic (as riav-replay)")
     p.add_argument("--bag-output", type=Path, help="keep the replayed depth bag here (default: a temporary file)")
     p.add_argument("--iters", type=int, default=12, help="GRU iterations per depth pass (default 12)")
     p.add_argument("--size", type=parse_size, default=(320, 256), help="WIDTHxHEIGHT (default 320x256)")
@@ -212,6 +215,7 @@ def evaluate_bag(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
         values["checkpoint"] = str(checkpoint)
     named = {"image": args.image_topic, "camera_info": args.camera_info_topic, "pose": args.pose_topic}
     topics = dataclasses.replace(replay_module.ReplayTopics(), gt_depth=args.gt_topic,
+                                 pose_frames=tuple(args.pose_frames) if args.pose_frames else None,
                                  **{k: v for k, v in named.items() if v})
     if args.max_predictions is not None:
         _log(args, "riav-eval: --max-predictions does not apply to --bag (riav-replay --max-frames does)")
