@@ -7,6 +7,7 @@
     # model (read-only after start-up)
     checkpoint: ""                # empty = the project's default weights
     device: cpu                   # cpu, cuda, cuda:N, mps
+    torch_threads: 0              # torch CPU threads; 0 = torch's default
     inference_width: 320          # pixels, multiple of 32
     inference_height: 256
     # inference (changeable at runtime; applied to the next prediction)
@@ -26,6 +27,9 @@
     pose_buffer_size: 400         # read-only
     pose_msg_type: PoseStamped    # read-only: PoseStamped or Odometry
     camera_from_pose_frame: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]   # x y z qx qy qz qw of the optical frame in the pose frame
+    # input streams (read-only)
+    image_transport: raw          # raw (Image on image) or compressed (CompressedImage on image/compressed)
+    input_rectified: false        # true for image_rect streams: intrinsics from P, never undistort
     # QoS (read-only)
     input_reliability: best_effort   # best_effort (matches every camera driver) or reliable
     input_queue_depth: 5

@@ -211,10 +211,20 @@ class CameraModel:
         return bool(self.D.size) and bool(np.any(np.abs(self.D) > 1e-12))
 
 
-def camera_info_to_camera(msg: CameraInfo) -> CameraModel:
-    """CameraInfo -> CameraModel, rejecting intrinsics a pinhole projection cannot use."""
-    K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3).copy()
-    D = np.asarray(msg.d, dtype=np.float64).copy()
+def camera_info_to_camera(msg: CameraInfo, rectified: bool = False) -> CameraModel:
+    """CameraInfo -> CameraModel, rejecting intrinsics a pinhole projection cannot use.
+
+    ``rectified``: the image is already rectified (image_rect), so its intrinsics are P[0:3, 0:3] and there
+    is nothing to undistort (D is dropped), as image_pipeline treats a rectified stream.
+    """
+    if rectified:
+        K = np.asarray(msg.p, dtype=np.float64).reshape(3, 4)[:, :3].copy()
+        D = np.zeros(0)
+        if not np.any(K):
+            raise CameraInfoError("camera_info_invalid", "input_rectified needs the projection matrix P, which is zero")
+    else:
+        K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3).copy()
+        D = np.asarray(msg.d, dtype=np.float64).copy()
     if not np.all(np.isfinite(K)) or not np.all(np.isfinite(D)):
         raise CameraInfoError("camera_info_invalid", "K or D contains NaN/inf")
     if K[0, 0] <= 0.0 or K[1, 1] <= 0.0:

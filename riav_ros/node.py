@@ -24,9 +24,10 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
 from riav_ros.diagnostics import DiagnosticsBuilder
+from riav_ros.node_cli import usage, wants_help
 from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError, ParamSpec
 from riav_ros.pipeline import DepthPipeline
 
@@ -87,7 +88,12 @@ class DepthNode(Node):
                        else ReliabilityPolicy.RELIABLE)
         input_qos = QoSProfile(reliability=reliability, history=HistoryPolicy.KEEP_LAST,
                                depth=params.input_queue_depth, durability=DurabilityPolicy.VOLATILE)
-        self.create_subscription(Image, "image", self._on_image, input_qos)
+        if params.image_transport == "compressed":  # image_transport's convention: '<base topic>/compressed'
+            self.image_topic = self.resolve_topic_name("image") + "/compressed"
+            self.create_subscription(CompressedImage, self.image_topic, self._on_image, input_qos)
+        else:
+            self.image_topic = self.resolve_topic_name("image")
+            self.create_subscription(Image, "image", self._on_image, input_qos)
         self.create_subscription(CameraInfo, "camera_info", self.pipeline.on_camera_info, input_qos)
         self.create_subscription(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose, input_qos)
 
@@ -99,12 +105,12 @@ class DepthNode(Node):
             self.get_logger().info("the model has no confidence head: 'confidence' is never published")
         self.get_logger().info(
             f"ready: model {info['model_variant']} on {info['device']} at {info['inference_size']}, "
-            f"image={self.resolve_topic_name('image')} pose={self.resolve_topic_name('pose')} "
+            f"image={self.image_topic} ({params.image_transport}) pose={self.resolve_topic_name('pose')} "
             f"({params.pose_msg_type}) depth={self.resolve_topic_name('depth')}")
 
     # -- callbacks (executor thread) -----------------------------------------------------------------
 
-    def _on_image(self, msg: Image) -> None:
+    def _on_image(self, msg: Image | CompressedImage) -> None:
         # Subscriber counts decide which outputs the next prediction computes.
         self.pipeline.wanted_outputs = frozenset(
             key for key, pub in self._publishers_by_key.items() if pub.get_subscription_count() > 0)
@@ -138,8 +144,12 @@ class DepthNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console-script entry point: ``riav-depth-node [--ros-args ...]``; 0 on SIGINT/SIGTERM."""
-    rclpy.init(args=sys.argv if argv is None else argv)
+    """Console-script entry point: ``riav-depth-node [--help] [--ros-args ...]``; 0 on SIGINT/SIGTERM."""
+    argv = sys.argv if argv is None else argv
+    if wants_help(argv):
+        print(usage())
+        return 0
+    rclpy.init(args=argv)
     node: DepthNode | None = None
     executor: SingleThreadedExecutor | None = None
     code = 0

@@ -68,6 +68,8 @@ class NodeParams:
     # -- model -------------------------------------------------------------------------------------
     checkpoint: str = _p("", "Model checkpoint path; empty = the project's default weights")
     device: str = _p("cpu", "Torch device for inference (cpu, cuda, cuda:N, mps)")
+    torch_threads: int = _p(0, "Torch CPU threads for inference; 0 = torch's default (one per core)", min=0,
+                            max=256, step=1)
     inference_width: int = _p(320, "Model input width in pixels (images are resized to it; multiple of 32)",
                               min=32, max=2048, step=32)
     inference_height: int = _p(256, "Model input height in pixels (multiple of 32)", min=32, max=2048, step=32)
@@ -100,6 +102,12 @@ class NodeParams:
                                        "Static pose of the camera optical frame in the frame the pose topic "
                                        "describes, [x y z qx qy qz qw] (identity: the pose is the optical frame)",
                                        runtime=True)
+    # -- input streams -----------------------------------------------------------------------------
+    image_transport: str = _p("raw", "Image input: raw (sensor_msgs/Image on 'image') or compressed "
+                              "(sensor_msgs/CompressedImage on '<image>/compressed', JPEG or PNG)",
+                              choices=("raw", "compressed"))
+    input_rectified: bool = _p(False, "The images are rectified (image_rect): use P[0:3, 0:3] of camera_info as "
+                               "the intrinsics and never undistort")
     # -- QoS ---------------------------------------------------------------------------------------
     input_reliability: str = _p("best_effort", "Reliability of the input subscriptions",
                                 choices=("best_effort", "reliable"))

@@ -36,10 +36,11 @@ from std_msgs.msg import Header
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
 from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
                                   scale_intrinsics, transform_from_xyz_quat)
-from riav_ros.params import OUTPUT_KEYS, NodeParams
+from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError
 from riav_ros.sync import FrameSynchronizer, SyncedFrame
 
-__all__ = ["DepthPipeline", "PipelineStats", "StatsSnapshot", "Keyframe", "Undistorter", "load_model_for"]
+__all__ = ["DepthPipeline", "PipelineStats", "StatsSnapshot", "Keyframe", "Undistorter", "load_model_for",
+           "check_device"]
 
 Sink = Callable[[str, Any], None]
 _MODEL_OUTPUTS = frozenset({"depth", "points", "confidence"})  # depth/camera_info alone needs no model run
@@ -243,6 +244,18 @@ class _Throttled:
         getattr(self._logger, level)(text)
 
 
+def check_device(device: str) -> None:
+    """ParamError when this torch build cannot run on ``device`` (e.g. cuda on a CPU-only wheel)."""
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        reason = "this torch build has no CUDA" if torch.version.cuda is None else "no CUDA device is visible"
+        raise ParamError(f"device={device!r}, but {reason} (torch {torch.__version__}); use device:=cpu or "
+                         "install a CUDA build of torch")
+    if device.startswith("cuda:") and int(device[5:]) >= torch.cuda.device_count():
+        raise ParamError(f"device={device!r}, but only {torch.cuda.device_count()} CUDA device(s) are visible")
+    if device == "mps" and not torch.backends.mps.is_available():
+        raise ParamError("device='mps', but MPS is not available here; use device:=cpu")
+
+
 def load_model_for(params: NodeParams) -> Any:
     """The model named by the parameters: ``checkpoint`` (empty = packaged default weights) on ``device``."""
     import riav_core
@@ -258,6 +271,9 @@ class DepthPipeline:
     def __init__(self, params: NodeParams, sink: Sink, model: Any | None = None, *, logger: Any | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         params.validate()
+        check_device(params.device)
+        if params.torch_threads:
+            torch.set_num_threads(params.torch_threads)
         self._params = params
         self._sink = sink
         self._clock = clock
@@ -271,7 +287,7 @@ class DepthPipeline:
         self._sync = FrameSynchronizer(
             max_pose_gap=params.max_pose_gap, max_time_jump=params.max_time_jump,
             pose_buffer_size=params.pose_buffer_size, pose_from_camera=self._pose_from_camera(params),
-            on_drop=self._on_sync_drop, on_reset=self._on_sync_reset)
+            rectified_input=params.input_rectified, on_drop=self._on_sync_drop, on_reset=self._on_sync_reset)
         self.keyframes = self._make_keyframe_buffer(params)
         self._slot: _Job | None = None
         self._slot_cond = threading.Condition()

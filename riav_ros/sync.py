@@ -219,11 +219,13 @@ class FrameSynchronizer:
         pose_buffer_size: int = 400,
         max_pending_images: int = 8,
         pose_from_camera: np.ndarray | None = None,
+        rectified_input: bool = False,
         on_drop: DropCallback | None = None,
         on_reset: ResetCallback | None = None,
     ) -> None:
         self.max_pose_gap = max_pose_gap
         self.pose_from_camera = pose_from_camera
+        self.rectified_input = rectified_input  # camera_info intrinsics from P, no distortion
         self.poses = PoseBuffer(pose_buffer_size)
         self.cameras = CameraInfoCache()
         self._pending: deque[_PendingImage] = deque()
@@ -259,7 +261,7 @@ class FrameSynchronizer:
 
     def add_camera_info(self, msg: CameraInfo) -> None:
         try:
-            camera = camera_info_to_camera(msg)
+            camera = camera_info_to_camera(msg, rectified=self.rectified_input)
         except ConversionError as err:
             self._on_drop(err.reason, err.detail)
             return

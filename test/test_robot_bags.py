@@ -214,3 +214,27 @@ def test_riav_eval_scores_a_sqlite3_bag_with_tf_poses(bags, tmp_path, capsys):
     report = json.loads((tmp_path / "eval.json").read_text())["model"]
     assert report["overall"]["predictions"] >= 2 and report["setup"]["topics"]["pose_frames"] == list(TF_FRAMES)
     assert 0.0 < report["overall"]["abs_rel"] < 0.35
+
+
+def test_a_rectified_stream_uses_p_and_is_not_undistorted(tmp_path, tiny_model):
+    """camera_info of an image_rect stream: the raw camera's D (non-zero) and K, and the rectified P."""
+    P = np.array([[80.0, 0.0, 50.0, 0.0], [0.0, 82.0, 30.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    bag = write_robot_bag(tmp_path / "rect", storage="sqlite3", frames=3, d=(0.2, -0.1, 0.0, 0.0, 0.0), P=P)
+    outputs: list = []
+    params = make_params(overrides={**SMALL, "input_rectified": True})
+    summary = replay(bag.path, tmp_path / "rect.mcap", params=params, model=tiny_model,
+                     topics=ReplayTopics(pose_frames=TF_FRAMES),
+                     on_output=lambda key, msg: outputs.append(msg) if key == "depth/camera_info" else None)
+    assert summary.predictions >= 1 and outputs
+    np.testing.assert_array_equal(outputs[0].k.reshape(3, 3), P[:, :3])  # same size in and out: P itself
+    # without the parameter the raw K is used (and the image undistorted with it)
+    outputs.clear()
+    replay(bag.path, tmp_path / "raw.mcap", params=make_params(overrides=SMALL), model=tiny_model,
+           topics=ReplayTopics(pose_frames=TF_FRAMES),
+           on_output=lambda key, msg: outputs.append(msg) if key == "depth/camera_info" else None)
+    np.testing.assert_array_equal(outputs[0].k.reshape(3, 3), bag.K)
+    # a rectified stream whose P is empty is refused per camera_info, as a counted drop
+    empty = write_robot_bag(tmp_path / "nop", storage="sqlite3", frames=2, P=np.zeros((3, 4)))
+    summary = replay(empty.path, tmp_path / "nop.mcap", params=params, model=tiny_model,
+                     topics=ReplayTopics(pose_frames=TF_FRAMES))
+    assert summary.drops.get("camera_info_invalid") == 2 and summary.predictions == 0

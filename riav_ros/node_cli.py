@@ -1,0 +1,58 @@
+"""``riav-depth-node --help``: usage and the parameter table, generated from NodeParams (nothing to keep in sync).
+
+Why separate from the node: help must print and exit without rclpy.init or a model, and it is plain text
+built from the one typed parameter source.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+from riav_ros.params import NodeParams, ParamSpec
+
+__all__ = ["usage", "wants_help"]
+
+USAGE = """\
+usage: riav-depth-node [--help] [--ros-args [-p NAME:=VALUE] [--params-file FILE] [-r FROM:=TO] ...]
+
+Live multi-view metric depth (RIAV-MVS) as a ROS 2 node.
+
+  subscribes  image (sensor_msgs/Image; with image_transport:=compressed, image/compressed as
+              sensor_msgs/CompressedImage), camera_info, pose (PoseStamped or Odometry)
+  publishes   depth, depth/camera_info, points, confidence, /diagnostics
+
+example:
+  riav-depth-node --ros-args --params-file config/riav_node.yaml -p gru_iters:=8 \\
+      -r image:=/camera/color/image_raw -r camera_info:=/camera/color/camera_info -r pose:=/slam/camera_pose
+
+Exit status: 0 on SIGINT/SIGTERM and for --help, 2 when a parameter (or the device) is refused at start-up.
+
+parameters (rw: changeable at runtime with `ros2 param set`; ro: read-only after start-up):"""
+
+
+def wants_help(argv: Sequence[str]) -> bool:
+    """``-h``/``--help`` among the node's own arguments (before ``--ros-args``)."""
+    own = list(argv[1:])
+    if "--ros-args" in own:
+        own = own[:own.index("--ros-args")]
+    return "-h" in own or "--help" in own
+
+
+def _default(spec: ParamSpec) -> str:
+    value = spec.default
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(f"{v:g}" for v in value) + "]"
+    return repr(value) if isinstance(value, str) else str(value)
+
+
+def usage() -> str:
+    rows = []
+    for spec in NodeParams.specs():
+        note = spec.description
+        limits = "; ".join(p for p in spec.constraints.split("; ") if p and p != "read-only after start-up")
+        rows.append((spec.name, _default(spec), "rw" if spec.runtime else "ro", note + (f" ({limits})" if limits else "")))
+    width = max(len(r[0]) for r in rows)
+    dwidth = max(len(r[1]) for r in rows)
+    lines = [f"  {name:<{width}}  {default:<{dwidth}}  {mode}  {text}" for name, default, mode, text in rows]
+    return USAGE + "\n" + "\n".join(lines)
