@@ -1,7 +1,7 @@
-"""riav-bag-play: live playback of an MCAP bag into DDS, a small stand-in for ``ros2 bag play``.
+"""riav-bag-play: live playback of an MCAP or sqlite3 bag into DDS, a small stand-in for ``ros2 bag play``.
 
     riav-bag-play INPUT [--rate 1.0] [--clock [--clock-hz 40]] [--loop] [--topics /a /b]
-                  [--remap /old:=/new ...] [--start-paused | --delay SEC] [--wait-for-subscribers]
+                  [--remap /old:=/new ...] [--start-paused | --delay SEC] [--wait-for-subscribers [--wait-timeout 30]]
                   [--ros-args ...]
 
 It publishes the recorded CDR bytes unchanged (raw publish: no deserialisation, bit-identical on the wire)
@@ -13,9 +13,13 @@ none), paced by the messages' log times divided by ``--rate`` (0 = as fast as po
 * Starting: DDS drops messages sent before a subscriber has matched (VOLATILE has no late joiners).
   ``--start-paused`` waits for Enter on stdin (EOF counts: with stdin at /dev/null it starts at once);
   ``--delay SEC`` waits SEC seconds; ``--wait-for-subscribers`` then waits until every played topic has
-  a subscriber. They combine in that order.
+  a subscriber, at most ``--wait-timeout`` seconds (default 30, 0 = forever; then exit 1 naming the topics
+  without one). They combine in that order.
 * ``--remap /old:=/new`` renames a bag topic (``--ros-args -r /old:=/new`` works as well).
-* Exit status 0 at the end of the bag and on SIGINT/SIGTERM; 1 if the bag cannot be opened; 2 for usage.
+* INPUT is an MCAP or a sqlite3 (``.db3``) bag (riav_ros.bag.BagReader); topics whose type is not installed
+  here (e.g. ``/tf``: no tf2_msgs wheel) are not played.
+* Exit status 0 at the end of the bag and on SIGINT/SIGTERM; 1 if the bag cannot be opened or the
+  subscribers never came; 2 for usage.
 """
 from __future__ import annotations
 
@@ -41,7 +45,7 @@ SLICE_S = 0.02  # longest sleep between checks for shutdown and clock ticks
 
 
 def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="riav-bag-play", description="Play an MCAP bag into ROS 2 (raw CDR).",
+    ap = argparse.ArgumentParser(prog="riav-bag-play", description="Play an MCAP or sqlite3 bag into ROS 2 (raw CDR).",
                                  epilog="Everything after --ros-args goes to rclpy.")
     ap.add_argument("input", help="bag directory or .mcap file")
     ap.add_argument("--rate", type=float, default=1.0, help="playback speed factor; 0 = as fast as possible")
@@ -54,9 +58,11 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
     ap.add_argument("--delay", type=float, default=0.0, help="seconds to wait before playing")
     ap.add_argument("--wait-for-subscribers", action="store_true",
                     help="before playing, wait until every played topic has a subscriber")
+    ap.add_argument("--wait-timeout", type=float, default=30.0, metavar="SEC",
+                    help="--wait-for-subscribers gives up after SEC seconds and exits 1 (default 30; 0 = forever)")
     args = ap.parse_args(argv)
-    if args.rate < 0 or args.delay < 0 or args.clock_hz <= 0:
-        ap.error("--rate and --delay must be >= 0 and --clock-hz > 0")
+    if args.rate < 0 or args.delay < 0 or args.clock_hz <= 0 or args.wait_timeout < 0:
+        ap.error("--rate, --delay and --wait-timeout must be >= 0 and --clock-hz > 0")
     remaps = {}
     for item in args.remap:
         old, sep, new = item.partition(":=")
@@ -65,6 +71,10 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
         remaps[old] = new
     args.remap = remaps
     return args
+
+
+class SubscriberTimeout(RuntimeError):
+    """--wait-for-subscribers ran out of --wait-timeout with a played topic still unsubscribed."""
 
 
 class Player:
@@ -130,10 +140,15 @@ class Player:
         if self.args.delay and not self._sleep(self.args.delay):
             return False
         if self.args.wait_for_subscribers:
-            last_note = time.monotonic()
-            while self.ok and any(p.get_subscription_count() == 0 for p in self.pubs.values()):
+            started = last_note = time.monotonic()
+            timeout = self.args.wait_timeout
+            while self.ok and (waiting := [p.topic_name for p in self.pubs.values() if p.get_subscription_count() == 0]):
+                if timeout and time.monotonic() - started > timeout:
+                    raise SubscriberTimeout(
+                        f"no subscriber on {', '.join(waiting[:10])}{' ...' if len(waiting) > 10 else ''} after "
+                        f"{timeout:g} s; not playing (check the topic names and remaps, play fewer topics with "
+                        "--topics, or wait longer with --wait-timeout, 0 = forever)")
                 if time.monotonic() - last_note > 5.0:
-                    waiting = [p.topic_name for p in self.pubs.values() if p.get_subscription_count() == 0]
                     self.log.info(f"waiting for subscribers on {waiting}")
                     last_note = time.monotonic()
                 time.sleep(SLICE_S)
@@ -215,7 +230,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not player.pubs:
             node.get_logger().error("nothing to play")
             return 1
-        if player.wait_to_start():
+        try:
+            started = player.wait_to_start()
+        except SubscriberTimeout as err:
+            node.get_logger().error(str(err))
+            return 1
+        if started:
             node.get_logger().info(f"playing {args.input} at rate {args.rate:g}" + (" (loop)" if args.loop else ""))
             while player.play_once() and args.loop and player.published:
                 pass  # (an empty pass ends the loop instead of spinning)

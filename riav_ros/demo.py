@@ -157,7 +157,10 @@ def make_demo_bag_main(argv: Sequence[str] | None = None) -> int:
         bag = make_demo_bag(args.output, seed=args.seed, frames=args.frames, width=args.width, height=args.height,
                             fps=args.fps, pose_noise_deg=args.pose_noise_deg, pose_noise_m=args.pose_noise_m,
                             overwrite=args.overwrite, progress=sys.stderr)
-    except (ValueError, FileExistsError, IsADirectoryError) as err:
+    except FileExistsError:
+        print(f"riav-make-demo-bag: {args.output} already exists; pass --overwrite to replace it", file=sys.stderr)
+        return 1
+    except (ValueError, IsADirectoryError) as err:
         print(f"riav-make-demo-bag: {err}", file=sys.stderr)
         return 1
     print(f"wrote {bag.path}: {bag.frames} frames {bag.width}x{bag.height} at {bag.fps:g} fps "
