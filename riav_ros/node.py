@@ -23,7 +23,8 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
 from riav_ros.diagnostics import DiagnosticsBuilder
@@ -36,6 +37,10 @@ __all__ = ["DepthNode", "main", "NODE_NAME"]
 NODE_NAME = "riav_depth_node"
 _OUTPUT_TYPES = {"depth": Image, "depth/camera_info": CameraInfo, "points": PointCloud2, "confidence": Image}
 _POSE_TYPES = {"PoseStamped": PoseStamped, "Odometry": Odometry}
+# ``-p qos_overrides.<resolved topic>.subscription|publisher.<policy>:=value`` for every input and output,
+# as image_pipeline nodes take them (read-only, start-up only).
+QOS_OVERRIDES = QoSOverridingOptions([QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH, QoSPolicyKind.RELIABILITY,
+                                      QoSPolicyKind.DURABILITY])
 
 
 def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
@@ -77,25 +82,31 @@ class DepthNode(Node):
         self._started = time.monotonic()
         self.pipeline = DepthPipeline(params, self._publish_output, model=model, logger=self.get_logger())
 
-        output_qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
-                                depth=params.output_queue_depth, durability=DurabilityPolicy.VOLATILE)
-        self._publishers_by_key = {key: self.create_publisher(_OUTPUT_TYPES[key], key, output_qos)
+        def output_qos() -> QoSProfile:  # one object per entity: a qos_overrides parameter edits it in place
+            return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                              depth=params.output_queue_depth, durability=DurabilityPolicy.VOLATILE)
+        self._publishers_by_key = {key: self.create_publisher(_OUTPUT_TYPES[key], key, output_qos(),
+                                                              qos_overriding_options=QOS_OVERRIDES)
                                    for key in OUTPUT_KEYS}
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._diagnostics = DiagnosticsBuilder(self.get_fully_qualified_name())
 
         reliability = (ReliabilityPolicy.BEST_EFFORT if params.input_reliability == "best_effort"
                        else ReliabilityPolicy.RELIABLE)
-        input_qos = QoSProfile(reliability=reliability, history=HistoryPolicy.KEEP_LAST,
-                               depth=params.input_queue_depth, durability=DurabilityPolicy.VOLATILE)
+
+        def subscribe(msg_type: type, topic: str, callback: Any) -> None:
+            qos = QoSProfile(reliability=reliability, history=HistoryPolicy.KEEP_LAST,
+                             depth=params.input_queue_depth, durability=DurabilityPolicy.VOLATILE)
+            self.create_subscription(msg_type, topic, callback, qos, qos_overriding_options=QOS_OVERRIDES)
+
         if params.image_transport == "compressed":  # image_transport's convention: '<base topic>/compressed'
             self.image_topic = self.resolve_topic_name("image") + "/compressed"
-            self.create_subscription(CompressedImage, self.image_topic, self._on_image, input_qos)
+            subscribe(CompressedImage, self.image_topic, self._on_image)
         else:
             self.image_topic = self.resolve_topic_name("image")
-            self.create_subscription(Image, "image", self._on_image, input_qos)
-        self.create_subscription(CameraInfo, "camera_info", self.pipeline.on_camera_info, input_qos)
-        self.create_subscription(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose, input_qos)
+            subscribe(Image, "image", self._on_image)
+        subscribe(CameraInfo, "camera_info", self.pipeline.on_camera_info)
+        subscribe(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose)
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(params.diagnostics_period, self._publish_diagnostics)
@@ -160,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ParamError, ParameterException, FileNotFoundError, ValueError) as err:
+    except (ParamError, ParameterException, FileNotFoundError, ValueError, RuntimeError) as err:
+        # RuntimeError: rclpy's refusal of a qos_overrides value (e.g. reliability:=sometimes)
         rclpy.logging.get_logger(NODE_NAME).fatal(f"cannot start: {err}")
         code = 2
     finally:

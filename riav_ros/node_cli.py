@@ -24,6 +24,10 @@ example:
   riav-depth-node --ros-args --params-file config/riav_node.yaml -p gru_iters:=8 \\
       -r image:=/camera/color/image_raw -r camera_info:=/camera/color/camera_info -r pose:=/slam/camera_pose
 
+QoS: every input and output takes -p qos_overrides.<resolved topic>.subscription|publisher.<policy>:=VALUE
+  (policies: reliability, durability, history, depth), e.g.
+  -p qos_overrides./camera/image_raw.subscription.reliability:=reliable
+
 Exit status: 0 on SIGINT/SIGTERM and for --help, 2 when a parameter (or the device) is refused at start-up.
 
 parameters (rw: changeable at runtime with `ros2 param set`; ro: read-only after start-up):"""

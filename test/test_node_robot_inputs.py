@@ -10,6 +10,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from sensor_msgs.msg import CompressedImage
 
 from riav_ros import conversions as cv
@@ -30,12 +31,24 @@ def _compressed(image) -> CompressedImage:
 @pytest.mark.ros
 @pytest.mark.timeout(240)
 def test_compressed_rectified_stream_over_dds(tiny_checkpoint, tester, stream):  # noqa: F811
+    image = f"{NAMESPACE}/camera/image_raw/compressed"
     proc = NodeProcess(tiny_checkpoint, "-p", "image_transport:=compressed", "-p", "input_rectified:=true",
-                       "-p", "torch_threads:=1")
+                       "-p", "torch_threads:=1",
+                       "-p", f"qos_overrides.{image}.subscription.reliability:=reliable",
+                       "-p", f"qos_overrides.{NAMESPACE}/depth.publisher.durability:=transient_local")
     try:
-        tester.pub_image = tester.node.create_publisher(CompressedImage, f"{NAMESPACE}/camera/image_raw/compressed", 10)
+        tester.pub_image = tester.node.create_publisher(CompressedImage, image, 10)
         tester.wait_connected(proc)
         assert tester.node.count_subscribers(f"{NAMESPACE}/camera/image_raw") == 0  # only the compressed one
+        # qos_overrides reach exactly the entity they name; the others keep the node's defaults
+        (sub,) = tester.node.get_subscriptions_info_by_topic(image)
+        assert sub.qos_profile.reliability == ReliabilityPolicy.RELIABLE  # (depth is not visible in the graph)
+        (info_sub,) = tester.node.get_subscriptions_info_by_topic(f"{NAMESPACE}/camera_info")
+        assert info_sub.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT  # input_reliability's default
+        (depth_pub,) = tester.node.get_publishers_info_by_topic(f"{NAMESPACE}/depth")
+        (points_pub,) = tester.node.get_publishers_info_by_topic(f"{NAMESPACE}/points")
+        assert depth_pub.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+        assert points_pub.qos_profile.durability == DurabilityPolicy.VOLATILE
         # a rectified stream: the raw camera's K and D, and the rectified projection P (what image_rect uses)
         P = np.array([[100.0, 0.0, 82.0, 0.0], [0.0, 101.0, 60.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
 
@@ -86,3 +99,10 @@ def test_cuda_on_a_cpu_only_torch_exits_2_with_a_clear_message():
                           timeout=120)
     assert done.returncode == 2
     assert "device='cuda', but" in done.stderr + done.stdout and "Traceback" not in done.stderr
+
+
+@pytest.mark.ros
+def test_a_bad_qos_override_exits_2_naming_it():
+    done = subprocess.run([CONSOLE_SCRIPT, "--ros-args", "-p", "qos_overrides./camera_info.subscription.reliability:=often"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "often" in done.stderr + done.stdout and "Traceback" not in done.stderr
