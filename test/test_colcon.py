@@ -16,7 +16,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 COLCON = Path(sys.executable).parent / "colcon"
-SOURCES = ("setup.py", "setup.cfg", "package.xml", "README.md", "resource", "config", "riav_core", "riav_ros")
+SOURCES = ("setup.py", "setup.cfg", "package.xml", "README.md", "resource", "config", "launch", "riav_core",
+           "riav_ros")
 
 
 def _copy_sources(target: Path) -> None:
@@ -44,7 +45,10 @@ def test_colcon_build_installs_the_ros_package(tmp_path):
     assert {"riav-depth-node", "riav-replay", "riav-demo", "riav-eval", "riav-train"} <= scripts
     share = install / "share" / "riav_ros"
     assert (share / "package.xml").read_text() == (REPO / "package.xml").read_text()
-    assert {"riav_node.yaml", "fastdds_localhost.xml"} <= {p.name for p in (share / "config").iterdir()}
+    assert {"riav_node.yaml", "fastdds_localhost.xml", "riav_depth.rviz", "riav_depth.foxglove.json"} \
+        <= {p.name for p in (share / "config").iterdir()}
+    launch = share / "launch" / "riav_depth.launch.py"
+    assert launch.read_text() == (REPO / "launch" / "riav_depth.launch.py").read_text()
     assert (install / "share" / "ament_index" / "resource_index" / "packages" / "riav_ros").is_file()
     site = next((install / "lib").glob("python3*/site-packages"))
     weights = site / "riav_core" / "weights" / "riav_default.pt"
