@@ -2,7 +2,7 @@
 
 Why load the whole tree first: offline, every transform of the bag is known before the first image is
 replayed, so a lookup never depends on whether a transform was logged before or after the image, and a
-missing link is reported before anything runs. Memory: about 200 bytes per stamped transform.
+missing link is reported before anything runs. Memory: about 300 bytes per stamped transform.
 
 Each image then gets the pose of CAMERA in WORLD at its stamp (riav_ros.tf_tree: chains, static and
 dynamic links, interpolation under ``max_pose_gap``), handed to the pipeline as a PoseStamped at exactly

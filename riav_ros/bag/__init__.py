@@ -1,4 +1,5 @@
-"""rosbag2-compatible MCAP bags without a ROS install: write them, read them (also damaged ones), replay them.
+"""rosbag2-compatible MCAP bags without a ROS install: write them, read them (also damaged ones), replay them;
+read sqlite3 bags too.
 
 Writing (``ros2 bag record`` layout by default)::
 
@@ -10,7 +11,9 @@ Writing (``ros2 bag record`` layout by default)::
     BagWriter('run1.mcap')                               # one bare file (a '.mcap' path means bare_file)
     BagWriter(path, overwrite=True)                      # replace an existing output (refused otherwise)
 
-Reading (a bag directory with or without metadata.yaml, or a bare .mcap)::
+Reading (a bag directory with or without metadata.yaml, a bare .mcap, or a sqlite3 bag: a directory with
+``.db3`` + metadata.yaml or one ``.db3``, for which ``BagReader(path)`` returns a RosbagsReader, see
+riav_ros.bag.rosbags_reader)::
 
     from riav_ros.bag import BagReader
     with BagReader('run1') as r:
@@ -20,6 +23,9 @@ Reading (a bag directory with or without metadata.yaml, or a bare .mcap)::
         for raw in r.raw_messages():
             raw.data                 # the recorded CDR bytes (what a raw publisher sends)
         r.skipped                    # Counter of what the last pass could not deliver, by reason
+
+Types with no installed rclpy class (``tf2_msgs/msg/TFMessage`` has no pip wheel) are decoded from the
+definition the bag records (riav_ros.bag.dynamic_types) into rosbags objects with the ROS field names.
 
 What the files contain, and why: schemas are ``ros2msg`` with the full definition text built exactly as
 rosbag2 builds it from the ``.msg`` files that the message wheels install under ``<prefix>/share``
@@ -36,7 +42,8 @@ logged as a warning on the ``riav_ros.bag`` logger.
 
 ``skipped`` keys: ``corrupt_chunk``, ``truncated_chunk`` (salvaged up to the cut), ``lost_messages`` (in
 dropped chunks, when the index can count them), ``garbage_bytes``, ``truncated_record``,
-``unknown_channel``, ``unknown_schema``, ``unsupported_encoding``, ``unknown_type``, ``deserialize_error``.
+``unknown_channel``, ``unknown_schema``, ``unsupported_encoding``, ``unknown_type`` (neither installed nor
+defined by the bag), ``deserialize_error``; sqlite3 bags: ``corrupt_storage`` (the database failed mid-read).
 
 Open writers are finished at interpreter exit (atexit) and when a ``with`` block ends by an exception,
 KeyboardInterrupt included. A SIGTERM only gets there if the program turns it into an exception (rclpy's
