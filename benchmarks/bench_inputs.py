@@ -67,8 +67,10 @@ def main() -> None:
     raw = numpy_to_image(rgb, "rgb8")
     cases = [
         ("raw rgb8 Image (reference)", rgb.nbytes, lambda: image_to_rgb8(raw)),
-        ("JPEG q95 CompressedImage", len(jpeg), lambda m=_compressed("rgb8; jpeg compressed bgr8", jpeg): compressed_to_rgb8(m)),
-        ("PNG level 3 CompressedImage", len(png), lambda m=_compressed("rgb8; png compressed bgr8", png): compressed_to_rgb8(m)),
+        ("JPEG q95 CompressedImage", len(jpeg),
+         lambda m=_compressed("rgb8; jpeg compressed bgr8", jpeg): compressed_to_rgb8(m)),
+        ("PNG level 3 CompressedImage", len(png),
+         lambda m=_compressed("rgb8; png compressed bgr8", png): compressed_to_rgb8(m)),
         ("compressedDepth 16UC1 PNG (ground truth)", len(depth_png),
          lambda m=_compressed("16UC1; compressedDepth png", depth_png): compressed_depth_to_metres(m)),
     ]

@@ -142,7 +142,8 @@ class Player:
         if self.args.wait_for_subscribers:
             started = last_note = time.monotonic()
             timeout = self.args.wait_timeout
-            while self.ok and (waiting := [p.topic_name for p in self.pubs.values() if p.get_subscription_count() == 0]):
+            while self.ok and (waiting := [p.topic_name for p in self.pubs.values()
+                                           if p.get_subscription_count() == 0]):
                 if timeout and time.monotonic() - started > timeout:
                     raise SubscriberTimeout(
                         f"no subscriber on {', '.join(waiting[:10])}{' ...' if len(waiting) > 10 else ''} after "

@@ -1,4 +1,4 @@
-"""sensor_msgs/CompressedImage -> NumPy with OpenCV: the image_transport ``compressed`` and ``compressedDepth`` payloads.
+"""sensor_msgs/CompressedImage -> NumPy with OpenCV: image_transport's ``compressed`` and ``compressedDepth`` payloads.
 
 Why a module of its own: recorded bags and bandwidth-limited robots carry ``.../image_raw/compressed``
 (JPEG or PNG) far more often than raw images, and the depth model only needs the pixels back. Every

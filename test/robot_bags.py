@@ -68,7 +68,8 @@ def _tf(*transforms):
 
 
 def _compressed(t_ns: int, rgb: np.ndarray, image_format: str):
-    ext, fmt = {"png": (".png", "rgb8; png compressed bgr8"), "jpeg": (".jpg", "rgb8; jpeg compressed bgr8")}[image_format]
+    ext, fmt = {"png": (".png", "rgb8; png compressed bgr8"),
+                "jpeg": (".jpg", "rgb8; jpeg compressed bgr8")}[image_format]
     ok, buf = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     assert ok
     return T["sensor_msgs/msg/CompressedImage"](header=_header(t_ns, CAMERA), format=fmt, data=buf.reshape(-1))

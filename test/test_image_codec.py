@@ -44,7 +44,8 @@ def test_png_colour_decodes_exactly_to_rgb():
     np.testing.assert_array_equal(out, rgb)
     # a 4-channel PNG (bgra8 source) keeps the colour and drops alpha
     bgra = np.dstack([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), np.full(rgb.shape[:2], 7, np.uint8)])
-    np.testing.assert_array_equal(ic.compressed_to_rgb8(_msg("bgra8; png compressed bgra8", _encode(".png", bgra))), rgb)
+    out = ic.compressed_to_rgb8(_msg("bgra8; png compressed bgra8", _encode(".png", bgra)))
+    np.testing.assert_array_equal(out, rgb)
 
 
 def test_jpeg_colour_is_close_and_in_rgb_order():
