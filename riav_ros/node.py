@@ -29,7 +29,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
 from riav_ros.diagnostics import DiagnosticsBuilder
 from riav_ros.node_cli import usage, wants_help
-from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError, ParamSpec
+from riav_ros.params import OUTPUT_KEYS, OUTPUT_TOPICS, NodeParams, ParamError, ParamSpec
 from riav_ros.pipeline import DepthPipeline
 
 __all__ = ["DepthNode", "main", "NODE_NAME"]
@@ -68,7 +68,8 @@ def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
 
 
 class DepthNode(Node):
-    """Subscribes image/camera_info/pose, publishes depth, depth/camera_info, points, confidence, /diagnostics.
+    """Subscribes image/camera_info/pose, publishes depth/image, depth/camera_info, points,
+    confidence/image (OUTPUT_TOPICS) and /diagnostics.
 
     ``model`` (optional) injects an already built model; otherwise ``checkpoint``/``device`` are loaded.
     Other keyword arguments go to rclpy's Node (context, parameter_overrides, namespace, ...).
@@ -85,7 +86,7 @@ class DepthNode(Node):
         def output_qos() -> QoSProfile:  # one object per entity: a qos_overrides parameter edits it in place
             return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                               depth=params.output_queue_depth, durability=DurabilityPolicy.VOLATILE)
-        self._publishers_by_key = {key: self.create_publisher(_OUTPUT_TYPES[key], key, output_qos(),
+        self._publishers_by_key = {key: self.create_publisher(_OUTPUT_TYPES[key], OUTPUT_TOPICS[key], output_qos(),
                                                               qos_overriding_options=QOS_OVERRIDES)
                                    for key in OUTPUT_KEYS}
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -117,7 +118,7 @@ class DepthNode(Node):
         self.get_logger().info(
             f"ready: model {info['model_variant']} on {info['device']} at {info['inference_size']}, "
             f"image={self.image_topic} ({params.image_transport}) pose={self.resolve_topic_name('pose')} "
-            f"({params.pose_msg_type}) depth={self.resolve_topic_name('depth')}")
+            f"({params.pose_msg_type}) depth={self.resolve_topic_name(OUTPUT_TOPICS['depth'])}")
 
     # -- callbacks (executor thread) -----------------------------------------------------------------
 

@@ -18,7 +18,7 @@ Live multi-view metric depth (RIAV-MVS) as a ROS 2 node.
 
   subscribes  image (sensor_msgs/Image; with image_transport:=compressed, image/compressed as
               sensor_msgs/CompressedImage), camera_info, pose (PoseStamped or Odometry)
-  publishes   depth, depth/camera_info, points, confidence, /diagnostics
+  publishes   depth/image, depth/camera_info, points, confidence/image, /diagnostics
 
 example:
   riav-depth-node --ros-args --params-file config/riav_node.yaml -p gru_iters:=8 \\
@@ -55,7 +55,8 @@ def usage() -> str:
     for spec in NodeParams.specs():
         note = spec.description
         limits = "; ".join(p for p in spec.constraints.split("; ") if p and p != "read-only after start-up")
-        rows.append((spec.name, _default(spec), "rw" if spec.runtime else "ro", note + (f" ({limits})" if limits else "")))
+        mode = "rw" if spec.runtime else "ro"
+        rows.append((spec.name, _default(spec), mode, note + (f" ({limits})" if limits else "")))
     width = max(len(r[0]) for r in rows)
     dwidth = max(len(r[1]) for r in rows)
     lines = [f"  {name:<{width}}  {default:<{dwidth}}  {mode}  {text}" for name, default, mode, text in rows]

@@ -13,10 +13,13 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS"]
+__all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS", "OUTPUT_TOPICS"]
 
-# Output streams of the pipeline, keyed by their (relative) topic names.
+# Output streams of the pipeline (the keys its sink receives) and their relative topic names, which follow
+# image_transport: an image on '<base>/image' with its camera_info beside it on '<base>/camera_info'.
 OUTPUT_KEYS = ("depth", "depth/camera_info", "points", "confidence")
+OUTPUT_TOPICS = {"depth": "depth/image", "depth/camera_info": "depth/camera_info", "points": "points",
+                 "confidence": "confidence/image"}
 
 
 class ParamError(ValueError):
@@ -116,7 +119,7 @@ class NodeParams:
     # -- outputs -----------------------------------------------------------------------------------
     output_resolution: str = _p("model", "Resolution of depth/points/confidence: model input size, or "
                                 "upsampled back to the camera's", runtime=True, choices=("model", "camera"))
-    publish_depth: bool = _p(True, "Publish depth and depth/camera_info", runtime=True)
+    publish_depth: bool = _p(True, "Publish depth/image and depth/camera_info", runtime=True)
     publish_points: bool = _p(True, "Publish the coloured point cloud", runtime=True)
     publish_confidence: bool = _p(True, "Publish confidence (full-variant models only)", runtime=True)
     points_stride: int = _p(1, "Keep every N-th pixel in both directions in the point cloud (organised)",

@@ -11,7 +11,7 @@ the same DepthPipeline object the node uses (sync, keyframes, model, output conv
 speed; there is no DDS, no clock and no thread, so two runs give identical bags.
 
 * Outputs go to OUTPUT (a '.mcap' path: one bare file; otherwise a bag directory) under the node's topic
-  names (``<namespace>/depth``, ``depth/camera_info``, ``points``, ``confidence``), stamped with the
+  names (``<namespace>/depth/image``, ``depth/camera_info``, ``points``, ``confidence/image``), stamped with the
   reference image's header and logged at the log time of the input message that completed them.
 * Inputs (riav_ros.replay_inputs): MCAP or sqlite3 bags; images as ``sensor_msgs/Image`` or
   ``CompressedImage`` (JPEG/PNG); the image topic must carry colour, and a missing default name falls back
@@ -51,7 +51,7 @@ from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
 from riav_ros.bag import BagError, BagReader, BagWriter
 from riav_ros.evaluate import DepthEvaluator, EvaluationResult, output_stem, write_results
-from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError
+from riav_ros.params import OUTPUT_KEYS, OUTPUT_TOPICS, NodeParams, ParamError
 from riav_ros.pipeline import DepthPipeline
 from riav_ros.replay_inputs import POSE_TYPES, ReplayError, ReplayTopics, resolve_topics
 from riav_ros.tf_poses import TfPoses, TransformLookupError, load_transform_tree
@@ -227,7 +227,7 @@ class Progress:
 
 def _output_topics(namespace: str) -> dict[str, str]:
     prefix = "/" + namespace.strip("/") if namespace.strip("/") else ""
-    return {key: f"{prefix}/{key}" for key in OUTPUT_KEYS}
+    return {key: f"{prefix}/{OUTPUT_TOPICS[key]}" for key in OUTPUT_KEYS}
 
 
 def _check_paths(input: Path, output: Path, overwrite: bool) -> None:
@@ -442,7 +442,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--duration", type=float, default=None, help="replay only DURATION seconds")
     ap.add_argument("--max-frames", type=int, default=None, help="stop after this many images")
     ap.add_argument("--copy-inputs", action="store_true", help="also copy the input topics into OUTPUT")
-    ap.add_argument("--namespace", default="", help="namespace of the output topics (default: none, /depth ...)")
+    ap.add_argument("--namespace", default="", help="namespace of the output topics (default: none, /depth/image ...)")
     ap.add_argument("--gt-tolerance", type=float, default=1e-3,
                     help="largest stamp difference between a prediction and its ground truth, s (default 0.001)")
     ap.add_argument("--overwrite", action="store_true", help="replace OUTPUT (and its metrics) if it exists")

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import yaml
 
-from riav_ros.params import OUTPUT_KEYS, NodeParams
+from riav_ros.params import OUTPUT_TOPICS, NodeParams
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH = REPO / "launch" / "riav_depth.launch.py"
@@ -35,13 +35,15 @@ def test_launch_file_starts_the_node_with_its_inputs_remapped():
     declared = [ast.literal_eval(c.args[0]) for c in ast.walk(tree)
                 if isinstance(c, ast.Call) and getattr(c.func, "id", None) == "DeclareLaunchArgument"]
     assert {"namespace", "params_file", "image", "camera_info", "pose"} <= set(declared)
-    default = [c for c in ast.walk(tree) if isinstance(c, ast.Call) and getattr(c.func, "id", None) == "PathJoinSubstitution"]
+    default = [c for c in ast.walk(tree)
+               if isinstance(c, ast.Call) and getattr(c.func, "id", None) == "PathJoinSubstitution"]
     parts = [ast.literal_eval(e) for e in default[0].args[0].elts[1:]]
     assert (REPO.joinpath(*parts)).is_file()  # config/riav_node.yaml, installed under share/riav_ros
 
 
 def test_rviz_and_foxglove_configs_show_the_node_outputs():
-    shown = {"/" + key for key in OUTPUT_KEYS if key != "depth/camera_info"}
+    shown = {"/" + topic for key, topic in OUTPUT_TOPICS.items() if key != "depth/camera_info"}
+    assert shown == {"/depth/image", "/points", "/confidence/image"}
     rviz = yaml.safe_load((REPO / "config" / "riav_depth.rviz").read_text())
     rviz_topics = {d["Topic"]["Value"] for d in rviz["Visualization Manager"]["Displays"] if "Topic" in d}
     assert shown | {"/camera/image_raw"} == rviz_topics

@@ -28,6 +28,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from riav_ros import conversions as cv
+from riav_ros.params import OUTPUT_TOPICS
 
 pytestmark = pytest.mark.ros
 
@@ -91,7 +92,7 @@ class Tester:
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         for key, msg_type in (("depth", Image), ("depth/camera_info", CameraInfo), ("points", PointCloud2),
                               ("confidence", Image)):
-            n.create_subscription(msg_type, f"{NAMESPACE}/{key}", self.received[key].append, reliable)
+            n.create_subscription(msg_type, f"{NAMESPACE}/{OUTPUT_TOPICS[key]}", self.received[key].append, reliable)
         self.diagnostics: list[DiagnosticArray] = []
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
 
@@ -111,7 +112,7 @@ class Tester:
     def wait_connected(self, proc: NodeProcess, timeout: float = 60.0) -> None:
         ok = self.spin_until(lambda: proc.proc.poll() is None and all(
             p.get_subscription_count() > 0 for p in (self.pub_image, self.pub_info, self.pub_pose))
-            and self.node.count_publishers(f"{NAMESPACE}/depth") > 0
+            and self.node.count_publishers(f"{NAMESPACE}/depth/image") > 0
             and self.node.count_publishers(f"{NAMESPACE}/points") > 0, timeout)
         assert ok, f"node did not come up:\n{proc.output}"
         # /diagnostics arriving shows the node -> tester direction works; the extra spin lets the remaining

@@ -35,7 +35,7 @@ def test_compressed_rectified_stream_over_dds(tiny_checkpoint, tester, stream): 
     proc = NodeProcess(tiny_checkpoint, "-p", "image_transport:=compressed", "-p", "input_rectified:=true",
                        "-p", "torch_threads:=1",
                        "-p", f"qos_overrides.{image}.subscription.reliability:=reliable",
-                       "-p", f"qos_overrides.{NAMESPACE}/depth.publisher.durability:=transient_local")
+                       "-p", f"qos_overrides.{NAMESPACE}/depth/image.publisher.durability:=transient_local")
     try:
         tester.pub_image = tester.node.create_publisher(CompressedImage, image, 10)
         tester.wait_connected(proc)
@@ -45,7 +45,7 @@ def test_compressed_rectified_stream_over_dds(tiny_checkpoint, tester, stream): 
         assert sub.qos_profile.reliability == ReliabilityPolicy.RELIABLE  # (depth is not visible in the graph)
         (info_sub,) = tester.node.get_subscriptions_info_by_topic(f"{NAMESPACE}/camera_info")
         assert info_sub.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT  # input_reliability's default
-        (depth_pub,) = tester.node.get_publishers_info_by_topic(f"{NAMESPACE}/depth")
+        (depth_pub,) = tester.node.get_publishers_info_by_topic(f"{NAMESPACE}/depth/image")
         (points_pub,) = tester.node.get_publishers_info_by_topic(f"{NAMESPACE}/points")
         assert depth_pub.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
         assert points_pub.qos_profile.durability == DurabilityPolicy.VOLATILE
@@ -61,8 +61,8 @@ def test_compressed_rectified_stream_over_dds(tiny_checkpoint, tester, stream): 
         for i in range(8):
             stamp = stream.image(i).header.stamp
             tester.send_frame(stream, i, image=_compressed(stream.image(i)), info=info(i))
-            if i and tester.spin_until(lambda: any(m.header.stamp == stamp for m in tester.received["depth/camera_info"]),
-                                       20.0):
+            infos = tester.received["depth/camera_info"]
+            if i and tester.spin_until(lambda: any(m.header.stamp == stamp for m in infos), 20.0):
                 predicted = stamp
                 break
         assert predicted is not None, proc.output
@@ -103,6 +103,6 @@ def test_cuda_on_a_cpu_only_torch_exits_2_with_a_clear_message():
 
 @pytest.mark.ros
 def test_a_bad_qos_override_exits_2_naming_it():
-    done = subprocess.run([CONSOLE_SCRIPT, "--ros-args", "-p", "qos_overrides./camera_info.subscription.reliability:=often"],
-                          capture_output=True, text=True, timeout=120)
+    override = "qos_overrides./camera_info.subscription.reliability:=often"
+    done = subprocess.run([CONSOLE_SCRIPT, "--ros-args", "-p", override], capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "often" in done.stderr + done.stdout and "Traceback" not in done.stderr

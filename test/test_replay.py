@@ -98,7 +98,7 @@ def test_outputs_are_stamped_like_the_reference_images_and_open_in_rosbags(first
     inputs = _messages(input_bag)
     image_stamps = [m.msg.header.stamp for m in inputs if m.topic == DEMO_TOPICS.image]
     outputs = _messages(out)
-    depth, info, points = (_by_topic(outputs, t) for t in ("/depth", "/depth/camera_info", "/points"))
+    depth, info, points = (_by_topic(outputs, t) for t in ("/depth/image", "/depth/camera_info", "/points"))
     assert summary.frames == FRAMES and summary.drops == {} and not summary.interrupted
     assert summary.predictions == len(depth) == len(info) == len(points) >= 5
     assert summary.keyframes == summary.predictions + 1  # the first keyframe only starts the buffer
@@ -107,12 +107,12 @@ def test_outputs_are_stamped_like_the_reference_images_and_open_in_rosbags(first
         assert all(m.header.frame_id == "camera_optical_frame" for m in msgs)
     assert {(m.header.stamp.sec, m.header.stamp.nanosec) for m in depth} <= {(s.sec, s.nanosec) for s in image_stamps}
     stamps_ns = [_ns(m) for m in depth]
-    assert [m.log_time_ns for m in outputs if m.topic == "/depth"] == stamps_ns  # logged with their input
+    assert [m.log_time_ns for m in outputs if m.topic == "/depth/image"] == stamps_ns  # logged with their input
     assert all((m.encoding, m.width, m.height) == ("32FC1", WIDTH, HEIGHT) for m in depth)
     assert all(np.isfinite(cv.image_to_numpy(m)).all() for m in depth)
     assert all((m.width, m.height) == (WIDTH, HEIGHT) for m in info)
     assert all((m.width, m.height) == (WIDTH, HEIGHT) for m in points)
-    assert _open_with_rosbags(out) == {"/depth": len(depth), "/depth/camera_info": len(depth),
+    assert _open_with_rosbags(out) == {"/depth/image": len(depth), "/depth/camera_info": len(depth),
                                        "/points": len(depth)}
     assert summary.outputs == {"depth": len(depth), "depth/camera_info": len(depth), "points": len(depth)}
     lat = summary.latency_median_p95_ms
@@ -158,7 +158,7 @@ def test_window_max_frames_and_copied_inputs(input_bag, bag_dir, params, tiny_mo
     # the 5th frame's camera_info and pose precede its image, which is where max_frames stops the replay
     assert len(_by_topic(msgs, DEMO_TOPICS.pose)) == 5 and not _by_topic(msgs, DEMO_TOPICS.gt_depth)
     assert summary.evaluation is None
-    assert len(_by_topic(msgs, "/depth")) == summary.predictions >= 1
+    assert len(_by_topic(msgs, "/depth/image")) == summary.predictions >= 1
 
 
 def test_truncated_input_replays_its_readable_prefix(first_run, input_bag, bag_dir, params, tiny_model):
@@ -170,12 +170,12 @@ def test_truncated_input_replays_its_readable_prefix(first_run, input_bag, bag_d
     summary = replay(cut, out, topics=DEMO_TOPICS, params=params, model=tiny_model)
     assert 0 < summary.frames < FRAMES and summary.input_skipped
     assert "input damage" in summary.format()
-    full = {_ns(m): cv.image_to_numpy(m) for m in _by_topic(_messages(full_out), "/depth")}
-    got = _by_topic(_messages(out), "/depth")
+    full = {_ns(m): cv.image_to_numpy(m) for m in _by_topic(_messages(full_out), "/depth/image")}
+    got = _by_topic(_messages(out), "/depth/image")
     assert 1 <= len(got) < full_summary.predictions
     for m in got:  # the prefix is predicted exactly as in the full replay
         np.testing.assert_array_equal(cv.image_to_numpy(m), full[_ns(m)])
-    assert _open_with_rosbags(out)["/depth"] == len(got)
+    assert _open_with_rosbags(out)["/depth/image"] == len(got)
 
 
 def test_existing_output_is_refused_unless_overwrite(input_bag, bag_dir, params, tiny_model, capsys):
@@ -187,7 +187,7 @@ def test_existing_output_is_refused_unless_overwrite(input_bag, bag_dir, params,
     assert "already exists" in capsys.readouterr().err and out.read_bytes() == b"precious"
     summary = replay(input_bag, out, topics=DEMO_TOPICS, params=params, model=tiny_model, overwrite=True,
                      max_frames=3)
-    assert len(_by_topic(_messages(out), "/depth")) == summary.predictions
+    assert len(_by_topic(_messages(out), "/depth/image")) == summary.predictions
     with pytest.raises(Exception, match="must not be the INPUT"):
         replay(input_bag, input_bag, overwrite=True)
 
@@ -204,7 +204,7 @@ def test_interrupt_from_the_sink_leaves_a_finished_output(input_bag, bag_dir, pa
     summary = replay(input_bag, out, topics=DEMO_TOPICS, params=params, model=tiny_model,
                      on_output=stop_after_two)
     assert summary.interrupted and "INTERRUPTED" in summary.format()
-    assert _open_with_rosbags(out) == {"/depth": 2, "/depth/camera_info": 2, "/points": 2}
+    assert _open_with_rosbags(out) == {"/depth/image": 2, "/depth/camera_info": 2, "/points": 2}
     assert (bag_dir / "interrupted_metrics.json").is_file()  # metrics of what was done are kept too
 
 
@@ -231,7 +231,7 @@ def test_cli_sigint_exits_130_with_a_finished_output(input_bag, bag_dir, tiny_ch
     assert proc.returncode == 130, stderr
     assert "INTERRUPTED" in stdout and "sigint_metrics.json" in stdout
     counts = _open_with_rosbags(out)
-    assert counts.get("/depth", 0) < FRAMES - 1
+    assert counts.get("/depth/image", 0) < FRAMES - 1
 
 
 # ------------------------------------------------------------------------------------------- evaluation
@@ -312,9 +312,9 @@ def test_odometry_poses_16uc1_ground_truth_and_other_topic_names(first_run, inpu
     summary = replay(variant, bag_dir / "variant_out.mcap", topics=ReplayTopics(gt_depth="/cam/depth_mm"),
                      params=params, model=tiny_model)
     reference, out = first_run
-    got = _by_topic(_messages(bag_dir / "variant_out.mcap"), "/depth")
-    assert [_ns(m) for m in got] == [_ns(m) for m in _by_topic(_messages(out), "/depth")]
-    assert all(a.data == b.data for a, b in zip(got, _by_topic(_messages(out), "/depth")))
+    got = _by_topic(_messages(bag_dir / "variant_out.mcap"), "/depth/image")
+    assert [_ns(m) for m in got] == [_ns(m) for m in _by_topic(_messages(out), "/depth/image")]
+    assert all(a.data == b.data for a, b in zip(got, _by_topic(_messages(out), "/depth/image")))
     for name in METRIC_NAMES:  # millimetre rounding moves the metrics by far less than 0.2 %
         assert summary.evaluation.overall[name] == pytest.approx(reference.evaluation.overall[name],
                                                                  rel=2e-3, abs=2e-3), name
@@ -333,7 +333,7 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
     from sensor_msgs.msg import CameraInfo
 
     summary, out = first_run
-    replayed = {_ns(m): cv.image_to_numpy(m) for m in _by_topic(_messages(out), "/depth")}
+    replayed = {_ns(m): cv.image_to_numpy(m) for m in _by_topic(_messages(out), "/depth/image")}
     ns = "/riav_replay_cmp"
     env = dict(os.environ, OMP_NUM_THREADS="1")  # the replay above ran on one torch thread too
     cmd = [str(BIN / "riav-depth-node"), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
@@ -360,7 +360,7 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
         def on_depth(msg: Image) -> None:
             live[_ns(msg)] = cv.image_to_numpy(msg).copy()
 
-        node.create_subscription(Image, f"{ns}/depth", on_depth, reliable)
+        node.create_subscription(Image, f"{ns}/depth/image", on_depth, reliable)
 
         def spin_until(predicate, timeout: float) -> bool:
             deadline = time.monotonic() + timeout
@@ -369,7 +369,7 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
             return bool(predicate())
 
         assert spin_until(lambda: proc.poll() is None and all(p.get_subscription_count() for p in pubs.values())
-                          and node.count_publishers(f"{ns}/depth") > 0, 90.0), "".join(lines[-40:])
+                          and node.count_publishers(f"{ns}/depth/image") > 0, 90.0), "".join(lines[-40:])
         spin_until(lambda: False, 0.5)  # let the remaining endpoint matches settle
         for m in _messages(input_bag):
             if m.topic not in pubs:
@@ -412,4 +412,4 @@ def test_a_stop_request_whose_interrupt_was_swallowed_still_stops_the_read_loop(
     finally:
         replay_module._STOP_REQUESTED.clear()
     assert summary.interrupted and summary.outputs["depth"] == 1
-    assert _open_with_rosbags(out)["/depth"] == 1
+    assert _open_with_rosbags(out)["/depth/image"] == 1

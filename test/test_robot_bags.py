@@ -99,7 +99,7 @@ def _depths(path) -> dict[int, np.ndarray]:
     with BagReader(path) as r:
         return {m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec:
                 np.frombuffer(bytes(m.msg.data), np.float32).reshape(m.msg.height, m.msg.width)
-                for m in r.messages(topics=["/depth"])}
+                for m in r.messages(topics=["/depth/image"])}
 
 
 @pytest.mark.slow
@@ -188,12 +188,13 @@ def _image_bag(path, topics: dict[str, str]):
 def test_image_topic_choice_never_takes_depth_and_refuses_ambiguity(tmp_path, tiny_model):
     params = make_params(overrides=SMALL)
     # the case that used to pick the ground-truth depth: colour only under .../compressed
-    bag = _image_bag(tmp_path / "one", {"/camera/image_raw/compressed": "colour", "/camera/depth/ground_truth": "depth"})
+    bag = _image_bag(tmp_path / "one", {"/camera/image_raw/compressed": "colour",
+                                        "/camera/depth/ground_truth": "depth"})
     summary = replay(bag, tmp_path / "one.mcap", params=params, model=tiny_model)
     assert summary.frames == 1 and "unknown_encoding" not in summary.drops
     # a default name that is missing, two colour candidates: exit 1 naming both
-    bag = _image_bag(tmp_path / "two", {"/left/image_rect/compressed": "colour", "/right/image_rect/compressed": "colour",
-                                        "/depth/image": "depth"})
+    bag = _image_bag(tmp_path / "two", {"/left/image_rect/compressed": "colour",
+                                        "/right/image_rect/compressed": "colour", "/depth/image": "depth"})
     with pytest.raises(ReplayError, match="several colour image topics") as err:
         replay(bag, tmp_path / "two.mcap", params=params, model=tiny_model)
     assert "/left/image_rect/compressed" in str(err.value) and "/right/image_rect/compressed" in str(err.value)
