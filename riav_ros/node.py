@@ -28,7 +28,6 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
 from riav_ros.diagnostics import DiagnosticsBuilder
-from riav_ros.node_cli import usage, wants_help
 from riav_ros.params import OUTPUT_KEYS, OUTPUT_TOPICS, NodeParams, ParamError, ParamSpec
 from riav_ros.pipeline import DepthPipeline
 
@@ -156,12 +155,8 @@ class DepthNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console-script entry point: ``riav-depth-node [--help] [--ros-args ...]``; 0 on SIGINT/SIGTERM."""
-    argv = sys.argv if argv is None else argv
-    if wants_help(argv):
-        print(usage())
-        return 0
-    rclpy.init(args=argv)
+    """Run the node: ``[--ros-args ...]``; 0 on SIGINT/SIGTERM (riav-depth-node enters via riav_ros.node_cli)."""
+    rclpy.init(args=sys.argv if argv is None else argv)
     node: DepthNode | None = None
     executor: SingleThreadedExecutor | None = None
     code = 0
@@ -188,4 +183,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from riav_ros.node_cli import main as cli_main
+    sys.exit(cli_main())

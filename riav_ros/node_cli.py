@@ -1,15 +1,16 @@
-"""``riav-depth-node --help``: usage and the parameter table, generated from NodeParams (nothing to keep in sync).
+"""The riav-depth-node console script: ``--help`` (usage and the parameter table from NodeParams), else the node.
 
-Why separate from the node: help must print and exit without rclpy.init or a model, and it is plain text
-built from the one typed parameter source.
+Why separate from the node: help must print and exit at once, without importing torch or rclpy, starting
+ROS or loading a model; it is plain text built from the one typed parameter source.
 """
 from __future__ import annotations
 
+import sys
 from typing import Sequence
 
 from riav_ros.params import NodeParams, ParamSpec
 
-__all__ = ["usage", "wants_help"]
+__all__ = ["usage", "wants_help", "main"]
 
 USAGE = """\
 usage: riav-depth-node [--help] [--ros-args [-p NAME:=VALUE] [--params-file FILE] [-r FROM:=TO] ...]
@@ -61,3 +62,13 @@ def usage() -> str:
     dwidth = max(len(r[1]) for r in rows)
     lines = [f"  {name:<{width}}  {default:<{dwidth}}  {mode}  {text}" for name, default, mode, text in rows]
     return USAGE + "\n" + "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``riav-depth-node [--help] [--ros-args ...]``: the help text, or riav_ros.node.main."""
+    argv = list(sys.argv if argv is None else argv)
+    if wants_help(argv):
+        print(usage())
+        return 0
+    from riav_ros.node import main as node_main  # torch, rclpy and the model only when the node runs
+    return node_main(argv)

@@ -2,8 +2,6 @@
 that gives up with a clear message, and riav-make-demo-bag's refusal naming --overwrite."""
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -11,6 +9,7 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
 from riav_ros.bag import BagReader
+from riav_ros.demo import make_demo_bag_main
 
 from robot_bags import write_robot_bag
 from test_bag_play import _log, _unpad, node, player, spin_until  # noqa: F401 - fixtures
@@ -19,6 +18,7 @@ FRAMES = 4
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 def test_a_sqlite3_bag_plays_its_recorded_bytes(tmp_path: Path, node, player) -> None:  # noqa: F811
     bag = write_robot_bag(tmp_path / "robot", storage="sqlite3", frames=FRAMES)
@@ -50,12 +50,12 @@ def test_waiting_for_subscribers_gives_up_with_the_topics_named(tmp_path: Path, 
     assert "no subscriber on /camera/camera_info after 1.5 s; not playing" in log and "--wait-timeout" in log
 
 
-def test_make_demo_bag_refuses_an_existing_output_naming_the_flag(tmp_path: Path) -> None:
-    script = Path(sys.executable).parent / "riav-make-demo-bag"
+def test_make_demo_bag_refuses_an_existing_output_naming_the_flag(tmp_path: Path, capsys) -> None:
     out = tmp_path / "demo.mcap"
-    args = [str(script), str(out), "--frames", "1", "--width", "32", "--height", "32", "--threads", "1"]
-    assert subprocess.run(args, capture_output=True, timeout=120).returncode == 0
+    args = [str(out), "--frames", "1", "--width", "32", "--height", "32"]
+    assert make_demo_bag_main(args) == 0
     before = out.read_bytes()
-    again = subprocess.run(args, capture_output=True, text=True, timeout=120)
-    assert again.returncode == 1 and "pass --overwrite to replace it" in again.stderr
-    assert "overwrite=True" not in again.stderr and out.read_bytes() == before
+    capsys.readouterr()
+    assert make_demo_bag_main(args) == 1
+    err = capsys.readouterr().err
+    assert "pass --overwrite to replace it" in err and "overwrite=True" not in err and out.read_bytes() == before

@@ -29,6 +29,7 @@ def _compressed(image) -> CompressedImage:
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_compressed_rectified_stream_over_dds(tiny_checkpoint, tester, stream):  # noqa: F811
     image = f"{NAMESPACE}/camera/image_raw/compressed"
@@ -93,6 +94,7 @@ def test_help_prints_the_parameter_table_without_starting_ros():
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="needs a torch that cannot use CUDA")
 def test_cuda_on_a_cpu_only_torch_exits_2_with_a_clear_message():
     done = subprocess.run([CONSOLE_SCRIPT, "--ros-args", "-p", "device:=cuda"], capture_output=True, text=True,
@@ -102,6 +104,7 @@ def test_cuda_on_a_cpu_only_torch_exits_2_with_a_clear_message():
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 def test_a_bad_qos_override_exits_2_naming_it():
     override = "qos_overrides./camera_info.subscription.reliability:=often"
     done = subprocess.run([CONSOLE_SCRIPT, "--ros-args", "-p", override], capture_output=True, text=True, timeout=120)
