@@ -18,8 +18,10 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
-        ("share/" + PACKAGE + "/config", glob("config/*.yaml") + glob("config/*.xml")),
+        ("share/" + PACKAGE + "/config", glob("config/*.yaml") + glob("config/*.xml") + glob("config/*.rviz")
+         + glob("config/*.json")),
         ("share/" + PACKAGE + "/config/train", glob("config/train/*.yaml")),
+        ("share/" + PACKAGE + "/launch", glob("launch/*.launch.py")),
     ],
     python_requires=">=3.10",
     # torch is pinned in the setup command (`pip install torch==2.13.0` first) so pip never resolves a CUDA
@@ -30,13 +32,13 @@ setup(
         "opencv-python-headless",
         "mcap>=1.1",
         "pyyaml",
+        "rosbags>=0.10",        # sqlite3 bags, and message types only a bag defines (riav_ros.bag)
     ],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         "test": [
             "pytest",
             "pytest-timeout",
-            "rosbags>=0.10",
             "mcap-ros2-support",
             "colcon-core",          # test_colcon.py: `colcon build` accepts the ament_python package
             "colcon-ros",
@@ -48,7 +50,7 @@ setup(
     zip_safe=False,
     entry_points={
         "console_scripts": [
-            "riav-depth-node = riav_ros.node:main",
+            "riav-depth-node = riav_ros.node_cli:main",
             "riav-replay = riav_ros.replay:main",
             "riav-bag-play = riav_ros.bag_play:main",
             "riav-make-demo-bag = riav_ros.demo:make_demo_bag_main",

@@ -23,11 +23,13 @@ __all__ = ["add_bag_source", "evaluate_bag", "main"]
 
 
 def add_bag_source(parser: argparse.ArgumentParser, sources: Any) -> None:
-    sources.add_argument("--bag", type=Path, help="a recorded bag with ground-truth depth")
+    sources.add_argument("--bag", type=Path, help="a recorded MCAP or sqlite3 (.db3) bag with ground-truth depth")
     parser.add_argument("--gt-topic", help="ground-truth depth topic of --bag")
     parser.add_argument("--image-topic", help="image topic of --bag (default: riav-replay's)")
     parser.add_argument("--camera-info-topic", help="camera_info topic of --bag (default: riav-replay's)")
     parser.add_argument("--pose-topic", help="pose topic of --bag (default: riav-replay's)")
+    parser.add_argument("--pose-frames", nargs=2, metavar=("WORLD", "CAMERA"),
+                        help="camera poses of --bag from /tf + /tf_static instead of a pose topic (as riav-replay)")
     parser.add_argument("--bag-output", type=Path,
                         help="keep the replayed depth bag here (default: a temporary file)")
 
@@ -55,6 +57,7 @@ def evaluate_bag(args: argparse.Namespace) -> dict[str, dict[str, Any]] | None:
         values["checkpoint"] = str(checkpoint)
     named = {"image": args.image_topic, "camera_info": args.camera_info_topic, "pose": args.pose_topic}
     topics = dataclasses.replace(replay_module.ReplayTopics(), gt_depth=args.gt_topic,
+                                 pose_frames=tuple(args.pose_frames) if args.pose_frames else None,
                                  **{k: v for k, v in named.items() if v})
     if args.max_predictions is not None:
         core_cli.log_progress(args, "riav-eval: --max-predictions does not apply to --bag "

@@ -23,11 +23,12 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
 from riav_ros.diagnostics import DiagnosticsBuilder
-from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError, ParamSpec
+from riav_ros.params import OUTPUT_KEYS, OUTPUT_TOPICS, NodeParams, ParamError, ParamSpec
 from riav_ros.pipeline import DepthPipeline
 
 __all__ = ["DepthNode", "main", "NODE_NAME"]
@@ -35,6 +36,10 @@ __all__ = ["DepthNode", "main", "NODE_NAME"]
 NODE_NAME = "riav_depth_node"
 _OUTPUT_TYPES = {"depth": Image, "depth/camera_info": CameraInfo, "points": PointCloud2, "confidence": Image}
 _POSE_TYPES = {"PoseStamped": PoseStamped, "Odometry": Odometry}
+# ``-p qos_overrides.<resolved topic>.subscription|publisher.<policy>:=value`` for every input and output,
+# as image_pipeline nodes take them (read-only, start-up only).
+QOS_OVERRIDES = QoSOverridingOptions([QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH, QoSPolicyKind.RELIABILITY,
+                                      QoSPolicyKind.DURABILITY])
 
 
 def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
@@ -62,7 +67,8 @@ def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
 
 
 class DepthNode(Node):
-    """Subscribes image/camera_info/pose, publishes depth, depth/camera_info, points, confidence, /diagnostics.
+    """Subscribes image/camera_info/pose, publishes depth/image, depth/camera_info, points,
+    confidence/image (OUTPUT_TOPICS) and /diagnostics.
 
     ``model`` (optional) injects an already built model; otherwise ``checkpoint``/``device`` are loaded.
     Other keyword arguments go to rclpy's Node (context, parameter_overrides, namespace, ...).
@@ -76,20 +82,31 @@ class DepthNode(Node):
         self._started = time.monotonic()
         self.pipeline = DepthPipeline(params, self._publish_output, model=model, logger=self.get_logger())
 
-        output_qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
-                                depth=params.output_queue_depth, durability=DurabilityPolicy.VOLATILE)
-        self._publishers_by_key = {key: self.create_publisher(_OUTPUT_TYPES[key], key, output_qos)
+        def output_qos() -> QoSProfile:  # one object per entity: a qos_overrides parameter edits it in place
+            return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                              depth=params.output_queue_depth, durability=DurabilityPolicy.VOLATILE)
+        self._publishers_by_key = {key: self.create_publisher(_OUTPUT_TYPES[key], OUTPUT_TOPICS[key], output_qos(),
+                                                              qos_overriding_options=QOS_OVERRIDES)
                                    for key in OUTPUT_KEYS}
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._diagnostics = DiagnosticsBuilder(self.get_fully_qualified_name())
 
         reliability = (ReliabilityPolicy.BEST_EFFORT if params.input_reliability == "best_effort"
                        else ReliabilityPolicy.RELIABLE)
-        input_qos = QoSProfile(reliability=reliability, history=HistoryPolicy.KEEP_LAST,
-                               depth=params.input_queue_depth, durability=DurabilityPolicy.VOLATILE)
-        self.create_subscription(Image, "image", self._on_image, input_qos)
-        self.create_subscription(CameraInfo, "camera_info", self.pipeline.on_camera_info, input_qos)
-        self.create_subscription(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose, input_qos)
+
+        def subscribe(msg_type: type, topic: str, callback: Any) -> None:
+            qos = QoSProfile(reliability=reliability, history=HistoryPolicy.KEEP_LAST,
+                             depth=params.input_queue_depth, durability=DurabilityPolicy.VOLATILE)
+            self.create_subscription(msg_type, topic, callback, qos, qos_overriding_options=QOS_OVERRIDES)
+
+        if params.image_transport == "compressed":  # image_transport's convention: '<base topic>/compressed'
+            self.image_topic = self.resolve_topic_name("image") + "/compressed"
+            subscribe(CompressedImage, self.image_topic, self._on_image)
+        else:
+            self.image_topic = self.resolve_topic_name("image")
+            subscribe(Image, "image", self._on_image)
+        subscribe(CameraInfo, "camera_info", self.pipeline.on_camera_info)
+        subscribe(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose)
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(params.diagnostics_period, self._publish_diagnostics)
@@ -99,12 +116,12 @@ class DepthNode(Node):
             self.get_logger().info("the model has no confidence head: 'confidence' is never published")
         self.get_logger().info(
             f"ready: model {info['model_variant']} on {info['device']} at {info['inference_size']}, "
-            f"image={self.resolve_topic_name('image')} pose={self.resolve_topic_name('pose')} "
-            f"({params.pose_msg_type}) depth={self.resolve_topic_name('depth')}")
+            f"image={self.image_topic} ({params.image_transport}) pose={self.resolve_topic_name('pose')} "
+            f"({params.pose_msg_type}) depth={self.resolve_topic_name(OUTPUT_TOPICS['depth'])}")
 
     # -- callbacks (executor thread) -----------------------------------------------------------------
 
-    def _on_image(self, msg: Image) -> None:
+    def _on_image(self, msg: Image | CompressedImage) -> None:
         # Subscriber counts decide which outputs the next prediction computes.
         self.pipeline.wanted_outputs = frozenset(
             key for key, pub in self._publishers_by_key.items() if pub.get_subscription_count() > 0)
@@ -138,7 +155,7 @@ class DepthNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console-script entry point: ``riav-depth-node [--ros-args ...]``; 0 on SIGINT/SIGTERM."""
+    """Run the node: ``[--ros-args ...]``; 0 on SIGINT/SIGTERM (riav-depth-node enters via riav_ros.node_cli)."""
     rclpy.init(args=sys.argv if argv is None else argv)
     node: DepthNode | None = None
     executor: SingleThreadedExecutor | None = None
@@ -150,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ParamError, ParameterException, FileNotFoundError, ValueError) as err:
+    except (ParamError, ParameterException, FileNotFoundError, ValueError, RuntimeError) as err:
+        # RuntimeError: rclpy's refusal of a qos_overrides value (e.g. reliability:=sometimes)
         rclpy.logging.get_logger(NODE_NAME).fatal(f"cannot start: {err}")
         code = 2
     finally:
@@ -165,4 +183,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from riav_ros.node_cli import main as cli_main
+    sys.exit(cli_main())

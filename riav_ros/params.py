@@ -13,10 +13,13 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS"]
+__all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS", "OUTPUT_TOPICS"]
 
-# Output streams of the pipeline, keyed by their (relative) topic names.
+# Output streams of the pipeline (the keys its sink receives) and their relative topic names, which follow
+# image_transport: an image on '<base>/image' with its camera_info beside it on '<base>/camera_info'.
 OUTPUT_KEYS = ("depth", "depth/camera_info", "points", "confidence")
+OUTPUT_TOPICS = {"depth": "depth/image", "depth/camera_info": "depth/camera_info", "points": "points",
+                 "confidence": "confidence/image"}
 
 
 class ParamError(ValueError):
@@ -68,6 +71,8 @@ class NodeParams:
     # -- model -------------------------------------------------------------------------------------
     checkpoint: str = _p("", "Model checkpoint path; empty = the project's default weights")
     device: str = _p("cpu", "Torch device for inference (cpu, cuda, cuda:N, mps)")
+    torch_threads: int = _p(0, "Torch CPU threads for inference; 0 = torch's default (one per core)", min=0,
+                            max=256, step=1)
     inference_width: int = _p(320, "Model input width in pixels (images are resized to it; multiple of 32)",
                               min=32, max=2048, step=32)
     inference_height: int = _p(256, "Model input height in pixels (multiple of 32)", min=32, max=2048, step=32)
@@ -100,6 +105,12 @@ class NodeParams:
                                        "Static pose of the camera optical frame in the frame the pose topic "
                                        "describes, [x y z qx qy qz qw] (identity: the pose is the optical frame)",
                                        runtime=True)
+    # -- input streams -----------------------------------------------------------------------------
+    image_transport: str = _p("raw", "Image input: raw (sensor_msgs/Image on 'image') or compressed "
+                              "(sensor_msgs/CompressedImage on '<image>/compressed', JPEG or PNG)",
+                              choices=("raw", "compressed"))
+    input_rectified: bool = _p(False, "The images are rectified (image_rect): use P[0:3, 0:3] of camera_info as "
+                               "the intrinsics and never undistort")
     # -- QoS ---------------------------------------------------------------------------------------
     input_reliability: str = _p("best_effort", "Reliability of the input subscriptions",
                                 choices=("best_effort", "reliable"))
@@ -108,7 +119,7 @@ class NodeParams:
     # -- outputs -----------------------------------------------------------------------------------
     output_resolution: str = _p("model", "Resolution of depth/points/confidence: model input size, or "
                                 "upsampled back to the camera's", runtime=True, choices=("model", "camera"))
-    publish_depth: bool = _p(True, "Publish depth and depth/camera_info", runtime=True)
+    publish_depth: bool = _p(True, "Publish depth/image and depth/camera_info", runtime=True)
     publish_points: bool = _p(True, "Publish the coloured point cloud", runtime=True)
     publish_confidence: bool = _p(True, "Publish confidence (full-variant models only)", runtime=True)
     points_stride: int = _p(1, "Keep every N-th pixel in both directions in the point cloud (organised)",

@@ -20,8 +20,9 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from riav_ros.conversions import (CameraModel, ConversionError, camera_info_to_camera, check_rigid_transform,
-                                  copy_header, image_to_rgb8, matrix_to_quaternion, pose_msg_to_cam_to_world,
+                                  copy_header, matrix_to_quaternion, pose_msg_to_cam_to_world,
                                   quaternion_to_matrix, stamp_to_seconds)
+from riav_ros.image_codec import any_image_to_rgb8
 
 __all__ = ["SyncedFrame", "PoseLookupError", "slerp", "interpolate_pose", "PoseBuffer", "CameraInfoCache",
            "TimeJumpDetector", "FrameSynchronizer"]
@@ -218,11 +219,13 @@ class FrameSynchronizer:
         pose_buffer_size: int = 400,
         max_pending_images: int = 8,
         pose_from_camera: np.ndarray | None = None,
+        rectified_input: bool = False,
         on_drop: DropCallback | None = None,
         on_reset: ResetCallback | None = None,
     ) -> None:
         self.max_pose_gap = max_pose_gap
         self.pose_from_camera = pose_from_camera
+        self.rectified_input = rectified_input  # camera_info intrinsics from P, no distortion
         self.poses = PoseBuffer(pose_buffer_size)
         self.cameras = CameraInfoCache()
         self._pending: deque[_PendingImage] = deque()
@@ -258,15 +261,16 @@ class FrameSynchronizer:
 
     def add_camera_info(self, msg: CameraInfo) -> None:
         try:
-            camera = camera_info_to_camera(msg)
+            camera = camera_info_to_camera(msg, rectified=self.rectified_input)
         except ConversionError as err:
             self._on_drop(err.reason, err.detail)
             return
         self.cameras.add(stamp_to_seconds(msg.header.stamp), camera)
 
-    def add_image(self, msg: Image, receipt_time: float = 0.0) -> list[SyncedFrame]:
+    def add_image(self, msg: Image | Any, receipt_time: float = 0.0) -> list[SyncedFrame]:
+        """A raw Image or a CompressedImage (decoded here, once)."""
         try:
-            rgb = image_to_rgb8(msg)
+            rgb = any_image_to_rgb8(msg)
         except ConversionError as err:
             self._on_drop(err.reason, err.detail)
             return []
