@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 from typing import Sequence
 
-from riav_ros.params import NodeParams, ParamSpec
+from riav_ros.param_table import parameter_rows
 
 __all__ = ["usage", "wants_help", "main"]
 
@@ -42,25 +42,12 @@ def wants_help(argv: Sequence[str]) -> bool:
     return "-h" in own or "--help" in own
 
 
-def _default(spec: ParamSpec) -> str:
-    value = spec.default
-    if isinstance(value, bool):
-        return str(value).lower()
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(f"{v:g}" for v in value) + "]"
-    return repr(value) if isinstance(value, str) else str(value)
-
-
 def usage() -> str:
-    rows = []
-    for spec in NodeParams.specs():
-        note = spec.description
-        limits = "; ".join(p for p in spec.constraints.split("; ") if p and p != "read-only after start-up")
-        mode = "rw" if spec.runtime else "ro"
-        rows.append((spec.name, _default(spec), mode, note + (f" ({limits})" if limits else "")))
-    width = max(len(r[0]) for r in rows)
-    dwidth = max(len(r[1]) for r in rows)
-    lines = [f"  {name:<{width}}  {default:<{dwidth}}  {mode}  {text}" for name, default, mode, text in rows]
+    rows = parameter_rows()
+    width = max(len(row.name) for row in rows)
+    dwidth = max(len(row.default) for row in rows)
+    lines = [f"  {row.name:<{width}}  {row.default:<{dwidth}}  {'rw' if row.runtime else 'ro'}  {row.description}"
+             + (f" ({row.limits})" if row.limits else "") for row in rows]
     return USAGE + "\n" + "\n".join(lines)
 
 

@@ -104,7 +104,7 @@ def test_overwrite_replaces_only_the_files_the_run_writes(demo_bag, tmp_path, ti
     predictions = int(re.search(r"predictions (\d+)", capsys.readouterr().out).group(1))
     assert sorted(os.listdir(out)) == ["metadata.yaml", "run_0.mcap"] and _tree(out) != first
     with BagReader(out) as reader:
-        assert reader.used_index and reader.topics["/depth"].count == predictions > 0
+        assert reader.used_index and reader.topics["/depth/image"].count == predictions > 0
 
 
 # ----------------------------------------------------------------------------------------------- kill -9
@@ -168,10 +168,10 @@ def test_a_replay_killed_with_sigkill_keeps_every_prediction_it_reported(tmp_pat
             proc.wait(5)
     assert proc.returncode == -signal.SIGKILL
 
-    by_mcap = [deserialize_message(data, Image) for topic, _, data in _stream_messages(out) if topic == "/depth"]
+    by_mcap = [deserialize_message(data, Image) for topic, _, data in _stream_messages(out) if topic == "/depth/image"]
     assert len(by_mcap) >= reported
     with BagReader(out) as reader:
-        ours = [m.msg for m in reader.messages(topics=["/depth"])]
+        ours = [m.msg for m in reader.messages(topics=["/depth/image"])]
         assert not reader.used_index  # no summary: the file was never finished
     assert len(ours) >= len(by_mcap)  # BagReader also salvages a chunk cut short
     stamps = [_stamp_ns(m) for m in ours]
@@ -260,7 +260,7 @@ def test_a_damaged_first_chunk_is_salvaged_with_the_schemas_and_channels_of_the_
     assert f"frames {intact[DEMO_TOPICS.image]} |" in text and "garbage_bytes" in text
     predictions = int(re.search(r"predictions (\d+)", text).group(1))
     with BagReader(out) as reader:
-        assert reader.topics["/depth"].count == predictions > 0
+        assert reader.topics["/depth/image"].count == predictions > 0
 
 
 def test_a_bag_of_which_nothing_can_be_read_is_an_error(demo_bag, tmp_path, tiny_checkpoint, capsys):

@@ -88,7 +88,7 @@ def test_help_prints_the_parameter_table_without_starting_ros():
     lines = done.stdout.splitlines()
     assert lines[0].startswith("usage: riav-depth-node")
     rows = {line.split()[0]: line.split() for line in lines if line.startswith("  ") and len(line.split()) > 2}
-    assert rows["gru_iters"][1:3] == ["12", "rw"] and rows["image_transport"][1:3] == ["'raw'", "ro"]
+    assert rows["gru_iters"][1:3] == ["12", "rw"] and rows["image_transport"][1:3] == ["raw", "ro"]
     assert rows["torch_threads"][1:3] == ["0", "ro"] and rows["input_rectified"][1:3] == ["false", "ro"]
     assert "[INFO]" not in done.stdout + done.stderr  # no node, no logging
 
