@@ -20,7 +20,7 @@ from std_msgs.msg import Header
 
 __all__ = [
     "ConversionError", "ImageError", "CameraInfoError", "PoseError",
-    "IMAGE_ENCODINGS", "COLOR_ENCODINGS", "CameraModel",
+    "IMAGE_ENCODINGS", "COLOR_ENCODINGS", "DISTORTION_COEFFICIENTS", "CameraModel",
     "stamp_to_seconds", "seconds_to_stamp", "copy_header",
     "image_to_numpy", "image_to_rgb8", "numpy_to_image", "depth_to_image",
     "camera_info_to_camera", "make_camera_info", "scale_intrinsics",
@@ -194,6 +194,10 @@ def depth_to_image(values: np.ndarray, header: Header) -> Image:
 
 # ------------------------------------------------------------------------------------------ cameras
 
+# Number of D coefficients of each distortion model the node can undistort (sensor_msgs/CameraInfo:
+# plumb_bob k1 k2 t1 t2 k3; rational_polynomial adds k4 k5 k6; equidistant is OpenCV's fisheye k1..k4).
+DISTORTION_COEFFICIENTS = {"plumb_bob": 5, "rational_polynomial": 8, "equidistant": 4, "fisheye": 4}
+
 @dataclass(frozen=True)
 class CameraModel:
     """Intrinsics of one camera_info: K in pixels, distortion model name and coefficients, image size."""
@@ -212,7 +216,7 @@ class CameraModel:
 
 
 def camera_info_to_camera(msg: CameraInfo) -> CameraModel:
-    """CameraInfo -> CameraModel, rejecting intrinsics a pinhole projection cannot use."""
+    """CameraInfo -> CameraModel, rejecting intrinsics a pinhole projection cannot use and D of the wrong length."""
     K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3).copy()
     D = np.asarray(msg.d, dtype=np.float64).copy()
     if not np.all(np.isfinite(K)) or not np.all(np.isfinite(D)):
@@ -221,6 +225,10 @@ def camera_info_to_camera(msg: CameraInfo) -> CameraModel:
         raise CameraInfoError("camera_info_invalid", f"focal lengths must be > 0 (fx={K[0, 0]}, fy={K[1, 1]})")
     if not np.allclose(K[2], (0.0, 0.0, 1.0)):
         raise CameraInfoError("camera_info_invalid", f"last row of K is {K[2].tolist()}, expected [0, 0, 1]")
+    expected = DISTORTION_COEFFICIENTS.get(str(msg.distortion_model))
+    if D.size and expected is not None and D.size != expected:  # empty D: no distortion, in any model
+        raise CameraInfoError("camera_info_invalid", f"{msg.distortion_model} has {expected} D coefficients, "
+                              f"got {D.size}")
     return CameraModel(K=K, distortion_model=str(msg.distortion_model), D=D, width=int(msg.width),
                        height=int(msg.height), frame_id=str(msg.header.frame_id))
 

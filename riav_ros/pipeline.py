@@ -189,7 +189,7 @@ class Undistorter:
         key = (camera.distortion_model, tuple(camera.D), tuple(camera.K.ravel()), width, height)
         if key != self._key:
             if camera.distortion_model in self.FISHEYE_MODELS:
-                self._maps = cv2.fisheye.initUndistortRectifyMap(camera.K, camera.D[:4], np.eye(3), camera.K,
+                self._maps = cv2.fisheye.initUndistortRectifyMap(camera.K, camera.D, np.eye(3), camera.K,
                                                                  (width, height), cv2.CV_32FC1)
             else:
                 self._maps = cv2.initUndistortRectifyMap(camera.K, camera.D, None, camera.K, (width, height),
@@ -222,7 +222,11 @@ class _Job:
 
 
 class _Throttled:
-    """Per-reason log throttling: the first message of a kind goes out at once, repeats once per period."""
+    """Per-reason log throttling: the first message of a kind goes out at once, repeats once per period.
+
+    ``warning`` and ``error`` call the logger from separate lines on purpose: rclpy keys a logger's
+    severity by call site and raises if one site logs at two severities.
+    """
 
     def __init__(self, logger: Any, period_s: float = 5.0, clock: Callable[[], float] = time.monotonic) -> None:
         self._logger = logger
@@ -230,17 +234,26 @@ class _Throttled:
         self._clock = clock
         self._last: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()
+        self._lock = threading.Lock()  # the executor and the worker both log
 
-    def __call__(self, level: str, key: str, text: str) -> None:
-        now = self._clock()
-        if now - self._last.get(key, -math.inf) < self._period:
-            self._suppressed[key] += 1
-            return
-        self._last[key] = now
-        repeats = self._suppressed.pop(key, 0)
-        if repeats:
-            text += f" ({repeats} more since the last report)"
-        getattr(self._logger, level)(text)
+    def warning(self, key: str, text: str) -> None:
+        if (due := self._due(key, text)) is not None:
+            self._logger.warning(due)
+
+    def error(self, key: str, text: str) -> None:
+        if (due := self._due(key, text)) is not None:
+            self._logger.error(due)
+
+    def _due(self, key: str, text: str) -> str | None:
+        """``text`` (with the count of repeats it stands for) if ``key`` may be logged now, else None."""
+        with self._lock:
+            now = self._clock()
+            if now - self._last.get(key, -math.inf) < self._period:
+                self._suppressed[key] += 1
+                return None
+            self._last[key] = now
+            repeats = self._suppressed.pop(key, 0)
+        return text + (f" ({repeats} more since the last report)" if repeats else "")
 
 
 def load_model_for(params: NodeParams) -> Any:
@@ -357,22 +370,22 @@ class DepthPipeline:
 
     def _on_sync_drop(self, reason: str, detail: str) -> None:
         self.stats.drop(reason)
-        self._log("warning", reason, f"dropped input ({reason}): {detail}")
+        self._log.warning(reason, f"dropped input ({reason}): {detail}")
 
     def _on_sync_reset(self, reason: str) -> None:
         self.stats.reset()
         self.keyframes.reset()
-        self._log("warning", "time_jump", f"{reason}: pose, image and keyframe buffers were reset")
+        self._log.warning("time_jump", f"{reason}: pose, image and keyframe buffers were reset")
 
     def _handle_synced(self, frames: Iterable[SyncedFrame]) -> None:
         for frame in frames:
             self.stats.synced()
             if not Undistorter.supports(frame.camera):
                 self.stats.drop("unsupported_distortion")
-                self._log("warning", "unsupported_distortion",
-                          f"camera_info distortion model {frame.camera.distortion_model!r} has non-zero "
-                          f"coefficients and is not supported (use plumb_bob, rational_polynomial or "
-                          f"equidistant, or rectified images): frame dropped")
+                self._log.warning("unsupported_distortion",
+                                  f"camera_info distortion model {frame.camera.distortion_model!r} has non-zero "
+                                  f"coefficients and is not supported (use plumb_bob, rational_polynomial "
+                                  f"or equidistant, or rectified images): frame dropped")
                 continue
             keyframe = Keyframe(frame.header, frame.stamp, frame.cam_to_world, frame.receipt_time, frame)
             decision = self.keyframes.try_new_keyframe(frame.cam_to_world, keyframe, frame.stamp)
@@ -383,7 +396,7 @@ class DepthPipeline:
                 self._prepare(keyframe)
             except Exception as err:  # a frame OpenCV cannot process must not stop the stream
                 self.stats.drop("preprocess_error")
-                self._log("error", "preprocess_error", f"could not prepare frame at {frame.stamp:.3f} s: {err}")
+                self._log.error("preprocess_error", f"could not prepare frame at {frame.stamp:.3f} s: {err}")
                 self.keyframes.reset()  # the unprepared payload must never become a measurement frame
                 continue
             if decision is KeyframeDecision.KEYFRAME:
@@ -455,7 +468,11 @@ class DepthPipeline:
                 if self._stopping:
                     return
                 job, self._slot = self._slot, None
-            self._run(job)
+            try:
+                self._run(job)
+            except Exception:  # _run handles model and publisher failures; nothing else may end the thread
+                self.stats.drop("model_error")
+                traceback.print_exc()  # not through the logger: it may be what failed
 
     # -- prediction and outputs (worker thread, or the caller of process_pending) ------------------------
 
@@ -478,8 +495,8 @@ class DepthPipeline:
             model_s = self._clock() - started
         except Exception as err:  # one bad frame (or a model bug on odd input) must not stop the node
             self.stats.drop("model_error")
-            self._log("error", "model_error", f"prediction for the image at {reference.stamp:.3f} s failed: "
-                      f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=3)}")
+            self._log.error("model_error", f"prediction for the image at {reference.stamp:.3f} s failed: "
+                            f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=3)}")
             return
         if self._stopping:  # shutting down: the publishers may already be gone
             return
@@ -487,8 +504,8 @@ class DepthPipeline:
             self._publish(reference, depth, confidence, outputs, params)
         except Exception as err:
             self.stats.drop("publish_error")
-            self._log("error", "publish_error", f"could not publish the outputs for {reference.stamp:.3f} s: "
-                      f"{type(err).__name__}: {err}")
+            self._log.error("publish_error", f"could not publish the outputs for {reference.stamp:.3f} s: "
+                            f"{type(err).__name__}: {err}")
             return
         self.stats.prediction(end_to_end_s=self._clock() - reference.receipt_time, model_s=model_s,
                               stamp=f"{reference.header.stamp.sec}.{reference.header.stamp.nanosec:09d}",

@@ -126,6 +126,23 @@ def test_unusable_camera_info_raises(kwargs):
         cv.camera_info_to_camera(_camera_info(**kwargs))
 
 
+@pytest.mark.parametrize("model, n_coefficients", [
+    ("plumb_bob", 3), ("plumb_bob", 4), ("plumb_bob", 8), ("rational_polynomial", 5), ("equidistant", 5),
+    ("fisheye", 2)])
+def test_d_of_the_wrong_length_for_its_model_is_refused(model, n_coefficients):
+    with pytest.raises(cv.CameraInfoError) as err:
+        cv.camera_info_to_camera(_camera_info(d=(0.01,) * n_coefficients, model=model))
+    assert err.value.reason == "camera_info_invalid" and f"got {n_coefficients}" in err.value.detail
+
+
+@pytest.mark.parametrize("model, n_coefficients", [
+    ("plumb_bob", 5), ("rational_polynomial", 8), ("equidistant", 4), ("fisheye", 4), ("plumb_bob", 0),
+    ("equidistant", 0), ("kannala_brandt_unknown", 3)])
+def test_d_that_fits_its_model_or_an_empty_d_is_accepted(model, n_coefficients):
+    cam = cv.camera_info_to_camera(_camera_info(d=(0.01,) * n_coefficients, model=model))
+    assert (cam.distortion_model, cam.D.size) == (model, n_coefficients)  # unknown models: unsupported_distortion
+
+
 def test_all_zero_camera_info_is_rejected():
     with pytest.raises(cv.CameraInfoError):
         cv.camera_info_to_camera(CameraInfo())
