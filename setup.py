@@ -47,7 +47,7 @@ setup(
     zip_safe=False,
     entry_points={
         "console_scripts": [
-            "riav-depth-node = riav_ros.node:main",
+            "riav-depth-node = riav_ros.stop_signals:node_entry_point",
             "riav-replay = riav_ros.replay:main",
             "riav-bag-play = riav_ros.bag_play:main",
             "riav-make-demo-bag = riav_ros.demo:make_demo_bag_main",

@@ -1,6 +1,7 @@
 """PipelineStats -> diagnostic_msgs/DiagnosticArray for /diagnostics (what rqt_robot_monitor shows).
 
-Two statuses per report: ``<node>: inputs`` (rates, counts, ages; WARN when an input is stale) and
+Two statuses per report: ``<node>: inputs`` (rates, counts, ages; WARN when an input is stale or the
+node reports an input problem such as pose publishers of the wrong type) and
 ``<node>: inference`` (keyframes, predictions, latency, drops by reason, model and device; WARN when
 something was dropped since the previous report). Values are strings, as DiagnosticStatus requires;
 keys are stable so tests and dashboards can read them.
@@ -8,7 +9,7 @@ keys are stable so tests and dashboards can read them.
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from typing import Mapping, Sequence
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -37,13 +38,16 @@ class DiagnosticsBuilder:
         self._previous_drops: dict[str, int] = {}
 
     def build(self, stats: StatsSnapshot, *, stamp: Time, model_info: Mapping[str, str],
-              stale_timeout: float, uptime_s: float) -> DiagnosticArray:
+              stale_timeout: float, uptime_s: float, input_warnings: Sequence[str] = ()) -> DiagnosticArray:
+        """``input_warnings``: problems the node found with its inputs beyond what the counters show."""
         array = DiagnosticArray()
         array.header.stamp = stamp
-        array.status = [self._inputs(stats, stale_timeout, uptime_s), self._inference(stats, model_info)]
+        array.status = [self._inputs(stats, stale_timeout, uptime_s, input_warnings),
+                        self._inference(stats, model_info)]
         return array
 
-    def _inputs(self, stats: StatsSnapshot, stale_timeout: float, uptime_s: float) -> DiagnosticStatus:
+    def _inputs(self, stats: StatsSnapshot, stale_timeout: float, uptime_s: float,
+                input_warnings: Sequence[str]) -> DiagnosticStatus:
         values, stale = [], []
         for name in INPUT_NAMES:
             age = stats.input_ages_s[name]
@@ -53,12 +57,15 @@ class DiagnosticsBuilder:
             values += [KeyValue(key=f"{name} rate (Hz)", value=_fmt(stats.input_rates_hz[name])),
                        KeyValue(key=f"{name} received", value=str(stats.input_counts[name])),
                        KeyValue(key=f"{name} age (s)", value="never" if math.isinf(age) else _fmt(age))]
+        problems = list(input_warnings)
         if stale:
-            level = DiagnosticStatus.WARN
-            message = f"stale input: no {', '.join(stale)} for more than {stale_timeout:g} s"
+            problems.append(f"stale input: no {', '.join(stale)} for more than {stale_timeout:g} s")
+        if problems:
+            level, message = DiagnosticStatus.WARN, "; ".join(problems)
         else:
             level, message = DiagnosticStatus.OK, "receiving image, camera_info and pose"
         values.append(KeyValue(key="stale inputs", value=",".join(stale)))
+        values.append(KeyValue(key="input warnings", value="; ".join(input_warnings)))
         return DiagnosticStatus(level=level, name=f"{self.node_name}: inputs", message=message,
                                 hardware_id=self.hardware_id, values=values)
 

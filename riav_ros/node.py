@@ -2,15 +2,17 @@
 
 This module only translates between ROS and the pipeline: parameters (declared from NodeParams, changes
 validated through it), QoS, subscriptions, publishers, the inference worker thread, the diagnostics timer
-and a clean shutdown on SIGINT/SIGTERM (exit code 0).
+and a clean shutdown on SIGINT/SIGTERM (exit code 0; see riav_ros.stop_signals).
 
     riav-depth-node --ros-args --params-file config/riav_node.yaml -p gru_iters:=8 \\
         -r image:=/camera/color/image_raw -r camera_info:=/camera/color/camera_info -r pose:=/slam/camera_pose
 """
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
+import traceback
 from typing import Any
 
 import rclpy
@@ -29,12 +31,15 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from riav_ros.diagnostics import DiagnosticsBuilder
 from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError, ParamSpec
 from riav_ros.pipeline import DepthPipeline
+from riav_ros.stop_signals import INTERRUPTED_EXIT_CODE, StopSignals
 
 __all__ = ["DepthNode", "main", "NODE_NAME"]
 
 NODE_NAME = "riav_depth_node"
 _OUTPUT_TYPES = {"depth": Image, "depth/camera_info": CameraInfo, "points": PointCloud2, "confidence": Image}
 _POSE_TYPES = {"PoseStamped": PoseStamped, "Odometry": Odometry}
+_POSE_TYPE_NAMES = {"PoseStamped": "geometry_msgs/msg/PoseStamped", "Odometry": "nav_msgs/msg/Odometry"}
+_START_UP_ERRORS = (ParamError, ParameterException, FileNotFoundError, ValueError)  # a refused configuration
 
 
 def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
@@ -90,17 +95,22 @@ class DepthNode(Node):
         self.create_subscription(Image, "image", self._on_image, input_qos)
         self.create_subscription(CameraInfo, "camera_info", self.pipeline.on_camera_info, input_qos)
         self.create_subscription(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose, input_qos)
+        self._pose_topic = self.resolve_topic_name("pose")
+        self._pose_type_warning = ""
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(params.diagnostics_period, self._publish_diagnostics)
         self.pipeline.start_worker()
-        info = self.pipeline.model_info
         if not getattr(self.pipeline.model, "has_confidence", False):
             self.get_logger().info("the model has no confidence head: 'confidence' is never published")
+
+    def log_ready(self) -> None:
+        """The start-up summary; main logs it once a signal would exit 0 (start-up is over)."""
+        info = self.pipeline.model_info
         self.get_logger().info(
             f"ready: model {info['model_variant']} on {info['device']} at {info['inference_size']}, "
-            f"image={self.resolve_topic_name('image')} pose={self.resolve_topic_name('pose')} "
-            f"({params.pose_msg_type}) depth={self.resolve_topic_name('depth')}")
+            f"image={self.resolve_topic_name('image')} pose={self._pose_topic} "
+            f"({self.pipeline.params.pose_msg_type}) depth={self.resolve_topic_name('depth')}")
 
     # -- callbacks (executor thread) -----------------------------------------------------------------
 
@@ -126,42 +136,99 @@ class DepthNode(Node):
         return SetParametersResult(successful=True)
 
     def _publish_diagnostics(self) -> None:
+        warning = self._check_pose_publishers()
         array = self._diagnostics.build(
             self.pipeline.stats.snapshot(), stamp=self.get_clock().now().to_msg(),
             model_info=self.pipeline.model_info, stale_timeout=self.pipeline.params.stale_input_timeout,
-            uptime_s=time.monotonic() - self._started)
+            uptime_s=time.monotonic() - self._started, input_warnings=[warning] if warning else [])
         self._diagnostics_pub.publish(array)
+
+    def _check_pose_publishers(self) -> str:
+        """A warning when the pose topic has publishers of another type than ``pose_msg_type``, else "".
+
+        Their messages never reach the subscription, so without this the only symptom is a stale pose.
+        Logged when the set of publishers changes, reported in every /diagnostics message.
+        """
+        expected_name = self.pipeline.params.pose_msg_type
+        expected = _POSE_TYPE_NAMES[expected_name]
+        others = sorted({info.topic_type for info in self.get_publishers_info_by_topic(self._pose_topic)}
+                        - {expected})
+        warning = ""
+        if others:
+            hint = next((f"; set pose_msg_type:={name}" for name, type_name in _POSE_TYPE_NAMES.items()
+                         if type_name in others), "")
+            warning = (f"{self._pose_topic} has publishers of {', '.join(others)}, but pose_msg_type is "
+                       f"{expected_name} ({expected}): their poses are not received{hint}")
+        if warning != self._pose_type_warning:
+            if warning:
+                self.get_logger().warning(warning)
+            else:
+                self.get_logger().info(f"{self._pose_topic}: every publisher is {expected} again")
+            self._pose_type_warning = warning
+        return warning
 
     def destroy_node(self) -> None:
         self.pipeline.stop_worker()
         super().destroy_node()
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Console-script entry point: ``riav-depth-node [--ros-args ...]``; 0 on SIGINT/SIGTERM."""
-    rclpy.init(args=sys.argv if argv is None else argv)
+def main(argv: list[str] | None = None, stop: StopSignals | None = None) -> int:
+    """Console-script body: 0 on SIGINT/SIGTERM once ready, 130 before, 2 for a refused configuration.
+
+    An exception raised after a signal shut the context down (a publisher, the executor's wait set or the
+    diagnostics timer finding the context invalid) is part of that shutdown, not a failure.
+    """
+    stop = stop or StopSignals.install()
+    log = rclpy.logging.get_logger(NODE_NAME)
+    context = rclpy.get_default_context()
     node: DepthNode | None = None
     executor: SingleThreadedExecutor | None = None
+    initialised = ready = False
     code = 0
     try:
-        node = DepthNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ParamError, ParameterException, FileNotFoundError, ValueError) as err:
-        rclpy.logging.get_logger(NODE_NAME).fatal(f"cannot start: {err}")
-        code = 2
+        try:
+            rclpy.init(args=sys.argv if argv is None else argv, context=context)
+            initialised = True
+            node = DepthNode()
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            ready = True
+            node.log_ready()
+            executor.spin()  # returns (or raises) once a signal has shut the context down
+        finally:
+            stop.disarm()  # clean-up below is bounded and runs to the end whatever else arrives
+    except (KeyboardInterrupt, Exception) as err:
+        if stop.received is not None or isinstance(err, (KeyboardInterrupt, ExternalShutdownException)) \
+                or (initialised and not context.ok()):
+            code = 0 if ready else INTERRUPTED_EXIT_CODE
+        elif not ready and isinstance(err, _START_UP_ERRORS):
+            log.fatal(f"cannot start: {err}")
+            code = 2
+        else:
+            log.fatal(f"stopped by an unexpected error:\n{traceback.format_exc()}")
+            code = 1
     finally:
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        _release(executor, node)
     if code == 0:
-        rclpy.logging.get_logger(NODE_NAME).info("clean exit")
+        log.info("clean exit")
+    elif code == INTERRUPTED_EXIT_CODE:
+        log.warning(f"interrupted during start-up ({stop.name}); exiting")
     return code
+
+
+def _release(executor: SingleThreadedExecutor | None, node: DepthNode | None) -> None:
+    """Executor, inference worker, node and rclpy, in that order; each step runs even if one before failed.
+
+    Failures here come from a context that a signal has already shut down, so they are not reported.
+    """
+    if executor is not None:
+        with contextlib.suppress(Exception):
+            executor.shutdown(timeout_sec=1.0)
+    if node is not None:
+        with contextlib.suppress(Exception):
+            node.destroy_node()
+    with contextlib.suppress(Exception):
+        rclpy.try_shutdown()
 
 
 if __name__ == "__main__":

@@ -104,3 +104,161 @@ def test_executor_survives_a_warning_then_a_camera_info_with_too_few_coefficient
         pipeline.process_pending()
     assert pipeline.stats.snapshot().predictions == 1
     assert "plumb_bob" in capfd.readouterr().err
+
+
+# -- SIGINT / SIGTERM of the console-script node --------------------------------------------------------
+
+NAMESPACE = "/riav_faults"
+
+
+class NodeProcess:
+    """riav-depth-node (tiny checkpoint, 96x64, 2 GRU iterations) in its own session; output read by a thread."""
+
+    def __init__(self, checkpoint: Path, name: str) -> None:
+        cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
+               "-p", f"checkpoint:={checkpoint}", "-p", "inference_width:=96", "-p", "inference_height:=64",
+               "-p", "gru_iters:=2", "-p", "n_measurement_frames:=1", "-p", "diagnostics_period:=0.05",
+               "-r", f"__ns:={NAMESPACE}", "-r", f"__node:={name}"]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     start_new_session=True, env=os.environ.copy(), cwd=REPO)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+
+    @property
+    def output(self) -> str:
+        return "\n".join(self.lines[-80:])
+
+    def wait_for(self, predicate, timeout: float = 90.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while not predicate() and self.proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        return bool(predicate())
+
+    def handles_sigterm(self) -> bool:
+        """True once the process has installed a SIGTERM handler (SigCgt in /proc/<pid>/status)."""
+        try:
+            status = Path(f"/proc/{self.proc.pid}/status").read_text()
+        except OSError:
+            return False
+        caught = int(next(line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:")), 16)
+        return bool(caught & (1 << (signal.SIGTERM - 1)))
+
+    def signal_and_wait(self, sig: int, timeout: float = 30.0) -> int:
+        self.proc.send_signal(sig)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)  # only this test's process group
+            self.proc.wait(5)
+        self._reader.join(5)
+        return self.proc.returncode
+
+
+class PosedStream:
+    """camera_info, pose and image of a SyntheticStream at ``rate_hz`` on the node's topics, from a thread."""
+
+    def __init__(self, stream, rate_hz: float = 30.0) -> None:
+        from geometry_msgs.msg import PoseStamped
+        from rclpy.context import Context
+        from sensor_msgs.msg import CameraInfo, Image
+
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node("riav_faults_stream", context=self.context)
+        self._pubs = (self.node.create_publisher(CameraInfo, f"{NAMESPACE}/camera_info", 10),
+                      self.node.create_publisher(PoseStamped, f"{NAMESPACE}/pose", 10),
+                      self.node.create_publisher(Image, f"{NAMESPACE}/image", 10))
+        self._stream, self._period = stream, 1.0 / rate_hz
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        info, pose, image = self._pubs
+        s, due = self._stream, time.monotonic()
+        for i in itertools.count():
+            info.publish(s.camera_info(i))
+            pose.publish(s.pose(i))
+            image.publish(s.image(i))
+            due += self._period
+            if self._stop.wait(max(0.0, due - time.monotonic())):
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+@pytest.fixture
+def posed_stream(synthetic_stream):
+    stream = PosedStream(synthetic_stream(dt=1 / 30, step=0.04))  # a keyframe (prediction) every 3rd frame
+    yield stream
+    stream.close()
+
+
+def _ready(node: NodeProcess) -> bool:
+    return any("ready:" in line for line in node.lines)
+
+
+def _stop_cycles(checkpoint: Path, lane: int, cycles: range, failures: list[str]) -> None:
+    """Start a node, let it run a moment that differs per cycle (0 to 0.8 s), stop it; record bad exits."""
+    for cycle in cycles:
+        sig = (signal.SIGINT, signal.SIGTERM)[cycle % 2]
+        node = NodeProcess(checkpoint, f"lane{lane}_cycle{cycle}")
+        if not node.wait_for(lambda: _ready(node)):
+            failures.append(f"cycle {cycle}: never ready\n{node.output}")
+            node.signal_and_wait(signal.SIGKILL)
+            continue
+        time.sleep(0.2 * (cycle // 2 % 5))
+        code = node.signal_and_wait(sig)
+        if code != 0 or "Traceback" in node.output or "clean exit" not in node.output:
+            failures.append(f"cycle {cycle}, {signal.Signals(sig).name}: exit {code}\n{node.output}")
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_sigint_and_sigterm_exit_0_at_any_moment_under_a_posed_stream(tiny_checkpoint, posed_stream):
+    """20 start/stop cycles with diagnostics every 0.05 s, in two lanes of nodes running side by side."""
+    failures: list[str] = []
+    lanes = [threading.Thread(target=_stop_cycles, args=(tiny_checkpoint, lane, range(lane, 20, 2), failures))
+             for lane in range(2)]
+    for lane in lanes:
+        lane.start()
+    for lane in lanes:
+        lane.join()
+    assert not failures, "\n\n".join(failures)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_signal_during_start_up_exits_0_or_130_with_a_message(tiny_checkpoint):
+    """Signals spread over the start-up (imports, rclpy, model load): exit 0 or 130, never a traceback.
+
+    The first run measures how long start-up takes on this machine now; the others signal at fractions of it.
+    """
+    outcomes = []
+    for run, fraction in enumerate((None, 0.1, 0.3, 0.5, 0.7, 0.9)):
+        sig = (signal.SIGINT, signal.SIGTERM)[run % 2]
+        node = NodeProcess(tiny_checkpoint, "start_up")
+        assert node.wait_for(node.handles_sigterm, 30.0), node.output
+        handlers_installed = time.monotonic()
+        if fraction is None:
+            assert node.wait_for(lambda: _ready(node)), node.output
+            start_up_s = time.monotonic() - handlers_installed
+        else:
+            time.sleep(fraction * start_up_s)
+        code = node.signal_and_wait(sig)
+        expected_text = "clean exit" if code == 0 else "interrupted during start-up"
+        assert code in (0, 130) and expected_text in node.output and "Traceback" not in node.output, \
+            f"{signal.Signals(sig).name} after {fraction} of {start_up_s:.1f} s: exit {code}\n{node.output}"
+        outcomes.append(code)
+    assert outcomes[0] == 0 and 130 in outcomes  # at least the earliest signal came before ready
