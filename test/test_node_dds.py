@@ -20,6 +20,7 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
 from rcl_interfaces.srv import SetParameters
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -248,6 +249,27 @@ def test_gru_iters_changed_through_set_parameters_is_used_by_the_next_prediction
     assert used_iters(tester.send_and_wait_for_depth(stream, i + 1)) == "3"  # rejected changes changed nothing
     (back,) = tester.set_parameters(gru_iters=2)
     assert back.successful
+
+
+@pytest.mark.timeout(120)
+def test_pose_publishers_of_another_type_are_reported_in_the_log_and_diagnostics(node_process, tester):
+    tester.wait_connected(node_process)
+    context = Context()  # a participant of its own: one participant cannot hold two types on one topic
+    rclpy.init(context=context)
+    odometry_node = rclpy.create_node("riav_odometry_source", context=context)
+    odometry_node.create_publisher(Odometry, f"{NAMESPACE}/pose", 10)  # the node expects PoseStamped
+    try:
+        assert tester.spin_until(lambda: "nav_msgs/msg/Odometry" in tester.value("inputs", "input warnings", ""),
+                                 30.0), tester.status("inputs")
+        status = tester.status("inputs")
+        assert status.level == DiagnosticStatus.WARN and "but pose_msg_type is PoseStamped" in status.message
+        assert "set pose_msg_type:=Odometry" in status.message
+        assert tester.spin_until(lambda: f"{NAMESPACE}/pose has publishers of nav_msgs/msg/Odometry"
+                                 in node_process.output, 10.0), node_process.output
+    finally:
+        odometry_node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert tester.spin_until(lambda: tester.value("inputs", "input warnings") == "", 30.0), tester.status("inputs")
 
 
 @pytest.mark.timeout(60)
