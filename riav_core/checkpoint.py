@@ -18,6 +18,7 @@ import torch
 
 from .config import ModelConfig, variant_config
 from .model import RIAVMVS
+from .text import clip_repr
 
 FORMAT = "riav_ros.checkpoint/1"
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "riav_default.pt"
@@ -98,7 +99,7 @@ def load_state_dict_strict(model: RIAVMVS, state: dict[str, torch.Tensor]) -> No
 def _read(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+        raise FileNotFoundError(f"checkpoint not found: {clip_repr(str(path))}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt or truncated file, pickle with foreign objects

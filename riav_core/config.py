@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
+from .text import clip_repr
+
 VARIANTS = ("base", "pose", "full")
 
 
@@ -70,7 +72,7 @@ class ModelConfig:
 def variant_config(variant: str, **overrides: Any) -> ModelConfig:
     """The released configurations: base = `raft_mvs`, pose = base + pose net, full = `raft_mvs_asyatt_f1_att` + pose."""
     if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
+        raise ValueError(f"unknown variant {clip_repr(variant)}; expected one of {VARIANTS}")
     switches = {
         "base": dict(use_attention=False, use_pose_net=False, softargmin_init=False),
         "pose": dict(use_attention=False, use_pose_net=True, softargmin_init=False),

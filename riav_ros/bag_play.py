@@ -35,6 +35,7 @@ from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
+from riav_core.text import clip_repr
 from riav_ros.bag import BagError, BagReader, message_class, playback_qos
 
 SLICE_S = 0.02  # longest sleep between checks for shutdown and clock ticks
@@ -61,7 +62,7 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
     for item in args.remap:
         old, sep, new = item.partition(":=")
         if not sep or not old or not new:
-            ap.error(f"--remap expects OLD:=NEW, got {item!r}")
+            ap.error(f"--remap expects OLD:=NEW, got {clip_repr(item)}")
         remaps[old] = new
     args.remap = remaps
     return args
@@ -80,7 +81,7 @@ class Player:
                 continue
             cls = message_class(info.type)
             if cls is None:
-                self.log.warning(f"{name}: type {info.type!r} is not installed here; not played")
+                self.log.warning(f"{name}: type {clip_repr(info.type)} is not installed here; not played")
                 continue
             qos = playback_qos(info.qos)
             self.pubs[name] = node.create_publisher(cls, args.remap.get(name, name), qos)

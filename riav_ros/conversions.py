@@ -18,6 +18,8 @@ from builtin_interfaces.msg import Time
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
+from riav_core.text import clip_repr
+
 __all__ = [
     "ConversionError", "ImageError", "CameraInfoError", "PoseError",
     "IMAGE_ENCODINGS", "COLOR_ENCODINGS", "DISTORTION_COEFFICIENTS", "CameraModel",
@@ -103,7 +105,7 @@ def image_to_numpy(msg: Image) -> np.ndarray:
     copied once. Raises ImageError for unknown encodings and for step/size inconsistencies.
     """
     if msg.encoding not in IMAGE_ENCODINGS:
-        raise ImageError("unknown_encoding", f"encoding {msg.encoding!r} is not supported")
+        raise ImageError("unknown_encoding", f"encoding {clip_repr(msg.encoding)} is not supported")
     dtype, channels = IMAGE_ENCODINGS[msg.encoding]
     height, width, step = int(msg.height), int(msg.width), int(msg.step)
     row_bytes = width * channels * dtype.itemsize
@@ -131,7 +133,7 @@ def image_to_rgb8(msg: Image) -> np.ndarray:
     across frames stays consistent; a per-frame normalisation would not).
     """
     if msg.encoding not in COLOR_ENCODINGS:
-        raise ImageError("unknown_encoding", f"encoding {msg.encoding!r} is not a colour/mono image encoding")
+        raise ImageError("unknown_encoding", f"encoding {clip_repr(msg.encoding)} is not a colour/mono image encoding")
     pixels = image_to_numpy(msg)
     enc = msg.encoding
     if enc == "rgb8":
@@ -161,7 +163,7 @@ def numpy_to_image(
     payload: both exist so tests can produce the unusual-but-legal messages real drivers send.
     """
     if encoding not in IMAGE_ENCODINGS:
-        raise ImageError("unknown_encoding", f"encoding {encoding!r} is not supported")
+        raise ImageError("unknown_encoding", f"encoding {clip_repr(encoding)} is not supported")
     dtype, channels = IMAGE_ENCODINGS[encoding]
     pixels = np.asarray(array_hw)
     expected_ndim = 3 if channels > 1 else 2

@@ -13,6 +13,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
+from riav_core.text import clip_repr
+
 __all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS"]
 
 # Output streams of the pipeline, keyed by their (relative) topic names.
@@ -137,7 +139,7 @@ class NodeParams:
         for s in cls.specs():
             if s.name == name:
                 return s
-        raise ParamError(f"unknown parameter {name!r}")
+        raise ParamError(f"unknown parameter {clip_repr(name)}")
 
     @classmethod
     def names(cls) -> list[str]:
@@ -193,9 +195,9 @@ class NodeParams:
             if spec.step and isinstance(value, int) and (value - spec.min) % spec.step:
                 raise ParamError(f"{spec.name}={value} must be a multiple of {int(spec.step)}")
             if spec.choices and value not in spec.choices:
-                raise ParamError(f"{spec.name}={value!r} must be one of {', '.join(spec.choices)}")
+                raise ParamError(f"{spec.name}={clip_repr(value)} must be one of {', '.join(spec.choices)}")
         if not _DEVICE.match(self.device):
-            raise ParamError(f"device={self.device!r} must be cpu, cuda, cuda:N or mps")
+            raise ParamError(f"device={clip_repr(self.device)} must be cpu, cuda, cuda:N or mps")
         if self.min_depth > 0 and self.max_depth > 0:
             self.depth_range((self.min_depth, self.max_depth))
         if self.points_min_depth >= self.points_max_depth:
@@ -228,5 +230,5 @@ def _coerce(spec: ParamSpec, value: Any) -> Any:
         except (TypeError, ValueError):
             ok = False
     if not ok:
-        raise ParamError(f"{spec.name} expects {type(default).__name__}, got {type(value).__name__} {value!r}")
+        raise ParamError(f"{spec.name} expects {type(default).__name__}, got {type(value).__name__} {clip_repr(value)}")
     return value

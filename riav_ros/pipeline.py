@@ -34,6 +34,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
+from riav_core.text import clip_repr
 from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
                                   scale_intrinsics, transform_from_xyz_quat)
 from riav_ros.params import OUTPUT_KEYS, NodeParams
@@ -184,7 +185,7 @@ class Undistorter:
         if not camera.has_distortion:
             return rgb
         if not self.supports(camera):
-            raise UnsupportedDistortion(f"distortion model {camera.distortion_model!r} with non-zero D")
+            raise UnsupportedDistortion(f"distortion model {clip_repr(camera.distortion_model)} with non-zero D")
         height, width = rgb.shape[:2]
         key = (camera.distortion_model, tuple(camera.D), tuple(camera.K.ravel()), width, height)
         if key != self._key:
@@ -383,7 +384,7 @@ class DepthPipeline:
             if not Undistorter.supports(frame.camera):
                 self.stats.drop("unsupported_distortion")
                 self._log.warning("unsupported_distortion",
-                                  f"camera_info distortion model {frame.camera.distortion_model!r} has non-zero "
+                                  f"camera_info distortion model {clip_repr(frame.camera.distortion_model)} has non-zero "
                                   f"coefficients and is not supported (use plumb_bob, rational_polynomial "
                                   f"or equidistant, or rectified images): frame dropped")
                 continue

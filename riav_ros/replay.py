@@ -45,6 +45,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from riav_core.checkpoint import CheckpointError
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
+from riav_core.text import clip_repr
 from riav_ros.bag import BagError, BagReader, BagWriter, TopicInfo
 from riav_ros.evaluate import DepthEvaluator, EvaluationResult, output_stem, write_results
 from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError
@@ -95,7 +96,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     for item in items:
         name, sep, text = item.partition(":=")
         if not sep or not name:
-            raise ParamError(f"-p expects name:=value, got {item!r}")
+            raise ParamError(f"-p expects name:=value, got {clip_repr(item)}")
         out[name.strip()] = yaml.safe_load(text) if text.strip() else ""
     return out
 

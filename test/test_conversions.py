@@ -269,3 +269,12 @@ def test_stamp_conversions():
     assert (stamp.sec, stamp.nanosec) == (12, 500_000_000)
     copy = cv.copy_header(HEADER)
     assert copy == HEADER and copy is not HEADER and copy.stamp is not HEADER.stamp
+
+
+def test_an_unbounded_encoding_string_is_echoed_cut_short():
+    msg = cv.numpy_to_image(np.zeros((2, 2, 3), np.uint8), "rgb8")
+    msg.encoding = "yuv" * 100_000
+    with pytest.raises(cv.ImageError) as err:
+        cv.image_to_rgb8(msg)
+    assert err.value.reason == "unknown_encoding" and "'yuvyuv" in err.value.detail
+    assert len(err.value.detail) < 150, len(err.value.detail)

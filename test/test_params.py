@@ -99,3 +99,35 @@ def test_depth_range_zero_takes_the_checkpoints_range_bound_by_bound():
     assert NodeParams.from_dict({"min_depth": 0.25, "max_depth": 20.0}).depth_range(trained) == (0.25, 20.0)
     with pytest.raises(ParamError, match=r"min_depth \(12.0\) must be smaller than max_depth \(10.0\) \(0 takes"):
         NodeParams.from_dict({"min_depth": 12.0}).depth_range(trained)
+
+
+def _alias_bomb_params_file(path: Path, name: str, levels: int = 6, width: int = 9) -> Path:
+    """A params file of ~0.5 KB whose value expands to width**levels strings (531,441 here) when loaded."""
+    lines = [f"a0: &a0 [{', '.join(['lol'] * width)}]"]
+    lines += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * width)}]" for i in range(1, levels)]
+    lines += ["/**:", "  ros__parameters:", f"    {name}: *a{levels - 1}"]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("name", ["camera_from_pose_frame", "pose_msg_type", "gru_iters"])
+def test_errors_never_echo_a_whole_alias_bomb(tmp_path, name):
+    from riav_ros.replay import load_params_file
+
+    path = _alias_bomb_params_file(tmp_path / "bomb.yaml", name)
+    assert path.stat().st_size < 600
+    with pytest.raises(ParamError) as err:
+        NodeParams.from_dict(load_params_file(path))
+    message = str(err.value)
+    assert message.startswith(f"{name} expects") and "got list [[[" in message and len(message) < 200, \
+        f"{len(message)} characters: {message[:300]}"
+
+
+def test_an_unknown_name_or_a_long_string_is_echoed_cut_short():
+    with pytest.raises(ParamError) as err:
+        NodeParams.from_dict({"x" * 100_000: 1})
+    assert str(err.value).startswith("unknown parameter 'xxx") and len(str(err.value)) < 120
+    for changes in ({"output_resolution": "y" * 100_000}, {"device": "z" * 100_000}):
+        with pytest.raises(ParamError) as err:
+            NodeParams.from_dict(changes)
+        assert "..." in str(err.value) and len(str(err.value)) < 200, str(err.value)[:300]

@@ -30,6 +30,7 @@ from torch.utils.data import Dataset
 
 from riav_core import keyframes
 from riav_core.data import synthetic
+from riav_core.text import clip_repr
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -293,7 +294,7 @@ def _select(cam_to_world: np.ndarray, config: SampleConfig) -> list[tuple[int, .
         return training_triplets(cam_to_world, config.crawler)
     if config.selection == "keyframes":
         return keyframe_samples(cam_to_world, 2)
-    raise ValueError(f"unknown selection {config.selection!r} (expected 'triplets' or 'keyframes')")
+    raise ValueError(f"unknown selection {clip_repr(config.selection)} (expected 'triplets' or 'keyframes')")
 
 
 def _as_sample(images: Sequence[np.ndarray], depth: np.ndarray, K: Sequence[np.ndarray], poses: np.ndarray, frames: Sequence[int]) -> dict[str, Tensor]:

@@ -18,6 +18,7 @@ import torch
 
 from ..checkpoint import CheckpointError, load_model, save_checkpoint
 from ..model import RIAVMVS
+from ..text import clip_repr
 
 
 class WeightAverage:
@@ -87,7 +88,7 @@ def average_checkpoints(paths: Sequence[str | Path]) -> RIAVMVS:
 
 def _config_difference(first: dict, second: dict) -> str:
     keys = sorted(k for k in set(first) | set(second) if first.get(k) != second.get(k))
-    return ", ".join(f"{k}: {first.get(k)!r} vs {second.get(k)!r}" for k in keys)
+    return ", ".join(f"{k}: {clip_repr(first.get(k))} vs {clip_repr(second.get(k))}" for k in keys)
 
 
 def _metadata(path: str | Path) -> dict:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import yaml
 
+from ..text import clip_repr
 from .trainer import TrainConfig, Trainer
 
 
@@ -20,7 +21,7 @@ def parse_overrides(items: list[str]) -> dict:
     for item in items:
         key, sep, raw = item.partition("=")
         if not sep:
-            raise SystemExit(f"override {item!r} is not key=value")
+            raise SystemExit(f"override {clip_repr(item)} is not key=value")
         values[key.strip()] = yaml.safe_load(raw)
     return values
 

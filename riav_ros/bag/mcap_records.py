@@ -9,6 +9,8 @@ import struct
 from dataclasses import dataclass
 from typing import Any
 
+from riav_core.text import clip_repr
+
 try:
     import zstandard
 except ImportError:  # pragma: no cover - mcap depends on it
@@ -144,4 +146,4 @@ def _decompress(comp: str, data: bytes, usize: int, partial: bool) -> bytes:
         if partial:
             return lz4_frame.LZ4FrameDecompressor().decompress(data)
         return lz4_frame.decompress(data)
-    raise _Corrupt(f"unknown chunk compression {comp!r}")
+    raise _Corrupt(f"unknown chunk compression {clip_repr(comp)}")

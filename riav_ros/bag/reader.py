@@ -17,6 +17,8 @@ from typing import Any, Iterable, Iterator, NamedTuple
 import yaml
 from rclpy.serialization import deserialize_message
 
+from riav_core.text import clip_repr
+
 from .mcap_records import (_CHUNK_HEADER_MAX, _DATA_END_HEADER, _FOOTER_LEN, MAGIC, OP_CHANNEL, OP_CHUNK,
                            OP_CHUNK_INDEX, OP_DATA_END, OP_FOOTER, OP_MESSAGE, OP_MESSAGE_INDEX, OP_METADATA,
                            OP_METADATA_INDEX, OP_SCHEMA, OP_STATISTICS, _Buf, _Channel, _chunk_header,
@@ -151,9 +153,9 @@ class BagReader:
             else:
                 self.metadata = info
                 if info.get("storage_identifier", "mcap") != "mcap":
-                    raise BagError(f"{p} uses storage {info['storage_identifier']!r}; only mcap is supported")
+                    raise BagError(f"{p} uses storage {clip_repr(info['storage_identifier'])}; only mcap is supported")
                 if str(info.get("compression_mode", "")).lower() not in ("", "none"):
-                    raise BagError(f"{p} uses rosbag2 {info['compression_mode']!r}-mode compression; "
+                    raise BagError(f"{p} uses rosbag2 {clip_repr(info['compression_mode'])}-mode compression; "
                                    "decompress it first (chunk compression inside the MCAP is fine)")
                 if files and all(f.is_file() for f in files):
                     return files
@@ -410,7 +412,7 @@ class BagReader:
             return None
         if ch.encoding != "cdr":
             self._problem(skipped, "unsupported_encoding",
-                          f"{f.path}: {ch.topic} is {ch.encoding!r}, not cdr; message skipped")
+                          f"{f.path}: {clip_repr(ch.topic)} is {clip_repr(ch.encoding)}, not cdr; message skipped")
             return None
         return ch.topic, schema.name
 

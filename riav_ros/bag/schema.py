@@ -12,6 +12,8 @@ import re
 import sysconfig
 from pathlib import Path
 
+from riav_core.text import clip_repr
+
 _TYPE_RE = re.compile(r"^([A-Za-z0-9_]+)/(?:msg/)?([A-Za-z0-9_]+)$")
 # rosbag2's field-type pattern (LocalMessageDefinitionSource), kept identical so the text is too.
 _FIELD_TYPE_RE = re.compile(r"(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+")
@@ -22,7 +24,7 @@ _PRIMITIVES = frozenset({"bool", "byte", "char", "float32", "float64", "int8", "
 def _split_type(type_name: str) -> tuple[str, str]:
     m = _TYPE_RE.match(type_name)
     if not m:
-        raise ValueError(f"not a ROS message type name: {type_name!r} (expected 'pkg/msg/Type')")
+        raise ValueError(f"not a ROS message type name: {clip_repr(type_name)} (expected 'pkg/msg/Type')")
     return m.group(1), m.group(2)
 
 
