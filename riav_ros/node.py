@@ -10,6 +10,7 @@ and a clean shutdown on SIGINT/SIGTERM (exit code 0; see riav_ros.stop_signals).
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 import time
 import traceback
@@ -40,6 +41,7 @@ _OUTPUT_TYPES = {"depth": Image, "depth/camera_info": CameraInfo, "points": Poin
 _POSE_TYPES = {"PoseStamped": PoseStamped, "Odometry": Odometry}
 _POSE_TYPE_NAMES = {"PoseStamped": "geometry_msgs/msg/PoseStamped", "Odometry": "nav_msgs/msg/Odometry"}
 _START_UP_ERRORS = (ParamError, ParameterException, FileNotFoundError, ValueError)  # a refused configuration
+_WORKER_STOP_TIMEOUT_S = 2.0  # how long a stop waits for the prediction in progress (its result is unused)
 
 
 def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
@@ -208,27 +210,39 @@ def main(argv: list[str] | None = None, stop: StopSignals | None = None) -> int:
             log.fatal(f"stopped by an unexpected error:\n{traceback.format_exc()}")
             code = 1
     finally:
-        _release(executor, node)
+        worker_stopped = _release(executor, node)
     if code == 0:
         log.info("clean exit")
     elif code == INTERRUPTED_EXIT_CODE:
         log.warning(f"interrupted during start-up ({stop.name}); exiting")
+    if not worker_stopped:
+        # Finalising the interpreter under a running torch operation aborts the process (std::terminate in
+        # torch's thread pool), so a prediction still running after the wait ends with the process instead.
+        log.info(f"a prediction was still running after {_WORKER_STOP_TIMEOUT_S:g} s; not waiting for it")
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     return code
 
 
-def _release(executor: SingleThreadedExecutor | None, node: DepthNode | None) -> None:
+def _release(executor: SingleThreadedExecutor | None, node: DepthNode | None) -> bool:
     """Executor, inference worker, node and rclpy, in that order; each step runs even if one before failed.
 
     Failures here come from a context that a signal has already shut down, so they are not reported.
+    Returns False when the inference worker was still inside a prediction at the end of the wait.
     """
+    worker_stopped = True
     if executor is not None:
         with contextlib.suppress(Exception):
             executor.shutdown(timeout_sec=1.0)
     if node is not None:
         with contextlib.suppress(Exception):
+            worker_stopped = node.pipeline.stop_worker(timeout=_WORKER_STOP_TIMEOUT_S)
+        with contextlib.suppress(Exception):
             node.destroy_node()
     with contextlib.suppress(Exception):
         rclpy.try_shutdown()
+    return worker_stopped
 
 
 if __name__ == "__main__":

@@ -451,15 +451,21 @@ class DepthPipeline:
         self._worker = threading.Thread(target=self._worker_loop, name="riav-inference", daemon=True)
         self._worker.start()
 
-    def stop_worker(self, timeout: float = 10.0) -> None:
-        """Stop the worker after its current prediction; the queued job, if any, is discarded."""
+    def stop_worker(self, timeout: float = 10.0) -> bool:
+        """Stop the worker after its current prediction; the queued job, if any, is discarded.
+
+        Returns False when a prediction was still running after ``timeout`` seconds (the thread is a
+        daemon; its result is discarded when it ends).
+        """
         if self._worker is None:
-            return
+            return True
         with self._slot_cond:
             self._stopping = True
             self._slot_cond.notify_all()
         self._worker.join(timeout)
+        stopped = not self._worker.is_alive()
         self._worker = None
+        return stopped
 
     def _worker_loop(self) -> None:
         while True:

@@ -114,11 +114,11 @@ NAMESPACE = "/riav_faults"
 class NodeProcess:
     """riav-depth-node (tiny checkpoint, 96x64, 2 GRU iterations) in its own session; output read by a thread."""
 
-    def __init__(self, checkpoint: Path, name: str) -> None:
+    def __init__(self, checkpoint: Path, name: str, *extra: str) -> None:
         cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
                "-p", f"checkpoint:={checkpoint}", "-p", "inference_width:=96", "-p", "inference_height:=64",
                "-p", "gru_iters:=2", "-p", "n_measurement_frames:=1", "-p", "diagnostics_period:=0.05",
-               "-r", f"__ns:={NAMESPACE}", "-r", f"__node:={name}"]
+               "-r", f"__ns:={NAMESPACE}", "-r", f"__node:={name}", *extra]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      start_new_session=True, env=os.environ.copy(), cwd=REPO)
         self.lines: list[str] = []
@@ -160,11 +160,13 @@ class NodeProcess:
 
 
 class PosedStream:
-    """camera_info, pose and image of a SyntheticStream at ``rate_hz`` on the node's topics, from a thread."""
+    """camera_info, pose and image of a SyntheticStream at ``rate_hz`` on the node's topics, from a thread,
+    and a subscriber on depth."""
 
     def __init__(self, stream, rate_hz: float = 30.0) -> None:
         from geometry_msgs.msg import PoseStamped
         from rclpy.context import Context
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import CameraInfo, Image
 
         self.context = Context()
@@ -173,6 +175,10 @@ class PosedStream:
         self._pubs = (self.node.create_publisher(CameraInfo, f"{NAMESPACE}/camera_info", 10),
                       self.node.create_publisher(PoseStamped, f"{NAMESPACE}/pose", 10),
                       self.node.create_publisher(Image, f"{NAMESPACE}/image", 10))
+        # A depth subscriber makes the node run the model (it computes only outputs someone subscribes to);
+        # nothing spins it: keep-last history, so the node's reliable publisher never waits for it.
+        self.node.create_subscription(Image, f"{NAMESPACE}/depth", lambda msg: None,
+                                      QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
         self._stream, self._period = stream, 1.0 / rate_hz
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -198,7 +204,7 @@ class PosedStream:
 
 @pytest.fixture
 def posed_stream(synthetic_stream):
-    stream = PosedStream(synthetic_stream(dt=1 / 30, step=0.04))  # a keyframe (prediction) every 3rd frame
+    stream = PosedStream(synthetic_stream(dt=1 / 30, step=0.02))  # a keyframe (prediction) every 5th frame
     yield stream
     stream.close()
 
@@ -262,3 +268,19 @@ def test_a_signal_during_start_up_exits_0_or_130_with_a_message(tiny_checkpoint)
             f"{signal.Signals(sig).name} after {fraction} of {start_up_s:.1f} s: exit {code}\n{node.output}"
         outcomes.append(code)
     assert outcomes[0] == 0 and 130 in outcomes  # at least the earliest signal came before ready
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_sigint_during_a_long_prediction_exits_0_promptly(tiny_checkpoint, posed_stream):
+    """640x480 and 64 GRU iterations: each prediction takes many seconds, so the signal lands inside one."""
+    node = NodeProcess(tiny_checkpoint, "long_prediction", "-p", "inference_width:=640",
+                       "-p", "inference_height:=480", "-p", "gru_iters:=64")
+    assert node.wait_for(lambda: _ready(node)), node.output
+    time.sleep(3.0)  # the stream has reached the node and the worker is inside the first prediction
+    signalled = time.monotonic()
+    code = node.signal_and_wait(signal.SIGINT, timeout=60.0)
+    assert code == 0 and "clean exit" in node.output and "terminate" not in node.output, \
+        f"exit {code} after {time.monotonic() - signalled:.1f} s\n{node.output}"
+    assert "a prediction was still running" in node.output, node.output
