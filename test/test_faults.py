@@ -106,6 +106,38 @@ def test_executor_survives_a_warning_then_a_camera_info_with_too_few_coefficient
     assert "plumb_bob" in capfd.readouterr().err
 
 
+
+def test_executor_survives_a_preprocess_error_after_a_warning(tiny_checkpoint, tiny_model, synthetic_stream,
+                                                             single_torch_thread, capfd):
+    """OpenCV cannot remap images 32,767 px or wider: a distorted 33,000 x 2 frame fails in preparation."""
+    import numpy as np
+
+    from riav_ros import conversions as cv
+
+    outputs: list = []
+    pipeline = _pipeline(tiny_checkpoint, tiny_model, outputs)
+    stream = synthetic_stream()
+    unknown = stream.image(0)
+    unknown.encoding = "yuv422"
+    pipeline.on_image(unknown)  # WARN
+    for i in range(2):
+        wide = cv.numpy_to_image(np.zeros((2, 33_000, 3), np.uint8), "rgb8")
+        wide.header = stream.image(i).header
+        info = stream.camera_info(i, d=(-0.2, 0.05, 0.001, 0.0, 0.0), width=33_000)
+        info.height = 2
+        pipeline.on_camera_info(info)
+        pipeline.on_pose(stream.pose(i))
+        pipeline.on_image(wide)  # ERROR: the remap fails
+    for i in range(2, 4):
+        pipeline.on_camera_info(stream.camera_info(i))
+        pipeline.on_pose(stream.pose(i))
+        pipeline.on_image(stream.image(i))
+        pipeline.process_pending()
+    snap = pipeline.stats.snapshot()
+    assert snap.drops == {"unknown_encoding": 1, "preprocess_error": 2} and snap.predictions == 1
+    assert [msg.header.stamp for key, msg in outputs if key == "depth"] == [stream.image(3).header.stamp]
+    assert "could not prepare frame" in capfd.readouterr().err
+
 # -- SIGINT / SIGTERM of the console-script node --------------------------------------------------------
 
 NAMESPACE = "/riav_faults"
