@@ -9,8 +9,9 @@ in front of a textured wall 2 m away (--speed m/s, so a keyframe every keyframe_
 Every --sample-period seconds it records the node's resident memory (/proc/<pid>/status VmRSS), and from
 the latest /diagnostics the predictions, the drops by reason and the end-to-end (image received -> depth
 published) latency median and p95. It subscribes to depth and points (the node computes only outputs
-someone subscribes to) and counts the depth images it receives. At the end it sends SIGINT and records the exit code and how long the
-exit took. It prints a table, a summary, and writes every sample to a CSV file (refused if it exists).
+someone subscribes to) and counts the depth images it receives. At the end it sends SIGINT and records
+the exit code and how long the exit took. It prints a table and a summary, and writes every sample to a
+CSV file (refused if it exists).
 """
 from __future__ import annotations
 

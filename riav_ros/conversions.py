@@ -200,6 +200,7 @@ def depth_to_image(values: np.ndarray, header: Header) -> Image:
 # plumb_bob k1 k2 t1 t2 k3; rational_polynomial adds k4 k5 k6; equidistant is OpenCV's fisheye k1..k4).
 DISTORTION_COEFFICIENTS = {"plumb_bob": 5, "rational_polynomial": 8, "equidistant": 4, "fisheye": 4}
 
+
 @dataclass(frozen=True)
 class CameraModel:
     """Intrinsics of one camera_info: K in pixels, distortion model name and coefficients, image size."""

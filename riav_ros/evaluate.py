@@ -45,7 +45,8 @@ _IMAGE_BUFFER = 16  # the reference image is needed only until its prediction, w
 def ground_truth_metres(msg: Image) -> np.ndarray:
     """32FC1 metres or 16UC1 millimetres -> float32 metres, invalid pixels NaN."""
     if msg.encoding not in GT_ENCODINGS:
-        raise ConversionError("gt_encoding", f"ground truth must be 32FC1 (m) or 16UC1 (mm), not {clip_repr(msg.encoding)}")
+        raise ConversionError("gt_encoding",
+                              f"ground truth must be 32FC1 (m) or 16UC1 (mm), not {clip_repr(msg.encoding)}")
     raw = image_to_numpy(msg)
     depth = raw.astype(np.float32) * np.float32(0.001) if msg.encoding == "16UC1" else raw.astype(np.float32)
     return np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(np.nan))

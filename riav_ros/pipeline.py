@@ -384,8 +384,8 @@ class DepthPipeline:
             if not Undistorter.supports(frame.camera):
                 self.stats.drop("unsupported_distortion")
                 self._log.warning("unsupported_distortion",
-                                  f"camera_info distortion model {clip_repr(frame.camera.distortion_model)} has non-zero "
-                                  f"coefficients and is not supported (use plumb_bob, rational_polynomial "
+                                  f"camera_info distortion model {clip_repr(frame.camera.distortion_model)} has "
+                                  f"non-zero coefficients and is not supported (use plumb_bob, rational_polynomial "
                                   f"or equidistant, or rectified images): frame dropped")
                 continue
             keyframe = Keyframe(frame.header, frame.stamp, frame.cam_to_world, frame.receipt_time, frame)
