@@ -18,9 +18,11 @@ from builtin_interfaces.msg import Time
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
+from riav_core.text import clip_repr
+
 __all__ = [
     "ConversionError", "ImageError", "CameraInfoError", "PoseError",
-    "IMAGE_ENCODINGS", "COLOR_ENCODINGS", "CameraModel",
+    "IMAGE_ENCODINGS", "COLOR_ENCODINGS", "DISTORTION_COEFFICIENTS", "CameraModel",
     "stamp_to_seconds", "seconds_to_stamp", "copy_header",
     "image_to_numpy", "image_to_rgb8", "numpy_to_image", "depth_to_image",
     "camera_info_to_camera", "make_camera_info", "scale_intrinsics",
@@ -103,7 +105,7 @@ def image_to_numpy(msg: Image) -> np.ndarray:
     copied once. Raises ImageError for unknown encodings and for step/size inconsistencies.
     """
     if msg.encoding not in IMAGE_ENCODINGS:
-        raise ImageError("unknown_encoding", f"encoding {msg.encoding!r} is not supported")
+        raise ImageError("unknown_encoding", f"encoding {clip_repr(msg.encoding)} is not supported")
     dtype, channels = IMAGE_ENCODINGS[msg.encoding]
     height, width, step = int(msg.height), int(msg.width), int(msg.step)
     row_bytes = width * channels * dtype.itemsize
@@ -131,7 +133,7 @@ def image_to_rgb8(msg: Image) -> np.ndarray:
     across frames stays consistent; a per-frame normalisation would not).
     """
     if msg.encoding not in COLOR_ENCODINGS:
-        raise ImageError("unknown_encoding", f"encoding {msg.encoding!r} is not a colour/mono image encoding")
+        raise ImageError("unknown_encoding", f"encoding {clip_repr(msg.encoding)} is not a colour/mono image encoding")
     pixels = image_to_numpy(msg)
     enc = msg.encoding
     if enc == "rgb8":
@@ -161,7 +163,7 @@ def numpy_to_image(
     payload: both exist so tests can produce the unusual-but-legal messages real drivers send.
     """
     if encoding not in IMAGE_ENCODINGS:
-        raise ImageError("unknown_encoding", f"encoding {encoding!r} is not supported")
+        raise ImageError("unknown_encoding", f"encoding {clip_repr(encoding)} is not supported")
     dtype, channels = IMAGE_ENCODINGS[encoding]
     pixels = np.asarray(array_hw)
     expected_ndim = 3 if channels > 1 else 2
@@ -194,6 +196,11 @@ def depth_to_image(values: np.ndarray, header: Header) -> Image:
 
 # ------------------------------------------------------------------------------------------ cameras
 
+# Number of D coefficients of each distortion model the node can undistort (sensor_msgs/CameraInfo:
+# plumb_bob k1 k2 t1 t2 k3; rational_polynomial adds k4 k5 k6; equidistant is OpenCV's fisheye k1..k4).
+DISTORTION_COEFFICIENTS = {"plumb_bob": 5, "rational_polynomial": 8, "equidistant": 4, "fisheye": 4}
+
+
 @dataclass(frozen=True)
 class CameraModel:
     """Intrinsics of one camera_info: K in pixels, distortion model name and coefficients, image size."""
@@ -212,7 +219,7 @@ class CameraModel:
 
 
 def camera_info_to_camera(msg: CameraInfo, rectified: bool = False) -> CameraModel:
-    """CameraInfo -> CameraModel, rejecting intrinsics a pinhole projection cannot use.
+    """CameraInfo -> CameraModel, rejecting intrinsics a pinhole projection cannot use and D of the wrong length.
 
     ``rectified``: the image is already rectified (image_rect), so its intrinsics are P[0:3, 0:3] and there
     is nothing to undistort (D is dropped), as image_pipeline treats a rectified stream.
@@ -231,6 +238,10 @@ def camera_info_to_camera(msg: CameraInfo, rectified: bool = False) -> CameraMod
         raise CameraInfoError("camera_info_invalid", f"focal lengths must be > 0 (fx={K[0, 0]}, fy={K[1, 1]})")
     if not np.allclose(K[2], (0.0, 0.0, 1.0)):
         raise CameraInfoError("camera_info_invalid", f"last row of K is {K[2].tolist()}, expected [0, 0, 1]")
+    expected = DISTORTION_COEFFICIENTS.get(str(msg.distortion_model))
+    if D.size and expected is not None and D.size != expected:  # empty D: no distortion, in any model
+        raise CameraInfoError("camera_info_invalid", f"{msg.distortion_model} has {expected} D coefficients, "
+                              f"got {D.size}")
     return CameraModel(K=K, distortion_model=str(msg.distortion_model), D=D, width=int(msg.width),
                        height=int(msg.height), frame_id=str(msg.header.frame_id))
 

@@ -36,6 +36,7 @@ from sensor_msgs.msg import Image
 
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsAccumulator, MetricsConfig
 from riav_core.evaluation.preview import render_preview
+from riav_core.text import clip_repr
 from riav_ros.bag.output_safety import prepare_output_dir, write_atomically
 from riav_ros.conversions import ConversionError, image_to_numpy
 from riav_ros.image_codec import any_image_to_rgb8, compressed_depth_to_metres, is_compressed
@@ -56,7 +57,8 @@ def ground_truth_metres(msg: Image | Any) -> np.ndarray:
     if is_compressed(msg):
         return compressed_depth_to_metres(msg)
     if msg.encoding not in GT_ENCODINGS:
-        raise ConversionError("gt_encoding", f"ground truth must be 32FC1 (m) or 16UC1 (mm), not {msg.encoding!r}")
+        raise ConversionError("gt_encoding",
+                              f"ground truth must be 32FC1 (m) or 16UC1 (mm), not {clip_repr(msg.encoding)}")
     raw = image_to_numpy(msg)
     depth = raw.astype(np.float32) * np.float32(0.001) if msg.encoding == "16UC1" else raw.astype(np.float32)
     return np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(np.nan))

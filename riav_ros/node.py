@@ -2,15 +2,18 @@
 
 This module only translates between ROS and the pipeline: parameters (declared from NodeParams, changes
 validated through it), QoS, subscriptions, publishers, the inference worker thread, the diagnostics timer
-and a clean shutdown on SIGINT/SIGTERM (exit code 0).
+and a clean shutdown on SIGINT/SIGTERM (exit code 0; see riav_ros.stop_signals).
 
     riav-depth-node --ros-args --params-file config/riav_node.yaml -p gru_iters:=8 \\
         -r image:=/camera/color/image_raw -r camera_info:=/camera/color/camera_info -r pose:=/slam/camera_pose
 """
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
 import time
+import traceback
 from typing import Any
 
 import rclpy
@@ -30,6 +33,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from riav_ros.diagnostics import DiagnosticsBuilder
 from riav_ros.params import OUTPUT_KEYS, OUTPUT_TOPICS, NodeParams, ParamError, ParamSpec
 from riav_ros.pipeline import DepthPipeline
+from riav_ros.stop_signals import INTERRUPTED_EXIT_CODE, StopSignals
 
 __all__ = ["DepthNode", "main", "NODE_NAME"]
 
@@ -40,6 +44,10 @@ _POSE_TYPES = {"PoseStamped": PoseStamped, "Odometry": Odometry}
 # as image_pipeline nodes take them (read-only, start-up only).
 QOS_OVERRIDES = QoSOverridingOptions([QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH, QoSPolicyKind.RELIABILITY,
                                       QoSPolicyKind.DURABILITY])
+_POSE_TYPE_NAMES = {"PoseStamped": "geometry_msgs/msg/PoseStamped", "Odometry": "nav_msgs/msg/Odometry"}
+# A refused configuration; RuntimeError is rclpy's refusal of a qos_overrides value (reliability:=often).
+_START_UP_ERRORS = (ParamError, ParameterException, FileNotFoundError, ValueError, RuntimeError)
+_WORKER_STOP_TIMEOUT_S = 2.0  # how long a stop waits for the prediction in progress (its result is unused)
 
 
 def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
@@ -107,17 +115,22 @@ class DepthNode(Node):
             subscribe(Image, "image", self._on_image)
         subscribe(CameraInfo, "camera_info", self.pipeline.on_camera_info)
         subscribe(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose)
+        self._pose_topic = self.resolve_topic_name("pose")
+        self._pose_type_warning = ""
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_timer(params.diagnostics_period, self._publish_diagnostics)
         self.pipeline.start_worker()
-        info = self.pipeline.model_info
         if not getattr(self.pipeline.model, "has_confidence", False):
             self.get_logger().info("the model has no confidence head: 'confidence' is never published")
+
+    def log_ready(self) -> None:
+        """The start-up summary; main logs it once a signal would exit 0 (start-up is over)."""
+        info = self.pipeline.model_info
         self.get_logger().info(
             f"ready: model {info['model_variant']} on {info['device']} at {info['inference_size']}, "
-            f"image={self.image_topic} ({params.image_transport}) pose={self.resolve_topic_name('pose')} "
-            f"({params.pose_msg_type}) depth={self.resolve_topic_name(OUTPUT_TOPICS['depth'])}")
+            f"image={self.image_topic} ({self.pipeline.params.image_transport}) pose={self._pose_topic} "
+            f"({self.pipeline.params.pose_msg_type}) depth={self.resolve_topic_name(OUTPUT_TOPICS['depth'])}")
 
     # -- callbacks (executor thread) -----------------------------------------------------------------
 
@@ -143,43 +156,111 @@ class DepthNode(Node):
         return SetParametersResult(successful=True)
 
     def _publish_diagnostics(self) -> None:
+        warning = self._check_pose_publishers()
         array = self._diagnostics.build(
             self.pipeline.stats.snapshot(), stamp=self.get_clock().now().to_msg(),
             model_info=self.pipeline.model_info, stale_timeout=self.pipeline.params.stale_input_timeout,
-            uptime_s=time.monotonic() - self._started)
+            uptime_s=time.monotonic() - self._started, input_warnings=[warning] if warning else [])
         self._diagnostics_pub.publish(array)
+
+    def _check_pose_publishers(self) -> str:
+        """A warning when the pose topic has publishers of another type than ``pose_msg_type``, else "".
+
+        Their messages never reach the subscription, so without this the only symptom is a stale pose.
+        Logged when the set of publishers changes, reported in every /diagnostics message.
+        """
+        expected_name = self.pipeline.params.pose_msg_type
+        expected = _POSE_TYPE_NAMES[expected_name]
+        others = sorted({info.topic_type for info in self.get_publishers_info_by_topic(self._pose_topic)}
+                        - {expected})
+        warning = ""
+        if others:
+            hint = next((f"; set pose_msg_type:={name}" for name, type_name in _POSE_TYPE_NAMES.items()
+                         if type_name in others), "")
+            warning = (f"{self._pose_topic} has publishers of {', '.join(others)}, but pose_msg_type is "
+                       f"{expected_name} ({expected}): their poses are not received{hint}")
+        if warning != self._pose_type_warning:
+            if warning:
+                self.get_logger().warning(warning)
+            else:
+                self.get_logger().info(f"{self._pose_topic}: every publisher is {expected} again")
+            self._pose_type_warning = warning
+        return warning
 
     def destroy_node(self) -> None:
         self.pipeline.stop_worker()
         super().destroy_node()
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the node: ``[--ros-args ...]``; 0 on SIGINT/SIGTERM (riav-depth-node enters via riav_ros.node_cli)."""
-    rclpy.init(args=sys.argv if argv is None else argv)
+def main(argv: list[str] | None = None, stop: StopSignals | None = None) -> int:
+    """Console-script body: 0 on SIGINT/SIGTERM once ready, 130 before, 2 for a refused configuration.
+
+    An exception raised after a signal shut the context down (a publisher, the executor's wait set or the
+    diagnostics timer finding the context invalid) is part of that shutdown, not a failure.
+    """
+    stop = stop or StopSignals.install()
+    log = rclpy.logging.get_logger(NODE_NAME)
+    context = rclpy.get_default_context()
     node: DepthNode | None = None
     executor: SingleThreadedExecutor | None = None
+    initialised = ready = False
     code = 0
     try:
-        node = DepthNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ParamError, ParameterException, FileNotFoundError, ValueError, RuntimeError) as err:
-        # RuntimeError: rclpy's refusal of a qos_overrides value (e.g. reliability:=sometimes)
-        rclpy.logging.get_logger(NODE_NAME).fatal(f"cannot start: {err}")
-        code = 2
+        try:
+            rclpy.init(args=sys.argv if argv is None else argv, context=context)
+            initialised = True
+            node = DepthNode()
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            ready = True
+            node.log_ready()
+            executor.spin()  # returns (or raises) once a signal has shut the context down
+        finally:
+            stop.disarm()  # clean-up below is bounded and runs to the end whatever else arrives
+    except (KeyboardInterrupt, Exception) as err:
+        if stop.received is not None or isinstance(err, (KeyboardInterrupt, ExternalShutdownException)) \
+                or (initialised and not context.ok()):
+            code = 0 if ready else INTERRUPTED_EXIT_CODE
+        elif not ready and isinstance(err, _START_UP_ERRORS):
+            log.fatal(f"cannot start: {err}")
+            code = 2
+        else:
+            log.fatal(f"stopped by an unexpected error:\n{traceback.format_exc()}")
+            code = 1
     finally:
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        worker_stopped = _release(executor, node)
     if code == 0:
-        rclpy.logging.get_logger(NODE_NAME).info("clean exit")
+        log.info("clean exit")
+    elif code == INTERRUPTED_EXIT_CODE:
+        log.warning(f"interrupted during start-up ({stop.name}); exiting")
+    if not worker_stopped:
+        # Finalising the interpreter under a running torch operation aborts the process (std::terminate in
+        # torch's thread pool), so a prediction still running after the wait ends with the process instead.
+        log.info(f"a prediction was still running after {_WORKER_STOP_TIMEOUT_S:g} s; not waiting for it")
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     return code
+
+
+def _release(executor: SingleThreadedExecutor | None, node: DepthNode | None) -> bool:
+    """Executor, inference worker, node and rclpy, in that order; each step runs even if one before failed.
+
+    Failures here come from a context that a signal has already shut down, so they are not reported.
+    Returns False when the inference worker was still inside a prediction at the end of the wait.
+    """
+    worker_stopped = True
+    if executor is not None:
+        with contextlib.suppress(Exception):
+            executor.shutdown(timeout_sec=1.0)
+    if node is not None:
+        with contextlib.suppress(Exception):
+            worker_stopped = node.pipeline.stop_worker(timeout=_WORKER_STOP_TIMEOUT_S)
+        with contextlib.suppress(Exception):
+            node.destroy_node()
+    with contextlib.suppress(Exception):
+        rclpy.try_shutdown()
+    return worker_stopped
 
 
 if __name__ == "__main__":

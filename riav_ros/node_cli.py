@@ -52,10 +52,10 @@ def usage() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``riav-depth-node [--help] [--ros-args ...]``: the help text, or riav_ros.node.main."""
+    """``riav-depth-node [--help] [--ros-args ...]``: the help text, or the node (signal handlers first)."""
     argv = list(sys.argv if argv is None else argv)
     if wants_help(argv):
         print(usage())
         return 0
-    from riav_ros.node import main as node_main  # torch, rclpy and the model only when the node runs
-    return node_main(argv)
+    from riav_ros.stop_signals import node_entry_point  # torch, rclpy and the model only when the node runs
+    return node_entry_point(argv)

@@ -53,6 +53,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from riav_core.checkpoint import CheckpointError
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
+from riav_core.text import clip_repr
 from riav_ros.bag import BagError, BagReader, BagWriter
 from riav_ros.bag.output_safety import (UnsafeOutputError, bag_files, check_bag_output, check_output_dir,
                                         refuse_existing, refuse_overlap)
@@ -91,7 +92,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     for item in items:
         name, sep, text = item.partition(":=")
         if not sep or not name:
-            raise ParamError(f"-p expects name:=value, got {item!r}")
+            raise ParamError(f"-p expects name:=value, got {clip_repr(item)}")
         out[name.strip()] = yaml.safe_load(text) if text.strip() else ""
     return out
 
