@@ -157,7 +157,7 @@ def soak(args, writer: csv.DictWriter, out) -> dict:
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
     received = collections.Counter()  # a consumer on depth and points, or the node computes nothing
     reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
-    node.create_subscription(Image, "depth", lambda msg: received.update(["depth"]), reliable)
+    node.create_subscription(Image, "depth/image", lambda msg: received.update(["depth"]), reliable)
     node.create_subscription(PointCloud2, "points", lambda msg: received.update(["points"]), reliable)
     publisher = Publisher(node, WallStream(args.rate, args.speed))
     samples: list[dict] = []

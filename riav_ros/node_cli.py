@@ -55,7 +55,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``riav-depth-node [--help] [--ros-args ...]``: the help text, or the node (signal handlers first)."""
     argv = list(sys.argv if argv is None else argv)
     if wants_help(argv):
-        print(usage())
+        try:
+            print(usage(), flush=True)
+        except BrokenPipeError:  # `riav-depth-node --help | head`: the reader has what it wanted
+            sys.stdout = None  # nothing left to flush at exit
         return 0
     from riav_ros.stop_signals import node_entry_point  # torch, rclpy and the model only when the node runs
     return node_entry_point(argv)

@@ -209,7 +209,7 @@ class PosedStream:
                       self.node.create_publisher(Image, f"{NAMESPACE}/image", 10))
         # A depth subscriber makes the node run the model (it computes only outputs someone subscribes to);
         # nothing spins it: keep-last history, so the node's reliable publisher never waits for it.
-        self.node.create_subscription(Image, f"{NAMESPACE}/depth", lambda msg: None,
+        self.node.create_subscription(Image, f"{NAMESPACE}/depth/image", lambda msg: None,
                                       QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
         self._stream, self._period = stream, 1.0 / rate_hz
         self._stop = threading.Event()
