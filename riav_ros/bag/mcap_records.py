@@ -1,147 +1,152 @@
-"""MCAP records (spec: https://mcap.dev/spec), parsed with bounds checks so damage is detected, not fatal.
+"""MCAP records read with the ``mcap`` library's record classes, bounded so damage raises _Corrupt, not worse.
 
-The byte-level layer under BagReader: opcodes, a bounds-checked buffer, schema/channel records, chunk
-headers and chunk decompression (also of a chunk cut short).
+The layer under BagReader's salvage. The record classes (``mcap.records``), their ``read`` methods and
+the chunk decompression with CRC check (``mcap.stream_reader.get_chunk_data_stream``) are the library's.
+What the library lacks, and damaged files need, is here: reading one record at any offset of a mapped file
+without running past its end, testing whether a chunk header is plausible (to resynchronise after
+garbage), and decompressing a chunk that the end of the file cut short.
 """
 from __future__ import annotations
 
-import struct
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable, Container, NamedTuple
 
-try:
-    import zstandard
-except ImportError:  # pragma: no cover - mcap depends on it
-    zstandard = None
-try:
-    import lz4.frame as lz4_frame
-except ImportError:  # pragma: no cover - mcap depends on it
-    lz4_frame = None
+import lz4.frame
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile
+from mcap.opcode import Opcode
+from mcap.reader import FOOTER_SIZE
+from mcap.records import Channel, Chunk, Footer, McapRecord, Message, MessageIndex, Metadata, Schema
+from mcap.stream_reader import get_chunk_data_stream
 
 MAGIC = b"\x89MCAP0\r\n"
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_STATISTICS, OP_METADATA = 0x07, 0x08, 0x0B, 0x0C
-OP_METADATA_INDEX, OP_DATA_END = 0x0D, 0x0F
-_FOOTER_LEN = 9 + 20
-_DATA_END_HEADER = bytes([OP_DATA_END]) + struct.pack("<Q", 4)
+DATA_END_HEADER = bytes([Opcode.DATA_END]) + (4).to_bytes(8, "little")  # opcode and length of DataEnd
+CHUNK_HEADER_MAX = 9 + 8 * 3 + 4 + 4 + 8 + 8  # opcode/length, fields, longest compression name
 _CHUNK_COMPRESSIONS = ("", "lz4", "zstd")
-_CHUNK_HEADER_MAX = 9 + 8 * 3 + 4 + 4 + 8 + 8  # opcode/length, fields, longest compression name
+__all__ = ["MAGIC", "DATA_END_HEADER", "CHUNK_HEADER_MAX", "FOOTER_SIZE", "ChunkHeader", "Corrupt",
+           "chunk_header", "chunk_records", "is_opcode", "read_record"]
 
 
-class _Corrupt(Exception):
+class Corrupt(Exception):
     """A record does not parse within its bounds."""
 
 
-class _Buf:
-    """Little-endian reads over ``data[pos:end]`` that raise _Corrupt instead of reading past ``end``."""
+class _Window:
+    """``read(n)`` over ``data[pos:end]`` (an mmap or bytes), copying only what is read."""
 
     __slots__ = ("data", "pos", "end")
 
     def __init__(self, data: Any, pos: int, end: int) -> None:
         self.data, self.pos, self.end = data, pos, end
 
-    def _take(self, fmt: str, n: int) -> Any:
-        if self.pos + n > self.end:
-            raise _Corrupt("record shorter than its fields")
-        (v,) = struct.unpack_from(fmt, self.data, self.pos)
-        self.pos += n
-        return v
-
-    def u16(self) -> int:
-        return self._take("<H", 2)
-
-    def u32(self) -> int:
-        return self._take("<I", 4)
-
-    def u64(self) -> int:
-        return self._take("<Q", 8)
-
-    def raw(self, n: int) -> bytes:
-        if n < 0 or self.pos + n > self.end:
-            raise _Corrupt("field longer than its record")
-        b = bytes(self.data[self.pos:self.pos + n])
-        self.pos += n
-        return b
-
-    def string(self) -> str:
-        try:
-            return self.raw(self.u32()).decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise _Corrupt("string is not UTF-8") from exc
-
-    def str_map(self) -> dict[str, str]:
-        stop = self.pos + self.u32()
-        if stop > self.end:
-            raise _Corrupt("map longer than its record")
-        out = {}
-        while self.pos < stop:
-            k = self.string()
-            out[k] = self.string()
+    def read(self, n: int) -> bytes:
+        stop = self.end if n < 0 else min(self.end, self.pos + n)
+        out = bytes(self.data[self.pos:stop])
+        self.pos += len(out)
         return out
 
 
-@dataclass
-class _Schema:
-    id: int
-    name: str
-    encoding: str
-    data: bytes
+class _BoundedStream(ReadDataStream):
+    """The library's record stream, except that a read past the record's end raises Corrupt."""
+
+    def read(self, length: int) -> bytes:
+        try:
+            data = super().read(length)
+        except EndOfFile:
+            data = b""
+        if len(data) != length:
+            raise Corrupt("record shorter than its fields")
+        return data
 
 
-@dataclass
-class _Channel:
-    id: int
-    schema_id: int
-    topic: str
-    encoding: str
-    metadata: dict[str, str]
+def _stream(data: Any, pos: int, end: int) -> _BoundedStream:
+    return _BoundedStream(_Window(data, pos, end))  # type: ignore[arg-type]
 
 
-def _parse_schema(b: _Buf) -> _Schema:
-    return _Schema(b.u16(), b.string(), b.string(), b.raw(b.u32()))
+_READERS: dict[int, Callable[[ReadDataStream, int], McapRecord]] = {
+    Opcode.SCHEMA: lambda s, _: Schema.read(s),
+    Opcode.CHANNEL: lambda s, _: Channel.read(s),
+    Opcode.MESSAGE: Message.read,
+    Opcode.METADATA: lambda s, _: Metadata.read(s),
+    Opcode.MESSAGE_INDEX: lambda s, _: MessageIndex.read(s),
+    Opcode.FOOTER: lambda s, _: Footer.read(s),
+}
 
 
-def _parse_channel(b: _Buf) -> _Channel:
-    return _Channel(b.u16(), b.u16(), b.string(), b.string(), b.str_map())
-
-
-def _is_opcode(op: int) -> bool:
+def is_opcode(op: int) -> bool:
     return 0x01 <= op <= 0x0F or op >= 0x80  # spec opcodes, and the private range
 
 
-def _chunk_header(mm: Any, pos: int, size: int) -> tuple[int, int, int, int, str, int, int] | None:
-    """(start, end, usize, crc, compression, records_pos, records_len) of a plausible chunk at pos."""
+def read_record(data: Any, pos: int, limit: int,
+                decode: Container[int] = _READERS) -> tuple[int, McapRecord | None, int]:
+    """(opcode, record, end offset) of the record at ``pos``, which must end by ``limit``.
+
+    Only opcodes in ``decode`` are parsed; other records are skipped by their length (record None).
+    Corrupt if the record does not fit or its fields do not parse within its length."""
+    if limit - pos < 9:
+        raise Corrupt("record header cut short")
+    op = data[pos]
+    length = int.from_bytes(data[pos + 1:pos + 9], "little")
+    end = pos + 9 + length
+    if end > limit:
+        raise Corrupt("record longer than what holds it")
+    reader = _READERS.get(op) if op in decode else None
+    if reader is None:
+        return op, None, end
     try:
-        b = _Buf(mm, pos, size)
-        if b.raw(1)[0] != OP_CHUNK:
+        return op, reader(_stream(data, pos + 9, end), length), end
+    except UnicodeDecodeError as exc:
+        raise Corrupt("string is not UTF-8") from exc
+
+
+class ChunkHeader(NamedTuple):
+    start: int               # message start/end time (ns)
+    end: int
+    uncompressed_size: int
+    uncompressed_crc: int
+    compression: str
+    records_pos: int         # where the compressed records start in the file, and their length
+    records_len: int
+
+    def chunk(self, records: bytes) -> Chunk:
+        """The library's Chunk record for these compressed records."""
+        return Chunk(compression=self.compression, data=records, message_end_time=self.end,
+                     message_start_time=self.start, uncompressed_crc=self.uncompressed_crc,
+                     uncompressed_size=self.uncompressed_size)
+
+
+def chunk_header(data: Any, pos: int, size: int) -> ChunkHeader | None:
+    """The header of a plausible chunk at ``pos`` (fields in the order of ``Chunk.read``), else None.
+
+    Reads the header only, not the records, so probing every 0x06 byte of a damaged region stays cheap."""
+    try:
+        s = _stream(data, pos, size)
+        if s.read1() != Opcode.CHUNK:
             return None
-        length = b.u64()
-        start, end, usize, crc = b.u64(), b.u64(), b.u64(), b.u32()
-        clen = b.u32()
+        length = s.read8()
+        start, end, usize, crc = s.read8(), s.read8(), s.read8(), s.read4()
+        clen = s.read4()
         if clen > 8:
             return None
-        comp = b.raw(clen).decode("ascii")
-        rlen = b.u64()
-    except (_Corrupt, UnicodeDecodeError):
+        comp = s.read(clen).decode("ascii")
+        rlen = s.read8()
+    except (Corrupt, UnicodeDecodeError):
         return None
     if comp not in _CHUNK_COMPRESSIONS or start > end or length != 8 * 3 + 4 + 4 + clen + 8 + rlen:
         return None
-    return start, end, usize, crc, comp, b.pos, rlen
+    return ChunkHeader(start, end, usize, crc, comp, pos + s.count, rlen)
 
 
-def _decompress(comp: str, data: bytes, usize: int, partial: bool) -> bytes:
-    if comp == "":
-        return data
-    if comp == "zstd":
-        if zstandard is None:
-            raise _Corrupt("zstd chunk, but the zstandard module is missing")
-        if partial:
-            return zstandard.ZstdDecompressor().decompressobj().decompress(data)
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
-    if comp == "lz4":
-        if lz4_frame is None:
-            raise _Corrupt("lz4 chunk, but the lz4 module is missing")
-        if partial:
-            return lz4_frame.LZ4FrameDecompressor().decompress(data)
-        return lz4_frame.decompress(data)
-    raise _Corrupt(f"unknown chunk compression {comp!r}")
+def chunk_records(hdr: ChunkHeader, records: bytes, partial: bool) -> bytes:
+    """The uncompressed records of a chunk: the library's decompression and CRC check for a whole one;
+    for one cut short (``partial``), as much as a streaming decompressor gets out of what is there."""
+    if not partial:
+        stream, n = get_chunk_data_stream(hdr.chunk(records), validate_crc=True)
+        if n != hdr.uncompressed_size:
+            raise Corrupt("size mismatch")
+        return stream.read(n)
+    if hdr.compression == "zstd":
+        return zstandard.ZstdDecompressor().decompressobj().decompress(records)
+    if hdr.compression == "lz4":
+        return lz4.frame.LZ4FrameDecompressor().decompress(records)
+    return records

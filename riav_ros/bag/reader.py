@@ -7,7 +7,6 @@ import logging
 import mmap
 import os
 import re
-import struct
 import zlib
 from collections import Counter
 from dataclasses import dataclass, field
@@ -17,10 +16,13 @@ from typing import Any, Iterable, Iterator, NamedTuple
 import yaml
 from rclpy.serialization import deserialize_message
 
-from .mcap_records import (_CHUNK_HEADER_MAX, _DATA_END_HEADER, _FOOTER_LEN, MAGIC, OP_CHANNEL, OP_CHUNK,
-                           OP_CHUNK_INDEX, OP_DATA_END, OP_FOOTER, OP_MESSAGE, OP_MESSAGE_INDEX, OP_METADATA,
-                           OP_METADATA_INDEX, OP_SCHEMA, OP_STATISTICS, _Buf, _Channel, _chunk_header,
-                           _Corrupt, _decompress, _is_opcode, _parse_channel, _parse_schema, _Schema)
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.reader import make_reader
+from mcap.records import Channel, Footer, McapRecord, Message, MessageIndex, Metadata, Schema
+
+from .mcap_records import (CHUNK_HEADER_MAX, DATA_END_HEADER, FOOTER_SIZE, MAGIC, Corrupt, chunk_header,
+                           chunk_records, is_opcode, read_record)
 from .dynamic_types import SchemaDecoders
 from .qos import _parse_qos
 from .schema import message_class
@@ -45,34 +47,43 @@ class _File:
     path: Path
     mm: Any
     size: int
-    schemas: dict[int, _Schema] = field(default_factory=dict)
-    channels: dict[int, _Channel] = field(default_factory=dict)
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
     segments: list[_Segment] = field(default_factory=list)
     counts: dict[int, int] | None = None             # per channel, from Statistics
     time_range: tuple[int, int] | None = None
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     indexed: bool = False
 
-    def take_definition(self, op: int, b: _Buf) -> bool:
+    def take_definition(self, record: McapRecord | None) -> bool:
         """Register a Schema or Channel record (first definition of an id wins); False for other records.
 
         Both places that meet these records — the top-level scan and the chunk contents — go through here."""
-        if op == OP_SCHEMA:
-            schema = _parse_schema(b)
-            self.schemas.setdefault(schema.id, schema)
-        elif op == OP_CHANNEL:
-            channel = _parse_channel(b)
-            self.channels.setdefault(channel.id, channel)
+        if isinstance(record, Schema):
+            self.schemas.setdefault(record.id, record)
+        elif isinstance(record, Channel):
+            self.channels.setdefault(record.id, record)
         else:
             return False
         return True
 
 
-class _StaleIndex(_Corrupt):
+_SCANNED = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA)  # what a linear scan decodes
+
+
+def _record_or_none(data: Any, pos: int, limit: int) -> McapRecord | None:
+    """The record at ``pos`` (None for a record BagReader skips, or a damaged one)."""
+    try:
+        return read_record(data, pos, limit)[1]
+    except Corrupt:
+        return None
+
+
+class _StaleIndex(Corrupt):
     """The summary parsed (and passed its CRC), but its index does not match the data section."""
 
 
-def _salvage_file(f: _File, exc: _Corrupt) -> tuple[_File, list[_Segment]]:
+def _salvage_file(f: _File, exc: Corrupt) -> tuple[_File, list[_Segment]]:
     """A fresh _File for a linear scan, and the chunks the summary indexed (none unless only the index failed).
 
     When only the index failed, the fresh file keeps the summary's schemas and channels. Why: the writer
@@ -90,11 +101,16 @@ def _salvage_file(f: _File, exc: _Corrupt) -> tuple[_File, list[_Segment]]:
 def _has_message_index(f: _File, seg: _Segment) -> bool:
     """True if a message index record of one of the chunk's channels is where the summary says it is."""
     for off in seg.index_offsets:
-        if off + 11 <= f.size and f.mm[off] == OP_MESSAGE_INDEX:
-            (cid,) = struct.unpack_from("<H", f.mm, off + 9)
-            if seg.channels is None or cid in seg.channels:
-                return True
+        index = _message_index(f, off)
+        if index is not None and (seg.channels is None or index.channel_id in seg.channels):
+            return True
     return False
+
+
+def _message_index(f: _File, offset: int) -> MessageIndex | None:
+    """The MessageIndex record at ``offset``, None if there is none (or it is damaged)."""
+    record = _record_or_none(f.mm, offset, f.size)
+    return record if isinstance(record, MessageIndex) else None
 
 
 class RawMessage(NamedTuple):
@@ -221,7 +237,7 @@ class BagReader:
         try:
             self._read_summary(f)
             f.indexed = True
-        except _Corrupt as exc:
+        except Corrupt as exc:
             f, indexed = _salvage_file(f, exc)
             if str(exc) != "unchunked":
                 kept = " (schemas and channels from its summary)" if f.schemas or f.channels else ""
@@ -236,71 +252,50 @@ class BagReader:
         return f
 
     def _read_summary(self, f: _File) -> None:
-        """Load schemas, channels, chunk index, Statistics and metadata from the summary; _Corrupt if unusable."""
+        """Load schemas, channels, chunk index, Statistics and metadata from the summary; Corrupt if unusable.
+
+        The library reads the summary (``get_summary``). Checked here, because it does not check them:
+        the closing magic, the footer's bounds, the summary CRC, and that the indexes point at records."""
         mm, size = f.mm, f.size
-        if size < len(MAGIC) * 2 + _FOOTER_LEN or mm[size - len(MAGIC):] != MAGIC:
-            raise _Corrupt("no closing magic (file not finished or cut short)")
-        fp = size - len(MAGIC) - _FOOTER_LEN
-        b = _Buf(mm, fp, size - len(MAGIC))
-        if b.raw(1)[0] != OP_FOOTER or b.u64() != 20:
-            raise _Corrupt("no footer record")
-        summary_start, _, summary_crc = b.u64(), b.u64(), b.u32()
-        if summary_start == 0:
-            raise _Corrupt("no summary section")
-        if not len(MAGIC) <= summary_start <= fp:
-            raise _Corrupt("footer points outside the file")
-        if summary_crc and zlib.crc32(mm[summary_start:fp + 1 + 8 + 16]) != summary_crc:
-            raise _Corrupt("summary CRC mismatch")
-        pos, stats, chunk_indexes, meta_offsets = summary_start, None, [], []
-        while pos < fp:
-            r = _Buf(mm, pos, fp)
-            op, length = r.raw(1)[0], r.u64()
-            r.end = r.pos + length
-            if r.end > fp:
-                raise _Corrupt("summary record runs past the footer")
-            if op == OP_SCHEMA:
-                s = _parse_schema(r)
-                f.schemas[s.id] = s
-            elif op == OP_CHANNEL:
-                c = _parse_channel(r)
-                f.channels[c.id] = c
-            elif op == OP_CHUNK_INDEX:
-                start, end, offset, clen = r.u64(), r.u64(), r.u64(), r.u64()
-                stop, idx = r.pos + r.u32(), {}
-                while r.pos < stop:
-                    cid = r.u16()
-                    idx[cid] = r.u64()
-                chunk_indexes.append((start, end, offset, clen, idx))
-            elif op == OP_STATISTICS:
-                count = r.u64()
-                r.u16(), r.u32(), r.u32(), r.u32(), r.u32()  # schema/channel/attachment/metadata/chunk counts
-                t0, t1 = r.u64(), r.u64()
-                stop, counts = r.pos + r.u32(), {}
-                while r.pos < stop:
-                    cid = r.u16()
-                    counts[cid] = r.u64()
-                stats = (count, t0, t1, counts)
-            elif op == OP_METADATA_INDEX:
-                meta_offsets.append(r.u64())
-            pos = r.end
-        if stats is not None and stats[0] > 0 and not chunk_indexes:
-            raise _Corrupt("unchunked")  # messages outside chunks: only a scan finds them
-        f.segments = [_Segment(offset, start, end, True, frozenset(idx), tuple(idx.values()))
-                      for start, end, offset, _, idx in chunk_indexes]
-        for _, _, offset, clen, _ in chunk_indexes:
-            if (_chunk_header(mm, offset, size) is None or offset + clen > size
-                    or struct.unpack_from("<Q", mm, offset + 1)[0] != clen - 9):
-                raise _StaleIndex(f"the chunk index points at no chunk (byte {offset})")
-        for offset in meta_offsets:
-            r = _Buf(mm, offset, fp)
-            if r.raw(1)[0] != OP_METADATA:
+        if size < len(MAGIC) * 2 + FOOTER_SIZE or mm[size - len(MAGIC):] != MAGIC:
+            raise Corrupt("no closing magic (file not finished or cut short)")
+        fp = size - len(MAGIC) - FOOTER_SIZE
+        footer = _record_or_none(mm, fp, size - len(MAGIC))
+        if not isinstance(footer, Footer):
+            raise Corrupt("no footer record")
+        if footer.summary_start == 0:
+            raise Corrupt("no summary section")
+        if not len(MAGIC) <= footer.summary_start <= fp:
+            raise Corrupt("footer points outside the file")
+        if footer.summary_crc and zlib.crc32(mm[footer.summary_start:fp + 1 + 8 + 16]) != footer.summary_crc:
+            raise Corrupt("summary CRC mismatch")
+        try:
+            with open(f.path, "rb") as fh:
+                summary = make_reader(fh).get_summary()
+        except Exception as exc:  # noqa: BLE001 - a damaged summary raises whatever its parse meets
+            raise Corrupt(f"unreadable summary ({type(exc).__name__})") from exc
+        if summary is None:
+            raise Corrupt("no summary section")
+        f.schemas, f.channels = dict(summary.schemas), dict(summary.channels)
+        stats = summary.statistics
+        if stats is not None and stats.message_count > 0 and not summary.chunk_indexes:
+            raise Corrupt("unchunked")  # messages outside chunks: only a scan finds them
+        f.segments = [_Segment(ci.chunk_start_offset, ci.message_start_time, ci.message_end_time, True,
+                               frozenset(ci.message_index_offsets), tuple(ci.message_index_offsets.values()))
+                      for ci in summary.chunk_indexes]
+        for ci in summary.chunk_indexes:
+            hdr = chunk_header(mm, ci.chunk_start_offset, size)
+            chunk_end = ci.chunk_start_offset + ci.chunk_length
+            if hdr is None or chunk_end > size or hdr.records_pos + hdr.records_len != chunk_end:
+                raise _StaleIndex(f"the chunk index points at no chunk (byte {ci.chunk_start_offset})")
+        for mi in summary.metadata_indexes:
+            record = _record_or_none(mm, mi.offset, fp)
+            if not isinstance(record, Metadata):
                 raise _StaleIndex("the metadata index points at no metadata record")
-            length = r.u64()
-            r.end = min(fp, r.pos + length)
-            name = r.string()
-            f.metadata[name] = r.str_map()
+            f.metadata[record.name] = record.metadata
         if stats is not None:
-            f.counts, f.time_range = stats[3], (stats[1], stats[2])
+            f.counts = dict(stats.channel_message_counts)
+            f.time_range = (stats.message_start_time, stats.message_end_time)
 
     def _scan_linear(self, f: _File) -> None:
         """Walk the data section by record headers, resynchronising on the next chunk after garbage."""
@@ -311,30 +306,30 @@ class BagReader:
                               f"{f.path}: the file ends inside a record header at byte {pos}")
                 return
             op = mm[pos]
-            (length,) = struct.unpack_from("<Q", mm, pos + 1)
+            length = int.from_bytes(mm[pos + 1:pos + 9], "little")
             end = pos + 9 + length
-            if op == OP_CHUNK:
-                hdr = _chunk_header(mm, pos, size)
+            if op == Opcode.CHUNK:
+                hdr = chunk_header(mm, pos, size)
                 if hdr is not None:
-                    f.segments.append(_Segment(pos, hdr[0], hdr[1], True))
+                    f.segments.append(_Segment(pos, hdr.start, hdr.end, True))
                     if end >= size:
                         return  # the last chunk (if cut short, it is salvaged when loaded)
                     pos = end
                     continue
-                if size - pos < _CHUNK_HEADER_MAX and length < (1 << 40):
+                if size - pos < CHUNK_HEADER_MAX and length < (1 << 40):
                     self._problem(self._open_skipped, "truncated_record",
                                   f"{f.path}: the file ends inside a chunk header at byte {pos}")
                     return
                 # else: not a chunk after all (damaged header or garbage) -> resynchronise below
-            elif _is_opcode(op) and end <= size:
+            elif is_opcode(op) and end <= size:
                 try:
-                    if self._scan_record(f, op, pos, end):
+                    if self._scan_record(f, pos, end):
                         return  # DataEnd or Footer: what follows is the summary we could not use
                     pos = end
                     continue
-                except _Corrupt:
+                except Corrupt:
                     pass
-            elif _is_opcode(op) and length < (1 << 40):
+            elif is_opcode(op) and length < (1 << 40):
                 self._problem(self._open_skipped, "truncated_record",
                               f"{f.path}: the file ends inside a record at byte {pos} (cut short)")
                 return
@@ -358,30 +353,26 @@ class BagReader:
                                  self._open_skipped)
 
     @staticmethod
-    def _scan_record(f: _File, op: int, pos: int, end: int) -> bool:
+    def _scan_record(f: _File, pos: int, end: int) -> bool:
         """Take what a record outside chunks offers; True at the end of the data section."""
-        b = _Buf(f.mm, pos + 9, end)
-        if f.take_definition(op, b):
+        op, record, _ = read_record(f.mm, pos, end, decode=_SCANNED)
+        if f.take_definition(record):
             return False
-        if op == OP_MESSAGE:
-            b.u16(), b.u32()
-            t = b.u64()
-            b.u64()
-            f.segments.append(_Segment(pos, t, t, False))
-        elif op == OP_METADATA:
-            name = b.string()
-            f.metadata[name] = b.str_map()
-        return op in (OP_DATA_END, OP_FOOTER)
+        if isinstance(record, Message):
+            f.segments.append(_Segment(pos, record.log_time, record.log_time, False))
+        elif isinstance(record, Metadata):
+            f.metadata[record.name] = record.metadata
+        return op in (Opcode.DATA_END, Opcode.FOOTER)
 
     @staticmethod
     def _resync(mm: Any, pos: int, size: int) -> int | None:
         """Offset of the next plausible chunk header, else of the DataEnd record, else None."""
         p = pos
         while (p := mm.find(b"\x06", p)) >= 0:
-            if _chunk_header(mm, p, size) is not None:
+            if chunk_header(mm, p, size) is not None:
                 return p
             p += 1
-        data_end = mm.find(_DATA_END_HEADER, pos)
+        data_end = mm.find(DATA_END_HEADER, pos)
         return data_end if data_end >= 0 else None
 
     # -- loading ---------------------------------------------------------------------------------
@@ -391,51 +382,39 @@ class BagReader:
         mm, size = f.mm, f.size
         where = f"{f.path}: chunk at byte {seg.offset}"
         if not seg.is_chunk:
-            try:
-                (length,) = struct.unpack_from("<Q", mm, seg.offset + 1)
-                b = _Buf(mm, seg.offset + 9, seg.offset + 9 + length)
-                cid, _, t, pt = b.u16(), b.u32(), b.u64(), b.u64()
-                yield cid, t, pt, b.raw(b.end - b.pos)
-            except _Corrupt:
+            record = _record_or_none(mm, seg.offset, size)
+            if isinstance(record, Message):
+                yield record.channel_id, record.log_time, record.publish_time, record.data
+            else:
                 self._problem(skipped, "corrupt_chunk", f"{f.path}: the message record at byte {seg.offset} is corrupt")
             return
-        hdr = _chunk_header(mm, seg.offset, size)
+        hdr = chunk_header(mm, seg.offset, size)
         if hdr is None:
             self._drop_chunk(f, seg, f"{where} is corrupt (damaged header)", skipped)
             return
-        _, _, usize, crc, comp, rpos, rlen = hdr
-        truncated = rpos + rlen > size
+        truncated = hdr.records_pos + hdr.records_len > size
         try:
-            data = _decompress(comp, mm[rpos:min(size, rpos + rlen)], usize, truncated)
-        except Exception as exc:  # noqa: BLE001 - zstd/lz4 raise their own error types
+            data = chunk_records(hdr, mm[hdr.records_pos:min(size, hdr.records_pos + hdr.records_len)], truncated)
+        except Exception as exc:  # noqa: BLE001 - zstd/lz4 and the CRC check raise their own error types
             if truncated:
                 self._problem(skipped, "truncated_chunk", f"{where} is cut short by the end of the file and "
                               f"its readable part does not decompress ({exc})")
             else:
-                self._drop_chunk(f, seg, f"{where} is corrupt (does not decompress: {exc})", skipped)
-            return
-        if not truncated and (len(data) != usize or (crc and zlib.crc32(data) != crc)):
-            self._drop_chunk(f, seg, f"{where} is corrupt (CRC or size mismatch)", skipped)
+                self._drop_chunk(f, seg, f"{where} is corrupt (CRC, size or decompression: {exc})", skipped)
             return
         if truncated:
             self._problem(skipped, "truncated_chunk",
                           f"{where} is cut short by the end of the file; reading its complete messages")
         pos, n = 0, len(data)
-        while n - pos >= 9:
-            op = data[pos]
-            (length,) = struct.unpack_from("<Q", data, pos + 1)
-            end = pos + 9 + length
-            if end > n:
-                break
-            b = _Buf(data, pos + 9, end)
+        while pos < n:
             try:
-                if op == OP_MESSAGE:
-                    cid, _, t, pt = b.u16(), b.u32(), b.u64(), b.u64()
-                    yield cid, t, pt, data[b.pos:end]
-                else:
-                    f.take_definition(op, b)
-            except _Corrupt:
+                _, record, end = read_record(data, pos, n)
+            except Corrupt:
                 break
+            if isinstance(record, Message):
+                yield record.channel_id, record.log_time, record.publish_time, record.data
+            else:
+                f.take_definition(record)
             pos = end
         if pos < n and not truncated:
             self._problem(skipped, "corrupt_chunk", f"{where} is corrupt (malformed records after byte {pos})")
@@ -443,13 +422,8 @@ class BagReader:
     def _drop_chunk(self, f: _File, seg: _Segment, detail: str, skipped: Counter[str]) -> None:
         lost = 0
         for off in seg.index_offsets:  # the chunk's message index records sit after it, outside it
-            try:
-                b = _Buf(f.mm, off, f.size)
-                if b.raw(1)[0] == OP_MESSAGE_INDEX:
-                    b.u64(), b.u16()
-                    lost += b.u32() // 16
-            except _Corrupt:
-                pass
+            index = _message_index(f, off)
+            lost += len(index.records) if index is not None else 0
         self._problem(skipped, "corrupt_chunk", detail + (f"; {lost} messages lost" if lost else "; skipped"))
         if lost:
             skipped["lost_messages"] += lost
@@ -465,9 +439,9 @@ class BagReader:
         if schema is None:
             self._problem(skipped, "unknown_schema", f"{f.path}: {ch.topic} has no schema; message skipped")
             return None
-        if ch.encoding != "cdr":
+        if ch.message_encoding != "cdr":
             self._problem(skipped, "unsupported_encoding",
-                          f"{f.path}: {ch.topic} is {ch.encoding!r}, not cdr; message skipped")
+                          f"{f.path}: {ch.topic} is {ch.message_encoding!r}, not cdr; message skipped")
             return None
         return ch.topic, schema.name
 
@@ -570,7 +544,7 @@ class BagReader:
                     out[ch.topic] = TopicInfo(
                         ch.topic, schema.name if schema else "", counts[fi, cid] + (prev.count if prev else 0),
                         prev.qos if prev else _parse_qos(ch.metadata.get("offered_qos_profiles", "")),
-                        ch.metadata.get("topic_type_hash", ""), ch.encoding)
+                        ch.metadata.get("topic_type_hash", ""), ch.message_encoding)
             self._topics = out
         return self._topics
 
