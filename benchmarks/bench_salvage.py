@@ -2,7 +2,9 @@
 
 Writes a small demo bag (several chunks), damages copies of it in seeded ways (cut at several offsets,
 flipped bytes, zeroed blocks) and counts the messages each reader delivers. A library reader that raises
-part-way is shown as ``N!`` (N messages delivered before the exception).
+part-way is shown as ``N!`` (N messages delivered before the exception). BagReader checks every chunk's
+CRC and drops a chunk that fails it; the library readers check none unless ``validate_crcs=True``, so
+their counts for flipped bytes include messages delivered with the damaged bytes in them.
 
     python benchmarks/bench_salvage.py [--frames 60] [--seed 0] [--bag BAG.mcap]
 
@@ -71,10 +73,10 @@ def ours(path: Path) -> str:
         return "0!"
 
 
-def mcap_seeking(path: Path) -> str:
+def mcap_seeking(path: Path, validate_crcs: bool = False) -> str:
     with open(path, "rb") as fh:
         try:
-            reader = make_reader(fh)
+            reader = make_reader(fh, validate_crcs=validate_crcs)
         except Exception:  # noqa: BLE001
             return "0!"
         return _count(reader.iter_messages)
@@ -94,8 +96,9 @@ def mcap_ros2(path: Path) -> str:
         return _count(reader.iter_decoded_messages)
 
 
-READERS = {"BagReader": ours, "mcap make_reader": mcap_seeking, "mcap StreamReader": mcap_stream,
-           "mcap_ros2 decoded": mcap_ros2}
+READERS = {"BagReader": ours, "mcap make_reader": mcap_seeking,
+           "mcap make_reader, CRCs checked": lambda path: mcap_seeking(path, validate_crcs=True),
+           "mcap StreamReader": mcap_stream, "mcap_ros2 decoded": mcap_ros2}
 
 
 def main(argv: list[str] | None = None) -> int:
