@@ -2,8 +2,8 @@
 
 ``--overwrite`` never deletes the input or other recordings; a replay killed with SIGKILL keeps every
 prediction it had made; metrics and previews are never written through existing files or links; a bag
-whose first chunk is damaged is salvaged with its summary's definitions, and one of which nothing can be
-read is an error. Expected counts come from the mcap library reading the undamaged original.
+whose first chunk is damaged is salvaged with its summary's definitions (also when the summary fails its
+CRC), and one of which nothing can be read is an error. Expected counts come from the mcap library reading the undamaged original.
 """
 from __future__ import annotations
 
@@ -261,6 +261,22 @@ def test_a_damaged_first_chunk_is_salvaged_with_the_schemas_and_channels_of_the_
     predictions = int(re.search(r"predictions (\d+)", text).group(1))
     with BagReader(out) as reader:
         assert reader.topics["/depth/image"].count == predictions > 0
+
+
+def test_a_summary_failing_its_crc_still_defines_the_channels_of_a_damaged_first_chunk(demo_bag, tmp_path):
+    data = bytearray(demo_bag.read_bytes())
+    data[HEADER_END:HEADER_END + 4096] = bytes(4096)  # the first chunk, which holds every definition
+    data[-8 - 4] ^= 0xFF  # the footer's summary CRC (just before the closing magic): the summary is distrusted
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    intact = sum((counts for offset, _, counts in _chunks(demo_bag)[1:]), Counter())
+    assert intact.total() > 0
+
+    with BagReader(damaged) as reader:
+        assert Counter(m.topic for m in reader.messages()) == intact
+        assert not reader.used_index and "summary CRC mismatch" in reader.problems[0]
+        assert reader.skipped["garbage_bytes"] > 0 and reader.skipped["unknown_channel"] == 0
+        assert {t: info.count for t, info in reader.topics.items() if info.count} == dict(intact)
 
 
 def test_a_bag_of_which_nothing_can_be_read_is_an_error(demo_bag, tmp_path, tiny_checkpoint, capsys):

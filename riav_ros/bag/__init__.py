@@ -38,7 +38,8 @@ Damaged bags never raise out of iteration: a missing or inconsistent summary/ind
 cut short, bytes shifted) switches to a linear scan of the data section, corrupt chunks (CRC, decompression)
 are dropped, garbage is skipped up to the next valid chunk, a chunk cut by the end of the file is salvaged up
 to its last complete message, and messages of unknown channels/types or that fail to deserialize are
-dropped. Each case is counted in ``reader.skipped`` (keys below), described in ``reader.problems`` and
+dropped. A summary that parses but fails its CRC is not used as an index; its channel definitions are used
+only for channels that nothing in the data section defines (a damaged first chunk). Each case is counted in ``reader.skipped`` (keys below), described in ``reader.problems`` and
 logged as a warning on the ``riav_ros.bag`` logger.
 
 ``skipped`` keys: ``corrupt_chunk``, ``truncated_chunk`` (salvaged up to the cut), ``lost_messages`` (in

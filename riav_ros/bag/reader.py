@@ -54,6 +54,9 @@ class _File:
     time_range: tuple[int, int] | None = None
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     indexed: bool = False
+    # definitions of a summary that failed its CRC: used only for channels the data section does not define
+    unverified_schemas: dict[int, Schema] = field(default_factory=dict)
+    unverified_channels: dict[int, Channel] = field(default_factory=dict)
 
     def take_definition(self, record: McapRecord | None) -> bool:
         """Register a Schema or Channel record (first definition of an id wins); False for other records.
@@ -65,6 +68,17 @@ class _File:
             self.channels.setdefault(record.id, record)
         else:
             return False
+        return True
+
+    def adopt_unverified(self, cid: int) -> bool:
+        """Take channel ``cid`` (and its schema) from the damaged summary if nothing else defines it."""
+        channel = self.unverified_channels.get(cid)
+        if cid in self.channels or channel is None:
+            return False
+        self.channels[cid] = channel
+        schema = self.unverified_schemas.get(channel.schema_id)
+        if schema is not None:
+            self.schemas.setdefault(schema.id, schema)
         return True
 
 
@@ -83,6 +97,14 @@ class _StaleIndex(Corrupt):
     """The summary parsed (and passed its CRC), but its index does not match the data section."""
 
 
+class _DamagedSummary(Corrupt):
+    """The summary parsed but failed its CRC: its definitions are a last resort, its index is not used."""
+
+    def __init__(self, schemas: dict[int, Schema], channels: dict[int, Channel]) -> None:
+        super().__init__("summary CRC mismatch")
+        self.schemas, self.channels = schemas, channels
+
+
 def _salvage_file(f: _File, exc: Corrupt) -> tuple[_File, list[_Segment]]:
     """A fresh _File for a linear scan, and the chunks the summary indexed (none unless only the index failed).
 
@@ -92,6 +114,8 @@ def _salvage_file(f: _File, exc: Corrupt) -> tuple[_File, list[_Segment]]:
     unknown channel.
     """
     salvaged = _File(f.path, f.mm, f.size)
+    if isinstance(exc, _DamagedSummary):
+        salvaged.unverified_schemas, salvaged.unverified_channels = exc.schemas, exc.channels
     if not isinstance(exc, _StaleIndex):
         return salvaged, []
     salvaged.schemas, salvaged.channels = dict(f.schemas), dict(f.channels)
@@ -240,7 +264,8 @@ class BagReader:
         except Corrupt as exc:
             f, indexed = _salvage_file(f, exc)
             if str(exc) != "unchunked":
-                kept = " (schemas and channels from its summary)" if f.schemas or f.channels else ""
+                kept = (" (schemas and channels from its summary)" if f.schemas or f.channels else
+                        " (its definitions kept for channels nothing else defines)" if f.unverified_channels else "")
                 self._problem(None, "no_summary", f"{path}: {exc}; reading it with a linear scan{kept}")
             self._scan_linear(f)
             self._count_unfound_chunks(f, indexed)
@@ -267,15 +292,16 @@ class BagReader:
             raise Corrupt("no summary section")
         if not len(MAGIC) <= footer.summary_start <= fp:
             raise Corrupt("footer points outside the file")
-        if footer.summary_crc and zlib.crc32(mm[footer.summary_start:fp + 1 + 8 + 16]) != footer.summary_crc:
-            raise Corrupt("summary CRC mismatch")
+        crc_ok = not footer.summary_crc or zlib.crc32(mm[footer.summary_start:fp + 1 + 8 + 16]) == footer.summary_crc
         try:
             with open(f.path, "rb") as fh:
                 summary = make_reader(fh).get_summary()
         except Exception as exc:  # noqa: BLE001 - a damaged summary raises whatever its parse meets
-            raise Corrupt(f"unreadable summary ({type(exc).__name__})") from exc
+            raise Corrupt(f"unreadable summary ({type(exc).__name__})" if crc_ok else "summary CRC mismatch") from exc
         if summary is None:
             raise Corrupt("no summary section")
+        if not crc_ok:
+            raise _DamagedSummary(dict(summary.schemas), dict(summary.channels))
         f.schemas, f.channels = dict(summary.schemas), dict(summary.channels)
         stats = summary.statistics
         if stats is not None and stats.message_count > 0 and not summary.chunk_indexes:
@@ -430,7 +456,13 @@ class BagReader:
 
     # -- iteration -------------------------------------------------------------------------------
 
+    def _adopt_unverified(self, f: _File, cid: int) -> None:
+        if f.adopt_unverified(cid):
+            self._problem(None, "unverified_definition", f"{f.path}: channel {cid} ({f.channels[cid].topic}) is "
+                          "defined only by the summary that failed its CRC; using that definition")
+
     def _resolve(self, f: _File, cid: int, skipped: Counter[str]) -> tuple[str, str] | None:
+        self._adopt_unverified(f, cid)
         ch = f.channels.get(cid)
         if ch is None:
             self._problem(skipped, "unknown_channel", f"{f.path}: a message on unknown channel {cid} skipped")
@@ -536,6 +568,8 @@ class BagReader:
                     for s in f.segments:
                         for cid, *_ in self._load(f, s, scratch):
                             counts[fi, cid] += 1
+                for fi, cid in counts:
+                    self._adopt_unverified(self._files[fi], cid)
             out: dict[str, TopicInfo] = {}
             for fi, f in enumerate(self._files):
                 for cid, ch in f.channels.items():
