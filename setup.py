@@ -30,7 +30,8 @@ setup(
         "torch>=2.2",
         "numpy",
         "opencv-python-headless",
-        "mcap>=1.1",
+        "mcap>=1.5",  # Writer.flush (close the open chunk) is new in 1.5
+        "zstandard", "lz4",     # chunks cut short are decompressed by riav_ros.bag.mcap_records directly
         "pyyaml",
         "rosbags>=0.10",        # sqlite3 bags, and message types only a bag defines (riav_ros.bag)
     ],
