@@ -16,7 +16,6 @@ from typing import Any, Iterable, Iterator, NamedTuple
 import yaml
 from rclpy.serialization import deserialize_message
 
-from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Footer, McapRecord, Message, MessageIndex, Metadata, Schema
