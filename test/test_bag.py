@@ -275,6 +275,29 @@ def test_truncated_file_yields_the_readable_prefix(tmp_path: Path, compression: 
                 assert len(got) == len(ref)  # only (part of) the summary is missing
 
 
+def test_a_record_is_read_within_its_own_length() -> None:
+    """A damaged length inside a record raises Corrupt; it never reads on into the record that follows."""
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Channel, Message
+
+    from riav_ros.bag.mcap_records import Corrupt, read_record
+
+    rb = RecordBuilder()
+    Channel(id=3, topic="/a", message_encoding="cdr", metadata={"k": "v"}, schema_id=1).write(rb)
+    Message(channel_id=3, sequence=0, log_time=7, publish_time=7, data=b"\x01\x02").write(rb)
+    data = bytearray(rb.end())
+    channel_len = 9 + 2 + 2 + (4 + 2) + (4 + 3) + 4 + (4 + 1 + 4 + 1)
+    op, channel, end = read_record(bytes(data), 0, len(data))
+    assert (op, end, channel.topic, channel.metadata) == (0x04, channel_len, "/a", {"k": "v"})
+    op, message, end = read_record(bytes(data), channel_len, len(data))
+    assert (op, end, message.log_time, message.data) == (0x05, len(data), 7, b"\x01\x02")
+    struct.pack_into("<I", data, channel_len - 14, 40)  # the metadata map's byte length, now past the record
+    with pytest.raises(Corrupt):
+        read_record(bytes(data), 0, len(data))
+    with pytest.raises(Corrupt):  # a record longer than what holds it
+        read_record(bytes(data), channel_len, len(data) - 1)
+
+
 @pytest.mark.parametrize("how", ["overwrite", "insert"])
 def test_garbage_in_the_middle_skips_only_the_damage(tmp_path: Path, how: str, caplog) -> None:
     src = tmp_path / "full.mcap"
