@@ -14,11 +14,10 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, NamedTuple
 
 import yaml
-from rclpy.serialization import deserialize_message
-
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Footer, McapRecord, Message, MessageIndex, Metadata, Schema
+from rclpy.serialization import deserialize_message
 
 from .mcap_records import (CHUNK_HEADER_MAX, DATA_END_HEADER, FOOTER_SIZE, MAGIC, Corrupt, chunk_header,
                            chunk_records, is_opcode, read_record)
