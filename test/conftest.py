@@ -14,7 +14,15 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT"
 os.environ["ROS_DOMAIN_ID"] = os.environ.get("TEST_ROS_DOMAIN_ID") or str(10 + os.getpid() % 90)
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 
+import uuid  # noqa: E402
+
 import pytest  # noqa: E402
+
+
+def unique_namespace(prefix: str) -> str:
+    """A ROS namespace no other test run uses: two runs that share a domain never see each other's topics."""
+    return f"/{prefix}_{uuid.uuid4().hex[:10]}"
+
 
 GOLDEN_DIR = Path(os.environ.get("RIAV_GOLDEN_DIR", REPO_ROOT.parent / "shared" / "reference" / "golden"))
 
