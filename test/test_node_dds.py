@@ -29,25 +29,27 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from riav_ros import conversions as cv
 
+from conftest import unique_namespace
+
 pytestmark = pytest.mark.ros
 
 REPO = Path(__file__).resolve().parents[1]
 CONSOLE_SCRIPT = Path(sys.executable).parent / "riav-depth-node"
-NAMESPACE = "/riav_test"
+NAMESPACE = unique_namespace("riav_test")  # the module's shared node; no other run sharing the domain uses it
 NODE = "depth_under_test"
-FQN = f"{NAMESPACE}/{NODE}"
 _stream_bases = itertools.count(1000.0, 100.0)  # every test jumps the clock: the node starts it afresh
 
 
 class NodeProcess:
     """The console script in its own session; output is collected by a thread so the pipe never fills."""
 
-    def __init__(self, checkpoint: Path, *extra: str) -> None:
+    def __init__(self, checkpoint: Path, *extra: str, namespace: str = NAMESPACE) -> None:
+        self.namespace = namespace
         cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
                "-p", f"checkpoint:={checkpoint}", "-p", "inference_width:=96", "-p", "inference_height:=64",
                "-p", "gru_iters:=2", "-p", "n_measurement_frames:=1", "-p", "diagnostics_period:=0.2",
                "-p", "stale_input_timeout:=1.0",
-               "-r", f"__ns:={NAMESPACE}", "-r", f"__node:={NODE}", "-r", "image:=camera/image_raw", *extra]
+               "-r", f"__ns:={namespace}", "-r", f"__node:={NODE}", "-r", "image:=camera/image_raw", *extra]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      start_new_session=True, env=os.environ.copy(), cwd=REPO)
         self.lines: list[str] = []
@@ -79,24 +81,25 @@ class Tester:
 
     __test__ = False  # a helper, not a test class
 
-    def __init__(self, ctx: Context) -> None:
+    def __init__(self, ctx: Context, namespace: str = NAMESPACE) -> None:
+        self.namespace, self.fqn = namespace, f"{namespace}/{NODE}"
         self.node = rclpy.create_node("riav_dds_tester", context=ctx)
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.node)
         n = self.node
-        self.pub_image = n.create_publisher(Image, f"{NAMESPACE}/camera/image_raw", 10)
-        self.pub_info = n.create_publisher(CameraInfo, f"{NAMESPACE}/camera_info", 10)
-        self.pub_pose = n.create_publisher(PoseStamped, f"{NAMESPACE}/pose", 10)
+        self.pub_image = n.create_publisher(Image, f"{namespace}/camera/image_raw", 10)
+        self.pub_info = n.create_publisher(CameraInfo, f"{namespace}/camera_info", 10)
+        self.pub_pose = n.create_publisher(PoseStamped, f"{namespace}/pose", 10)
         self.received: dict[str, list] = {"depth": [], "depth/camera_info": [], "points": [], "confidence": []}
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         for key, msg_type in (("depth", Image), ("depth/camera_info", CameraInfo), ("points", PointCloud2),
                               ("confidence", Image)):
-            n.create_subscription(msg_type, f"{NAMESPACE}/{key}", self.received[key].append, reliable)
+            n.create_subscription(msg_type, f"{namespace}/{key}", self.received[key].append, reliable)
         self.diagnostics: list[DiagnosticArray] = []
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
-        if any(s.name.startswith(FQN + ":") for s in msg.status):
+        if any(s.name.startswith(self.fqn + ":") for s in msg.status):
             self.diagnostics.append(msg)
 
     def spin_until(self, predicate, timeout: float = 30.0) -> bool:
@@ -111,8 +114,8 @@ class Tester:
     def wait_connected(self, proc: NodeProcess, timeout: float = 60.0) -> None:
         ok = self.spin_until(lambda: proc.proc.poll() is None and all(
             p.get_subscription_count() > 0 for p in (self.pub_image, self.pub_info, self.pub_pose))
-            and self.node.count_publishers(f"{NAMESPACE}/depth") > 0
-            and self.node.count_publishers(f"{NAMESPACE}/points") > 0, timeout)
+            and self.node.count_publishers(f"{self.namespace}/depth") > 0
+            and self.node.count_publishers(f"{self.namespace}/points") > 0, timeout)
         assert ok, f"node did not come up:\n{proc.output}"
         # /diagnostics arriving shows the node -> tester direction works; the extra spin lets the remaining
         # endpoint matches settle (a best-effort message sent before the reader matched is simply lost).
@@ -135,7 +138,7 @@ class Tester:
     def status(self, kind: str) -> DiagnosticStatus | None:
         for array in reversed(self.diagnostics):
             for status in array.status:
-                if status.name == f"{FQN}: {kind}":
+                if status.name == f"{self.fqn}: {kind}":
                     return status
         return None
 
@@ -163,7 +166,7 @@ class Tester:
         return next(m for m in self.received["depth"] if m.header.stamp == stamp)
 
     def set_parameters(self, **values):
-        client = self.node.create_client(SetParameters, f"{FQN}/set_parameters")
+        client = self.node.create_client(SetParameters, f"{self.fqn}/set_parameters")
         assert self.spin_until(client.service_is_ready, 20.0)
         request = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
         future = client.call_async(request)
@@ -184,15 +187,38 @@ def node_process(tiny_checkpoint):
 
 
 @pytest.fixture
-def tester():
+def make_tester():
+    """Tester factory: the shared node's namespace by default, or a fresh node's own."""
     ctx = Context()
     rclpy.init(context=ctx)
-    t = Tester(ctx)
+    made: list[Tester] = []
+
+    def make(namespace: str = NAMESPACE) -> Tester:
+        made.append(Tester(ctx, namespace))
+        return made[-1]
+
     try:
-        yield t
+        yield make
     finally:
-        t.close()
+        for t in made:
+            t.close()
         rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
+def tester(make_tester):
+    return make_tester()
+
+
+@pytest.fixture
+def fresh_node(tiny_checkpoint, make_tester):
+    """A node process of the test's own, in a namespace of its own, and a tester bound to it."""
+    namespace = unique_namespace("riav_fresh")
+    proc = NodeProcess(tiny_checkpoint, namespace=namespace)
+    try:
+        yield proc, make_tester(namespace)
+    finally:
+        proc.stop()
 
 
 @pytest.fixture
@@ -213,7 +239,8 @@ def test_depth_points_and_camera_info_over_dds(node_process, tester, stream):
         assert np.isfinite(values).any() and (values[np.isfinite(values)] > 0).all()
         info = next(m for m in tester.received["depth/camera_info"] if m.header.stamp == image.header.stamp)
         assert info.header.frame_id == "cam_optical" and (info.width, info.height) == (96, 64)
-        np.testing.assert_allclose(info.k.reshape(3, 3), cv.scale_intrinsics(stream.K, (160, 128), (96, 64)))
+        # 160x128 -> 96x64: fx 120 * 0.6, fy 120 * 0.5, cx (79.5 + 0.5) * 0.6 - 0.5, cy (63.5 + 0.5) * 0.5 - 0.5
+        np.testing.assert_allclose(info.k.reshape(3, 3), [[72.0, 0, 47.5], [0, 60.0, 31.5], [0, 0, 1]])
         cloud = next(m for m in tester.received["points"] if m.header.stamp == image.header.stamp)
         assert cloud.header.frame_id == "cam_optical" and (cloud.height, cloud.width) == (64, 96)
         assert [f.name for f in cloud.fields] == ["x", "y", "z", "rgb"] and cloud.point_step == 16
@@ -250,10 +277,12 @@ def test_gru_iters_changed_through_set_parameters_is_used_by_the_next_prediction
     assert back.successful
 
 
-@pytest.mark.timeout(60)
-def test_sigint_exits_with_code_0(node_process):
-    assert node_process.stop(signal.SIGINT) == 0, node_process.output
-    assert "clean exit" in node_process.output
+@pytest.mark.timeout(90)
+def test_sigint_exits_with_code_0(fresh_node):
+    proc, tester = fresh_node  # its own process: the module's shared node stays up for the other tests
+    tester.wait_connected(proc)
+    code = proc.stop(signal.SIGINT)
+    assert code == 0 and "clean exit" in proc.output, proc.output
 
 
 @pytest.mark.timeout(60)
@@ -262,7 +291,7 @@ def test_sigint_exits_with_code_0(node_process):
     (("-p", "checkpoint:=/nonexistent/model.pt"), "checkpoint not found"),
 ])
 def test_invalid_start_up_parameters_exit_2_with_a_reason(tiny_checkpoint, args, message):
-    proc = NodeProcess(tiny_checkpoint, *args)
+    proc = NodeProcess(tiny_checkpoint, *args, namespace=unique_namespace("riav_bad_start"))
     try:
         code = proc.proc.wait(45)
     finally:
@@ -271,46 +300,49 @@ def test_invalid_start_up_parameters_exit_2_with_a_reason(tiny_checkpoint, args,
 
 
 @pytest.mark.timeout(240)
-def test_bad_inputs_are_counted_the_node_survives_and_sigterm_exits_0(tiny_checkpoint, tester, stream):
-    proc = NodeProcess(tiny_checkpoint)  # a fresh node: it must never have seen a camera_info
+def test_bad_inputs_are_counted_the_node_survives_and_sigterm_exits_0(fresh_node, stream):
+    proc, tester = fresh_node  # a fresh node: it must never have seen a camera_info
     try:
         tester.wait_connected(proc)
         # nothing published yet: the stale-input warning appears after stale_input_timeout (1 s)
         assert tester.spin_until(lambda: "stale input" in getattr(tester.status("inputs"), "message", ""), 20.0)
         assert tester.status("inputs").level == DiagnosticStatus.WARN
 
-        expected: dict[str, int] = {}
+        def expect(reason: str, send) -> None:
+            """Resend until the drop is reported: a best-effort message sent once may simply be lost."""
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline:
+                send()
+                if tester.spin_until(lambda: int(tester.value("inference", f"drops {reason}", "0")) >= 1, 1.0):
+                    return
+            raise AssertionError(f"drop {reason!r} not reported; diagnostics: {tester.status('inference')}\n"
+                                 f"{proc.output}")
 
-        def expect(reason: str) -> None:
-            expected[reason] = expected.get(reason, 0) + 1
-            ok = tester.spin_until(lambda: all(
-                int(tester.value("inference", f"drops {r}", "0")) >= n for r, n in expected.items()), 20.0)
-            assert ok, f"drop {reason!r} not reported; diagnostics: {tester.status('inference')}\n{proc.output}"
+        def image_without_camera_info() -> None:  # no camera_info has ever been sent
+            tester.pub_pose.publish(stream.pose(0))
+            tester.spin_for(0.05)
+            tester.pub_image.publish(stream.image(0))
 
-        tester.pub_pose.publish(stream.pose(0))
-        tester.spin_for(0.05)
-        tester.pub_image.publish(stream.image(0))  # no camera_info has ever been sent
-        expect("no_camera_info")
-        bad = stream.image(0)
-        bad.step -= 3
-        tester.pub_image.publish(bad)
-        expect("bad_size")
-        unknown = stream.image(0)
-        unknown.encoding = "yuv422"
-        tester.pub_image.publish(unknown)
-        expect("unknown_encoding")
-        tester.send_frame(stream, 1, info=stream.camera_info(1, width=320))
-        expect("intrinsics_mismatch")
-        nan_pose = stream.pose(1.5)
-        nan_pose.pose.orientation.x = float("nan")
-        tester.pub_pose.publish(nan_pose)
-        expect("pose_not_finite")
-        not_rotation = stream.pose(1.5)
-        not_rotation.pose.orientation.w = 2.5
-        tester.pub_pose.publish(not_rotation)
-        expect("pose_not_rigid")
-        tester.send_frame(stream, 2, info=stream.camera_info(2, d=(0.1, 0.2), model="unknown_model"))
-        expect("unsupported_distortion")
+        def image_with(**fields) -> Image:
+            image = stream.image(0)
+            for name, value in fields.items():
+                setattr(image, name, value)
+            return image
+
+        def pose_with(**orientation) -> PoseStamped:
+            pose = stream.pose(1.5)
+            for name, value in orientation.items():
+                setattr(pose.pose.orientation, name, value)
+            return pose
+
+        expect("no_camera_info", image_without_camera_info)
+        expect("bad_size", lambda: tester.pub_image.publish(image_with(step=stream.image(0).step - 3)))
+        expect("unknown_encoding", lambda: tester.pub_image.publish(image_with(encoding="yuv422")))
+        expect("intrinsics_mismatch", lambda: tester.send_frame(stream, 1, info=stream.camera_info(1, width=320)))
+        expect("pose_not_finite", lambda: tester.pub_pose.publish(pose_with(x=float("nan"))))
+        expect("pose_not_rigid", lambda: tester.pub_pose.publish(pose_with(w=2.5)))
+        expect("unsupported_distortion", lambda: tester.send_frame(
+            stream, 2, info=stream.camera_info(2, d=(0.1, 0.2), model="unknown_model")))
         # the node is still alive and predicts once the inputs are good again
         assert proc.proc.poll() is None, proc.output
         good = stream.__class__(t0=stream.stamp(3))  # frames 3, 4, ... of the same clock, from the wall start

@@ -30,7 +30,7 @@ from riav_ros.evaluate import DepthEvaluator, write_results
 from riav_ros.replay import ReplayTopics, main as replay_main, make_params, replay
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 
-from conftest import stop_process_group
+from conftest import stop_process_group, unique_namespace
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -334,7 +334,7 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
 
     summary, out = first_run
     replayed = {_ns(m): cv.image_to_numpy(m) for m in _by_topic(_messages(out), "/depth")}
-    ns = "/riav_replay_cmp"
+    ns = unique_namespace("riav_replay_cmp")
     env = dict(os.environ, OMP_NUM_THREADS="1")  # the replay above ran on one torch thread too
     cmd = [str(BIN / "riav-depth-node"), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
            "-p", f"checkpoint:={tiny_checkpoint}", "-p", "inference_width:=96", "-p", "inference_height:=64",
