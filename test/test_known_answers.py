@@ -223,9 +223,9 @@ def test_undistortion_puts_points_distorted_by_opencv_back_where_the_pinhole_see
         rec.feed(T0 + 0.1 * i, image, camera_info(K, width, height, d, model), pose_stamped(0.12 * i))
     (cloud,) = rec.of("points")
     undistorted = cloud_xyz_rgb(cloud)[1][..., 0]  # the cloud's colours: the undistorted camera image
-    for (u, v), expected in zip(grid, grid):
+    for u, v in grid:  # measured: within 0.05 px of the pinhole position; D with the wrong sign misses by > 8 px
         got = _centroid(undistorted, u, v)
-        assert math.dist(got, expected) < 0.35, (expected, got)
+        assert math.dist(got, (u, v)) < 0.35, ((u, v), got)
 
 
 # ----------------------------------------------------------------------------------------------- poses
@@ -354,3 +354,36 @@ def test_replay_of_a_distorted_resized_demo_bag_with_the_packaged_weights_is_acc
     assert ev.overall["abs_rel"] < ABS_REL_BOUND, ev.overall
     assert ev.overall["a1"] > A1_BOUND, ev.overall
     assert max(float(np.nanmax(c)) for c in confidence) > CONFIDENCE_BOUND
+
+
+# ----------------------------------------------------------------------------------------------- bags
+
+def test_bag_times_window_and_metadata_are_the_ones_written(tmp_path):
+    """Publish times, the [start, end) window and rosbag2's start/duration, read back by independent readers."""
+    import yaml
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    from riav_ros.bag import BagReader, BagWriter
+
+    start = 1_700_000_000_000_000_000
+    log_times = [start, start + 500_000_000, start + 1_500_000_000]
+    with BagWriter(tmp_path / "b") as writer:
+        for i, t in enumerate(log_times):
+            writer.write("/pose", pose_stamped(i), t, publish_time_ns=t - 1_000 * (i + 1))
+        writer.write("/pose", pose_stamped(3), start + 2_000_000_000)  # no publish time: the log time
+    expected_publish = [start - 1_000, start + 500_000_000 - 2_000, start + 1_500_000_000 - 3_000,
+                        start + 2_000_000_000]
+    with open(tmp_path / "b" / "b_0.mcap", "rb") as fh:
+        assert [m.publish_time for _, _, m in make_reader(fh).iter_messages()] == expected_publish
+    with BagReader(tmp_path / "b") as reader:
+        assert [m.publish_time_ns for m in reader.raw_messages()] == expected_publish
+        window = [m.log_time_ns for m in reader.raw_messages(start_ns=log_times[1], end_ns=log_times[2])]
+        assert window == [log_times[1]]  # start inclusive, end exclusive
+    info = yaml.safe_load((tmp_path / "b" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["starting_time"]["nanoseconds_since_epoch"] == start
+    assert info["duration"]["nanoseconds"] == 2_000_000_000
+    assert info["files"][0]["duration"]["nanoseconds"] == 2_000_000_000
+    with Reader(tmp_path / "b") as independent:
+        assert independent.start_time == start and independent.message_count == 4
+        assert independent.end_time == start + 2_000_000_000 + 1  # rosbags' end is exclusive: last + 1 ns

@@ -281,22 +281,24 @@ def test_keyframe_buffer_size_bounds_the_measurement_frames(tiny_model, syntheti
 
 # --------------------------------------------------------------------------------------- precision (model)
 
-@pytest.mark.parametrize("precision", ["bf16", "fp16"])
-def test_reduced_precision_runs_and_stays_close_to_fp32(precision):
+@pytest.fixture(scope="module")
+def packaged_run():
+    """The packaged weights (depth values that mean something) on 3 frames of the demo sequence, fp32."""
     import riav_core
     from riav_core.data.synthetic import make_sequence
 
-    model = riav_core.load_model()  # the packaged weights: depth values that mean something
+    model = riav_core.load_model()
     seq = make_sequence(1_000_007, 3, height=64, width=96, fps=3.0)
-    images = seq.images[None]
-    K = seq.K.expand(3, 3, 3)[None].float() if seq.K.dim() == 2 else seq.K[None].float()
-    poses = seq.cam_to_world[None].float()
+    inputs = (seq.images[None], seq.K.expand(3, 3, 3)[None].float(), seq.cam_to_world[None].float())
     with torch.inference_mode():
-        reference = model(images, K, poses, iters=2)
-        try:
-            reduced = model(images, K, poses, iters=2, precision=precision)
-        except RuntimeError as err:  # pragma: no cover - depends on the CPU build
-            pytest.skip(f"{precision} autocast unavailable on this CPU: {err}")
+        return model, inputs, model(*inputs, iters=2)
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp16"])
+def test_reduced_precision_runs_on_the_cpu_and_stays_close_to_fp32(packaged_run, precision):
+    model, inputs, reference = packaged_run
+    with torch.inference_mode():
+        reduced = model(*inputs, iters=2, precision=precision)
     assert reduced["depth"].dtype == torch.float32 and torch.isfinite(reduced["depth"]).all()
     relative = ((reduced["depth"] - reference["depth"]).abs() / reference["depth"]).median().item()
     assert relative < 0.05, relative
