@@ -16,7 +16,7 @@ import pytest
 import torch
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo
 
 from riav_core.depth_head import PlaneLogits, depth_confidence
 from riav_ros import conversions as cv
@@ -37,7 +37,7 @@ class RecordingModel:
         self.variant, self.has_confidence, self.config = model.variant, model.has_confidence, model.config
 
     def __call__(self, images, intrinsics, cam_to_world, **kwargs):
-        self.calls.append({"images": images[0].numpy().copy(), "K": intrinsics[0].numpy().copy(),
+        self.calls.append({"K": intrinsics[0].numpy().copy(),
                            "cam_to_world": cam_to_world[0].numpy().astype(np.float64)})
         return self.model(images, intrinsics, cam_to_world, **kwargs)
 
@@ -99,7 +99,7 @@ def cloud_xyz_rgb(msg) -> tuple[np.ndarray, np.ndarray]:
 def test_intrinsics_after_a_non_uniform_resize_reach_the_model_camera_info_and_cloud(tiny_model):
     """640x360 -> 320x256 scales x by 1/2 and y by 32/45; the centre follows the pixel-centre convention."""
     K = [[500.0, 0.0, 300.0], [0.0, 480.0, 170.0], [0.0, 0.0, 1.0]]
-    rec = Recorder(tiny_model, checkpoint="unused", inference_width=320, inference_height=256, gru_iters=1,
+    rec = Recorder(tiny_model, inference_width=320, inference_height=256, gru_iters=1,
                    n_measurement_frames=1)
     for i in range(2):
         rec.feed(T0 + 0.1 * i, texture(640, 360, seed=i), camera_info(K, 640, 360), pose_stamped(0.12 * i))
@@ -128,7 +128,7 @@ def test_intrinsics_after_a_non_uniform_resize_reach_the_model_camera_info_and_c
 def test_cloud_is_the_depth_back_projected_through_the_published_k_with_the_image_colours(tiny_model, resolution,
                                                                                            stride):
     K = [[150.0, 0.0, 90.0], [0.0, 140.0, 70.0], [0.0, 0.0, 1.0]]
-    rec = Recorder(tiny_model, checkpoint="unused", inference_width=96, inference_height=64, gru_iters=1,
+    rec = Recorder(tiny_model, inference_width=96, inference_height=64, gru_iters=1,
                    n_measurement_frames=1, output_resolution=resolution, points_stride=stride,
                    points_max_depth=1000.0)
     frames = [texture(192, 128, seed=i, block=4) for i in range(2)]
@@ -163,7 +163,7 @@ def test_points_outside_the_points_depth_band_are_nan_and_the_rest_kept(tiny_mod
     frames = [texture(96, 64, seed=i, block=4) for i in range(2)]
 
     def run(**band) -> tuple[np.ndarray, np.ndarray]:
-        rec = Recorder(tiny_model, checkpoint="unused", inference_width=96, inference_height=64, gru_iters=1,
+        rec = Recorder(tiny_model, inference_width=96, inference_height=64, gru_iters=1,
                        n_measurement_frames=1, **band)
         for i, rgb in enumerate(frames):
             rec.feed(T0 + 0.1 * i, rgb, camera_info(K, 96, 64), pose_stamped(0.12 * i))
@@ -217,7 +217,7 @@ def test_undistortion_puts_points_distorted_by_opencv_back_where_the_pinhole_see
     moved = np.linalg.norm(distorted - grid, axis=1)
     assert moved.max() > 4.0  # the corners move by several pixels: a wrong direction cannot pass
     image = _blobs(width, height, distorted)
-    rec = Recorder(tiny_model, checkpoint="unused", inference_width=96, inference_height=64, gru_iters=1,
+    rec = Recorder(tiny_model, inference_width=96, inference_height=64, gru_iters=1,
                    n_measurement_frames=1, output_resolution="camera", points_max_depth=1000.0)
     for i in range(2):
         rec.feed(T0 + 0.1 * i, image, camera_info(K, width, height, d, model), pose_stamped(0.12 * i))
@@ -246,7 +246,7 @@ def odometry_of_body(y: float) -> Odometry:
 
 def test_odometry_of_the_body_with_camera_from_pose_frame_gives_the_camera_pose(tiny_model):
     """The camera poses the model receives, written out: optical x = world x, y = -world z, z = world y."""
-    rec = Recorder(tiny_model, checkpoint="unused", inference_width=96, inference_height=64, gru_iters=1,
+    rec = Recorder(tiny_model, inference_width=96, inference_height=64, gru_iters=1,
                    n_measurement_frames=1, pose_msg_type="Odometry", camera_from_pose_frame=CAMERA_IN_BODY)
     for i in range(3):
         rec.feed(T0 + 0.1 * i, texture(96, 64, seed=i), camera_info([[80, 0, 47.5], [0, 80, 31.5], [0, 0, 1]],
@@ -269,7 +269,7 @@ def test_odometry_of_the_body_with_camera_from_pose_frame_gives_the_camera_pose(
 
 
 def test_camera_from_pose_frame_changed_at_runtime_applies_to_the_next_poses(tiny_model):
-    rec = Recorder(tiny_model, checkpoint="unused", inference_width=96, inference_height=64, gru_iters=1,
+    rec = Recorder(tiny_model, inference_width=96, inference_height=64, gru_iters=1,
                    n_measurement_frames=1)
     K = [[80, 0, 47.5], [0, 80, 31.5], [0, 0, 1]]
     rec.feed(T0, texture(96, 64, seed=0), camera_info(K, 96, 64), odometry_of_body(0.0))

@@ -7,7 +7,6 @@ a sliced spin with a deadline and every input resent until it has been seen.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -283,22 +282,23 @@ def test_keyframe_buffer_size_bounds_the_measurement_frames(tiny_model, syntheti
 
 @pytest.fixture(scope="module")
 def packaged_run():
-    """The packaged weights (depth values that mean something) on 3 frames of the demo sequence, fp32."""
+    """The packaged weights (depth values that mean something) on 2 frames of the demo sequence, fp32."""
     import riav_core
     from riav_core.data.synthetic import make_sequence
 
     model = riav_core.load_model()
-    seq = make_sequence(1_000_007, 3, height=64, width=96, fps=3.0)
-    inputs = (seq.images[None], seq.K.expand(3, 3, 3)[None].float(), seq.cam_to_world[None].float())
+    seq = make_sequence(1_000_007, 2, height=32, width=64, fps=3.0)
+    inputs = (seq.images[None], seq.K.expand(2, 3, 3)[None].float(), seq.cam_to_world[None].float())
     with torch.inference_mode():
-        return model, inputs, model(*inputs, iters=2)
+        return model, inputs, model(*inputs, iters=1)
 
 
+@pytest.mark.slow  # torch's CPU autocast runs these convolutions through its slow reference kernel
 @pytest.mark.parametrize("precision", ["bf16", "fp16"])
 def test_reduced_precision_runs_on_the_cpu_and_stays_close_to_fp32(packaged_run, precision):
     model, inputs, reference = packaged_run
     with torch.inference_mode():
-        reduced = model(*inputs, iters=2, precision=precision)
+        reduced = model(*inputs, iters=1, precision=precision)
     assert reduced["depth"].dtype == torch.float32 and torch.isfinite(reduced["depth"]).all()
     relative = ((reduced["depth"] - reference["depth"]).abs() / reference["depth"]).median().item()
     assert relative < 0.05, relative
