@@ -8,7 +8,7 @@ that should catch it run against that copy. The working tree is never modified.
 
 A mutant is killed when its tests fail (or error, or time out); it survives when they pass. Each mutant
 runs a small selection of tests, chosen to be the ones that ought to notice, so that the whole pass stays
-affordable (about 10 minutes on 2 cores). Before the mutants, the union of the selections runs on the
+affordable (about 15 minutes on 2 busy cores). Before the mutants, the union of the selections runs on the
 unmutated copy: a selection that fails there would make every kill meaningless. A mutant that cannot
 change behaviour carries an ``equivalent`` reason instead and is reported, not counted.
 
