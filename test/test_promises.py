@@ -159,8 +159,12 @@ def test_replay_cli_exits_130_on_sigterm_with_a_finished_output(small_bag, tmp_p
         stop_process_group(proc)
     assert proc.returncode == 130, stderr
     assert "INTERRUPTED" in stdout
-    with BagReader(out) as reader:  # finished: the summary section and footer are there
-        assert set(reader.topics) <= {"/depth", "/depth/camera_info", "/points"}
+    from mcap.reader import make_reader
+
+    with open(out, "rb") as fh:  # finished: an independent reader finds the summary section
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    assert {c.topic for c in summary.channels.values()} <= {"/depth", "/depth/camera_info", "/points"}
 
 
 # ------------------------------------------------------------------------------------------- the pipeline
