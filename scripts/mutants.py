@@ -5,6 +5,7 @@ that should catch it run against that copy. The working tree is never modified.
     python scripts/mutants.py                 # every mutant; prints a table, the kill rate and the survivors
     python scripts/mutants.py --only w2c_poses confidence_mean --markdown
     python scripts/mutants.py --list
+    python scripts/mutants.py --only w2c_poses --tests "test/test_known_answers.py -k replay_of"
 
 A mutant is killed when its tests fail (or error, or time out); it survives when they pass. Each mutant
 runs a small selection of tests, chosen to be the ones that ought to notice, so that the whole pass stays
@@ -18,13 +19,14 @@ with the copy first on PYTHONPATH, so subprocesses such as the console scripts i
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
+import shlex
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -34,7 +36,7 @@ PROMISES = "test/test_promises.py"
 BAG_TIMES = ("test/test_bag.py", f"{KNOWN}::test_bag_times_window_and_metadata_are_the_ones_written")
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Mutant:
     """One plausible bug: ``old`` (exactly once in ``path``) replaced by ``new``, caught by ``tests``."""
 
@@ -221,8 +223,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per pytest run (default 600)")
     ap.add_argument("--skip-baseline", action="store_true", help="do not run the selections unmutated first")
     ap.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    ap.add_argument("--tests", help="pytest arguments to run for every mutant instead of its own selection")
     args = ap.parse_args(argv)
     mutants = [m for m in MUTANTS if not args.only or m.name in args.only]
+    if args.tests:
+        mutants = [dataclasses.replace(m, tests=tuple(shlex.split(args.tests))) for m in mutants]
     if args.only and len(mutants) != len(set(args.only)):
         ap.error(f"unknown mutant in {args.only}; --list shows the names")
     if args.list:
