@@ -465,7 +465,8 @@ def test_live_node_with_odometry_poses_publishes_depth(ros_context, tiny_checkpo
         assert _spin_until(executor, lambda: node.proc.poll() is None and all(
             p.get_subscription_count() for p in (pub_info, pub_odom, pub_image))
             and tester.count_publishers(f"{ns}/depth") > 0, 90.0), node.output
-        assert [i.topic_type for i in tester.get_subscriptions_info_by_topic(f"{ns}/pose")] == ["nav_msgs/msg/Odometry"]
+        assert _spin_until(executor, lambda: [i.topic_type for i in tester.get_subscriptions_info_by_topic(
+            f"{ns}/pose")] == ["nav_msgs/msg/Odometry"], 20.0)
         stream = synthetic_stream()
         for i in range(60):  # resend frames until depth comes back (a lost first frame only delays it)
             pose = stream.pose(i)
