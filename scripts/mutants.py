@@ -79,7 +79,8 @@ MUTANTS: tuple[Mutant, ...] = (
            "cv2.initUndistortRectifyMap(camera.K, -camera.D, None",
            (KNOWN, "-k", "undistortion or replay_of")),
     Mutant("fisheye_sign_flipped", "pipeline", "riav_ros/pipeline.py",
-           "camera.K, camera.D[:4], np.eye(3)", "camera.K, -camera.D[:4], np.eye(3)", (KNOWN, "-k", "undistortion")),
+           "initUndistortRectifyMap(camera.K, camera.D, np.eye(3)", "initUndistortRectifyMap(camera.K, -camera.D, np.eye(3)",
+           (KNOWN, "-k", "undistortion")),
     Mutant("camera_output_with_model_k", "pipeline", "riav_ros/pipeline.py",
            "K, rgb = reference.K, reference.rgb", "K, rgb = reference.K_small, reference.rgb",
            (KNOWN, "-k", "back_projected")),
@@ -137,7 +138,7 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("preprocess_error_keeps_the_buffer", "pipeline", "riav_ros/pipeline.py",
            "                self.keyframes.reset()  # the unprepared payload",
            "                pass  # the unprepared payload",
-           (PROMISES, "-k", "preprocess")),
+           ("test/test_faults.py", "-k", "preprocess")),
     # -- bags ------------------------------------------------------------------------------------------------
     Mutant("writer_publish_time_as_log_time", "bag writer", "riav_ros/bag/writer.py",
            "publish_time=log_time if publish_time_ns is None else int(publish_time_ns)",

@@ -213,15 +213,6 @@ def test_publish_error_is_counted_and_the_next_prediction_is_published(tiny_mode
     assert published == ["depth", "depth/camera_info", "depth", "depth/camera_info", "points"]
 
 
-def test_preprocess_error_is_counted_and_the_stream_continues(tiny_model, synthetic_stream):
-    """OpenCV refuses three plumb_bob coefficients (it needs 4, 5, 8, 12 or 14): that frame is dropped."""
-    f = Feeder(tiny_model, synthetic_stream())
-    f.feed([0], info=lambda i: f.stream.camera_info(i, d=(0.1, 0.01, 0.001)))
-    assert f.snap.drops == {"preprocess_error": 1} and len(f.pipeline.keyframes) == 0
-    f.feed(range(1, 3))
-    assert f.snap.predictions == 1 and f.snap.drops == {"preprocess_error": 1}
-
-
 def test_tracking_lost_timeout_0_is_off(tiny_model, synthetic_stream):
     decisions = {}
     for timeout in (1.0, 0.0):
@@ -353,7 +344,7 @@ def test_queue_depths_and_input_reliability_reach_the_node_qos(ros_context, tiny
         for name in ("image", "camera_info", "pose"):
             qos = subs[f"{ns}/{name}"]
             assert (qos.depth, qos.reliability) == (7, ReliabilityPolicy.RELIABLE), name
-        for name in ("depth", "depth/camera_info", "points", "confidence"):
+        for name in ("depth/image", "depth/camera_info", "points", "confidence/image"):
             qos = pubs[f"{ns}/{name}"]
             assert (qos.depth, qos.reliability) == (3, ReliabilityPolicy.RELIABLE), name
         params = node.pipeline.params  # the buffer sizes reach the pipeline (their effect: the tests above)
