@@ -15,7 +15,7 @@ from sensor_msgs.msg import CompressedImage
 
 from riav_ros import conversions as cv
 
-from test_node_dds import NAMESPACE, NodeProcess, stream, tester  # noqa: F401 - fixtures
+from test_node_dds import NAMESPACE, NodeProcess, make_tester, stream, tester  # noqa: F401 - fixtures
 
 CONSOLE_SCRIPT = os.path.join(os.path.dirname(sys.executable), "riav-depth-node")
 
