@@ -22,18 +22,20 @@ def plane_sweep_correlation(ref: torch.Tensor, src: torch.Tensor, T: torch.Tenso
     with the reference feature times `scale`. Planes are processed in chunks to bound memory.
     """
     b, v, c, h, w = src.shape
-    d = bins.numel()
-    volume = ref.new_zeros(b, d, h * w)
+    d = bins.shape[0]
     ref_flat = ref.reshape(b, c, 1, h * w)
     depths = bins.view(1, d, 1).expand(b, d, h * w)
+    volume = None
     for j in range(v):
         P = projection_matrices(K_quarter[:, j + 1], T[:, j], K_quarter[:, 0])
         grid = project_to_grid(P, depths, h, w)                          # [B,D,HW,2]
+        chunks = []
         for start in range(0, d, planes_per_chunk):
-            planes = slice(start, min(start + planes_per_chunk, d))
-            warped = F.grid_sample(src[:, j], grid[:, planes], mode="bilinear", padding_mode="zeros",
-                                   align_corners=True)                  # [B,C,d',HW]
-            volume[:, planes] += (warped * ref_flat).sum(1) * scale
+            warped = F.grid_sample(src[:, j], grid[:, start:start + planes_per_chunk], mode="bilinear",
+                                   padding_mode="zeros", align_corners=True)  # [B,C,d',HW]
+            chunks.append((warped * ref_flat).sum(1) * scale)
+        view_volume = torch.cat(chunks, 1)                               # [B,D,HW]
+        volume = view_volume if volume is None else volume + view_volume
     return (volume / v).view(b, d, h, w)
 
 

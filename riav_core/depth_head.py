@@ -93,7 +93,9 @@ def depth_confidence(planes_logits: PlaneLogits, index_up: torch.Tensor) -> torc
     four (not the mean), which the parity fixture confirms, so the sum is what a checkpoint's users expect.
     """
     count = planes_logits.logits.shape[1]
-    centre = torch.trunc(index_up).long().clamp(0, count - 1)
+    # floor equals trunc once clamped to [0, count − 1] (they differ only on (−1, 0), where both give 0); ONNX has
+    # Floor but no Trunc.
+    centre = torch.floor(index_up).long().clamp(0, count - 1)
     total = torch.zeros_like(index_up)
     for offset in (-1, 0, 1, 2):
         plane = centre + offset

@@ -158,4 +158,4 @@ class DepthNet(nn.Module):
 
 def _coarse_depth(bins: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """Coarse planes read linearly at θ₀ (the iteration-0 depth), clipped to the bin range."""
-    return sample_bins(bins, index).clamp(float(bins[0]), float(bins[-1]))
+    return sample_bins(bins, index).clamp(bins[0], bins[-1])

@@ -11,11 +11,12 @@ import torch
 import torch.nn.functional as F
 
 
-def inverse_depth_bins(min_depth: float, max_depth: float, num_bins: int,
+def inverse_depth_bins(min_depth: float | torch.Tensor, max_depth: float | torch.Tensor, num_bins: int,
                        device: torch.device | str = "cpu") -> torch.Tensor:
     """Planes uniform in inverse depth, ordered near to far: bin_0 = min_depth, bin_{N-1} = max_depth.
 
-    bin_i = 1 / (1/d_max + (1 - i/(N-1)) (1/d_min - 1/d_max)), evaluated in float32 in this order.
+    bin_i = 1 / (1/d_max + (1 - i/(N-1)) (1/d_min - 1/d_max)), evaluated in float32 in this order. The range may
+    be Python floats or 0-d tensors (the ONNX graph takes it as an input).
     """
     i = torch.arange(num_bins, dtype=torch.float32, device=device)
     inv_min, inv_max = 1.0 / min_depth, 1.0 / max_depth
@@ -38,10 +39,31 @@ def scale_intrinsics(K: torch.Tensor, scale_x: float, scale_y: float) -> torch.T
     return K
 
 
+def affine_inverse(M: torch.Tensor) -> torch.Tensor:
+    """Inverse of [..., 4, 4] affine transforms [[A, t], [0, 1]]: [[A⁻¹, −A⁻¹t], [0, 1]], A⁻¹ from the adjugate.
+
+    Closed form instead of torch.linalg.inv: ONNX has no matrix-inverse operator, and on CUDA linalg.inv
+    synchronises with the host to check for singular matrices. The last row of M is taken as [0, 0, 0, 1]
+    (validate_inputs checks it for poses).
+    """
+    A, t = M[..., :3, :3], M[..., :3, 3:]
+    r0, r1, r2 = A[..., 0, :], A[..., 1, :], A[..., 2, :]
+    adjugate = torch.stack([_cross(r1, r2), _cross(r2, r0), _cross(r0, r1)], -1)   # columns of det·A⁻¹
+    det = (r0 * adjugate[..., :, 0]).sum(-1)[..., None, None]
+    A_inv = adjugate / det
+    return torch.cat([torch.cat([A_inv, -(A_inv @ t)], -1), M[..., 3:, :]], -2)
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a × b over the last dimension (written out: every exporter and backend has these elementwise ops)."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
 def relative_poses(cam_to_world: torch.Tensor) -> torch.Tensor:
     """[B,N,4,4] camera-to-world -> [B,N-1,4,4] reference-to-source transforms T_j = inv(c2w_j) @ c2w_0."""
-    world_to_cam = torch.linalg.inv(cam_to_world[:, 1:])
-    return world_to_cam @ cam_to_world[:, :1]
+    return affine_inverse(cam_to_world[:, 1:]) @ cam_to_world[:, :1]
 
 
 def pixel_grid(height: int, width: int, device: torch.device | str = "cpu") -> torch.Tensor:
@@ -53,7 +75,7 @@ def pixel_grid(height: int, width: int, device: torch.device | str = "cpu") -> t
 
 def projection_matrices(K_src: torch.Tensor, T: torch.Tensor, K_ref: torch.Tensor) -> torch.Tensor:
     """P = K_src · T · K_ref⁻¹ as 4x4 homogeneous matrices, mapping (x·d, y·d, d, 1) in the reference to the source."""
-    inv_K_ref = torch.linalg.inv(homogeneous_intrinsics(K_ref))
+    inv_K_ref = affine_inverse(homogeneous_intrinsics(K_ref))
     return homogeneous_intrinsics(K_src) @ T @ inv_K_ref
 
 

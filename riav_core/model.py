@@ -63,17 +63,18 @@ class RIAVMVS(nn.Module):
         Only F-Net, fusion and reference attention run: this is what matching pre-training supervises, and what
         one inspects to see whether the features match at all (the full pass starts its index field from it).
         """
-        (bins, _), K_quarter, T = self._geometry(images, intrinsics, cam_to_world, 1, depth_range)
+        bins, _ = self._validated_planes(images, intrinsics, cam_to_world, 1, depth_range)
         ref, src = self.depth.view_features(images)
-        volume = plane_sweep_correlation(ref, src, T, K_quarter, bins, self.config.correlation_scale)
+        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
+        volume = plane_sweep_correlation(ref, src, relative_poses(cam_to_world), K_quarter, bins,
+                                         self.config.correlation_scale)
         return volume, bins
 
-    def _geometry(self, images, intrinsics, cam_to_world, iters, depth_range):
-        """Validated inputs -> ((coarse, fine) planes, 1/4-scale intrinsics, ref→src relative poses [B,V,4,4])."""
+    def _validated_planes(self, images, intrinsics, cam_to_world, iters, depth_range):
+        """Validate the inputs and return the (coarse, fine) planes of the depth range (default: the checkpoint's)."""
         depth_range = (self.config.min_depth, self.config.max_depth) if depth_range is None else depth_range
         validate_inputs(images, intrinsics, cam_to_world, iters, depth_range)
-        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
-        return self.bins(depth_range, images.device), K_quarter, relative_poses(cam_to_world)
+        return self.bins(depth_range, images.device)
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                 iters: int | None = None, depth_range: tuple[float, float] | None = None,
@@ -91,17 +92,26 @@ class RIAVMVS(nn.Module):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         dtype = PRECISIONS[precision]
+        iters = self.config.default_iters if iters is None else int(iters)
+        planes = self._validated_planes(images, intrinsics, cam_to_world, iters, depth_range)
         with torch.autocast(images.device.type, dtype=dtype, enabled=dtype is not None):
-            out = self._forward(images, intrinsics, cam_to_world, iters, depth_range, return_iterations,
-                                pose_input_depth, keep_debug)
+            out = self.predict(images, intrinsics, cam_to_world, iters, planes, return_iterations,
+                               pose_input_depth, keep_debug)
         if dtype is not None:
             out = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out.items()}
         return out
 
-    def _forward(self, images, intrinsics, cam_to_world, iters, depth_range, return_iterations,
-                 pose_input_depth, keep_debug) -> dict[str, torch.Tensor | list[torch.Tensor]]:
-        iters = self.config.default_iters if iters is None else int(iters)
-        (bins, fine_bins), K_quarter, T = self._geometry(images, intrinsics, cam_to_world, iters, depth_range)
+    def predict(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, iters: int,
+                planes: tuple[torch.Tensor, torch.Tensor], return_iterations: bool = False,
+                pose_input_depth: torch.Tensor | None = None,
+                keep_debug: bool = False) -> dict[str, torch.Tensor | list[torch.Tensor]]:
+        """The forward pass proper, for already validated inputs and given (coarse, fine) planes [D], [D_fine].
+
+        No Python branch here depends on a tensor's value, so a tracer (the ONNX export) records it as one graph.
+        """
+        bins, fine_bins = planes
+        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
+        T = relative_poses(cam_to_world)
         n = images.shape[1]
         all_iters = return_iterations or self.training
         encoding = self.depth.encode(images, keep_debug)
