@@ -7,6 +7,8 @@
     # model (read-only after start-up)
     checkpoint: ""                # empty = the project's default weights
     device: cpu                   # cpu, cuda, cuda:N, mps
+    backend: torch                # torch, onnxruntime (exported to ONNX on first use, cached)
+    onnx_providers: "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider"
     inference_width: 320          # pixels, multiple of 32
     inference_height: 256
     # inference (changeable at runtime; applied to the next prediction)

@@ -59,6 +59,7 @@ def _p(default: Any, description: str, *, runtime: bool = False, min: float | No
 
 
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
+_PROVIDER = re.compile(r"^[A-Za-z]\w*ExecutionProvider$")
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,12 @@ class NodeParams:
     # -- model -------------------------------------------------------------------------------------
     checkpoint: str = _p("", "Model checkpoint path; empty = the project's default weights")
     device: str = _p("cpu", "Torch device for inference (cpu, cuda, cuda:N, mps)")
+    backend: str = _p("torch", "Inference backend: torch, or onnxruntime (the model exported to ONNX on first use "
+                      "per GRU iteration count and size, cached under $XDG_CACHE_HOME/riav_ros/onnx)",
+                      choices=("torch", "onnxruntime"))
+    onnx_providers: str = _p("TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider",
+                             "onnxruntime execution providers in order of preference, comma-separated (those the "
+                             "installed build lacks are skipped; GPU ones are used only with a cuda device)")
     inference_width: int = _p(320, "Model input width in pixels (images are resized to it; multiple of 32)",
                               min=32, max=2048, step=32)
     inference_height: int = _p(256, "Model input height in pixels (multiple of 32)", min=32, max=2048, step=32)
@@ -166,6 +173,11 @@ class NodeParams:
                                 f" (0 takes the checkpoint's {trained[0]}-{trained[1]} m)"))
         return lo, hi
 
+    @property
+    def provider_list(self) -> tuple[str, ...]:
+        """onnx_providers split into names."""
+        return tuple(name.strip() for name in self.onnx_providers.split(",") if name.strip())
+
     # -- validation --------------------------------------------------------------------------------
 
     def with_changes(self, changes: dict[str, Any], *, allow_read_only: bool = False) -> "NodeParams":
@@ -196,6 +208,11 @@ class NodeParams:
                 raise ParamError(f"{spec.name}={value!r} must be one of {', '.join(spec.choices)}")
         if not _DEVICE.match(self.device):
             raise ParamError(f"device={self.device!r} must be cpu, cuda, cuda:N or mps")
+        if not self.provider_list or not all(_PROVIDER.match(p) for p in self.provider_list):
+            raise ParamError(f"onnx_providers={self.onnx_providers[:200]!r} must be a comma-separated list of "
+                             f"onnxruntime provider names such as CUDAExecutionProvider")
+        if self.backend == "onnxruntime" and self.device == "mps":
+            raise ParamError("backend onnxruntime runs on cpu or cuda, not mps")
         if self.min_depth > 0 and self.max_depth > 0:
             self.depth_range((self.min_depth, self.max_depth))
         if self.points_min_depth >= self.points_max_depth:

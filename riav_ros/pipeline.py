@@ -34,6 +34,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
+from riav_ros.backend import check_device, make_backend
 from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
                                   scale_intrinsics, transform_from_xyz_quat)
 from riav_ros.params import OUTPUT_KEYS, NodeParams
@@ -263,7 +264,8 @@ class DepthPipeline:
         self._clock = clock
         self._log = _Throttled(logger or logging.getLogger("riav_ros.pipeline"), clock=clock)
         self.stats = PipelineStats(clock)
-        self.model = model if model is not None else load_model_for(params)
+        check_device(params.device)
+        self.model = make_backend(params, model if model is not None else load_model_for(params))
         params.depth_range(self.trained_depth_range)
         self.device = torch.device(params.device)
         self.wanted_outputs: frozenset[str] = frozenset(OUTPUT_KEYS)
@@ -301,6 +303,7 @@ class DepthPipeline:
         """Static facts for diagnostics."""
         return {"model_variant": str(getattr(self.model, "variant", "unknown")),
                 "checkpoint": self._params.checkpoint or "(default weights)", "device": str(self.device),
+                "backend": self._params.backend,
                 "inference_size": f"{self._params.inference_width}x{self._params.inference_height}"}
 
     @staticmethod

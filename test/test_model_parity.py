@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import pytest
 import torch
+from depth_parity import DEPTH_TOL_M, near_integer, off_boundary_error
 
 from riav_core import load_model
 
-DEPTH_TOL_M = 1e-4
 REL_TOL = 1e-4
 
 
@@ -25,10 +25,6 @@ def run(request, golden_dir):
                     depth_range=(fixture["depth_min"], fixture["depth_max"]), return_iterations=True,
                     keep_debug=True)
     return variant, model, fixture, out
-
-
-def near_integer(index_up: torch.Tensor) -> torch.Tensor:
-    return (index_up - index_up.round()).abs() < 1e-3
 
 
 def assert_close_rel(name: str, ours: torch.Tensor, theirs: torch.Tensor, tol: float = REL_TOL) -> None:
@@ -46,8 +42,8 @@ def test_final_depth_matches(run):
     variant, _, fixture, out = run
     skip = fixture["intermediates"]["index_up_near_integer"]
     err = (out["depth"] - fixture["depth"]).abs()
-    assert out["depth"].shape == fixture["depth"].shape
-    assert err[~skip].max().item() <= DEPTH_TOL_M, f"{variant}: {err[~skip].max().item():.3e} m"
+    off_boundary = off_boundary_error(out["depth"], fixture["depth"], skip)
+    assert off_boundary <= DEPTH_TOL_M, f"{variant}: {off_boundary:.3e} m"
     # Bin-boundary pixels, reported apart: few, and still bounded by one fine-plane step.
     print(f"{variant}: {int(skip.sum())} bin-boundary pixels, max |Δ| there {err[skip].max().item():.3e} m")
     assert skip.sum().item() < 0.01 * skip.numel()
@@ -60,8 +56,7 @@ def test_every_iteration_matches(run):
     assert (ours[0] - theirs[0]).abs().max().item() <= DEPTH_TOL_M  # initial depth: no floor() involved
     index_up = fixture["intermediates"]["index_up_iters"]
     for t in range(1, fixture["iters"] + 1):
-        keep = ~near_integer(index_up[t - 1])
-        err = (ours[t] - theirs[t]).abs()[keep].max().item()
+        err = off_boundary_error(ours[t], theirs[t], near_integer(index_up[t - 1]))
         assert err <= DEPTH_TOL_M, f"{variant} iteration {t}: {err:.3e} m"
 
 
