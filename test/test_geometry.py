@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from riav_core.depth_head import convex_upsample, sample_bins
-from riav_core.geometry import (axis_angle_to_matrix, inverse_depth_bins, pose_from_axis_angle, project_to_grid,
-                                projection_matrices, relative_poses)
+from riav_core.geometry import (affine_inverse, axis_angle_to_matrix, inverse_depth_bins, pose_from_axis_angle,
+                                project_to_grid, projection_matrices, relative_poses)
 
 
 def intrinsics(fx=72.2, fy=77.0, cx=39.9, cy=31.9) -> torch.Tensor:
@@ -117,3 +117,17 @@ def test_convex_upsampling_maps_coarse_to_fine_units_with_zero_padding():
     assert torch.allclose(up[..., 4:12, 4:16], torch.full((8, 12), 40.0))          # interior: exactly 4θ
     assert torch.allclose(up[..., 0, 4:16], torch.full((12,), 40.0 * 6 / 9))        # top border: 3 zero taps
     assert torch.allclose(up[..., 0, 0], torch.tensor(40.0 * 4 / 9))                # corner: 5 zero taps
+
+
+def test_affine_inverse_known_answers():
+    # 90° about z, then translate by (1, 2, 3): the inverse rotates by −90° and translates by −Rᵀt.
+    M = torch.tensor([[0.0, -1.0, 0.0, 1.0], [1.0, 0.0, 0.0, 2.0], [0.0, 0.0, 1.0, 3.0], [0.0, 0.0, 0.0, 1.0]])
+    expected = torch.tensor([[0.0, 1.0, 0.0, -2.0], [-1.0, 0.0, 0.0, 1.0], [0.0, 0.0, 1.0, -3.0],
+                             [0.0, 0.0, 0.0, 1.0]])
+    assert torch.allclose(affine_inverse(M), expected, atol=1e-7)
+    # A pinhole matrix with skew (not orthonormal): [[fx, s, cx], [0, fy, cy], [0, 0, 1]].
+    fx, s, cx, fy, cy = 500.0, 2.0, 320.0, 400.0, 240.0
+    K = torch.tensor([[fx, s, cx, 0.0], [0.0, fy, cy, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    K_inv = torch.tensor([[1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy), 0.0],
+                          [0.0, 1 / fy, -cy / fy, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    assert torch.allclose(affine_inverse(K[None, None]), K_inv[None, None], rtol=1e-6, atol=1e-9)

@@ -42,14 +42,14 @@ _stream_bases = itertools.count(1000.0, 100.0)  # every test jumps the clock: th
 class NodeProcess:
     """The console script in its own session; output is collected by a thread so the pipe never fills."""
 
-    def __init__(self, checkpoint: Path, *extra: str) -> None:
+    def __init__(self, checkpoint: Path, *extra: str, env: dict[str, str] | None = None) -> None:
         cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
                "-p", f"checkpoint:={checkpoint}", "-p", "inference_width:=96", "-p", "inference_height:=64",
                "-p", "gru_iters:=2", "-p", "n_measurement_frames:=1", "-p", "diagnostics_period:=0.2",
                "-p", "stale_input_timeout:=1.0",
                "-r", f"__ns:={NAMESPACE}", "-r", f"__node:={NODE}", "-r", "image:=camera/image_raw", *extra]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     start_new_session=True, env=os.environ.copy(), cwd=REPO)
+                                     start_new_session=True, env=env or os.environ.copy(), cwd=REPO)
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -248,6 +248,31 @@ def test_gru_iters_changed_through_set_parameters_is_used_by_the_next_prediction
     assert used_iters(tester.send_and_wait_for_depth(stream, i + 1)) == "3"  # rejected changes changed nothing
     (back,) = tester.set_parameters(gru_iters=2)
     assert back.successful
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_onnxruntime_backend_exports_on_first_use_and_follows_gru_iters(tiny_checkpoint, tester, stream, tmp_path):
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path)}
+    proc = NodeProcess(tiny_checkpoint, "-p", "backend:=onnxruntime", "-p", "onnx_providers:=CPUExecutionProvider",
+                       env=env)
+    cache = tmp_path / "riav_ros" / "onnx"
+    try:
+        tester.wait_connected(proc)
+        assert tester.value("inference", "backend") == "onnxruntime"
+        i = tester.start_sequence(stream)
+        assert [p.name.split("-")[2:5] for p in cache.glob("*.onnx")] == [["T2", "96x64", "N2"]]
+        depth = cv.image_to_numpy(tester.received["depth"][-1])
+        assert np.isfinite(depth).any() and (depth[np.isfinite(depth)] > 0).all()
+        (result,) = tester.set_parameters(gru_iters=3)
+        assert result.successful, result.reason
+        depth = tester.send_and_wait_for_depth(stream, i, timeout=120.0)
+        stamp = f"{depth.header.stamp.sec}.{depth.header.stamp.nanosec:09d}"
+        assert tester.spin_until(lambda: tester.value("inference", "last prediction stamp") == stamp, 10.0)
+        assert tester.value("inference", "last prediction gru_iters") == "3"
+        assert sorted(p.name.split("-")[2] for p in cache.glob("*.onnx")) == ["T2", "T3"]
+    finally:
+        assert proc.stop() == 0, proc.output
 
 
 @pytest.mark.timeout(60)

@@ -99,3 +99,18 @@ def test_depth_range_zero_takes_the_checkpoints_range_bound_by_bound():
     assert NodeParams.from_dict({"min_depth": 0.25, "max_depth": 20.0}).depth_range(trained) == (0.25, 20.0)
     with pytest.raises(ParamError, match=r"min_depth \(12.0\) must be smaller than max_depth \(10.0\) \(0 takes"):
         NodeParams.from_dict({"min_depth": 12.0}).depth_range(trained)
+
+
+def test_backend_and_provider_parameters():
+    params = NodeParams.from_dict({"backend": "onnxruntime", "onnx_providers": " CUDAExecutionProvider, "
+                                                                              "CPUExecutionProvider"})
+    assert params.provider_list == ("CUDAExecutionProvider", "CPUExecutionProvider")
+    assert NodeParams().provider_list == ("TensorrtExecutionProvider", "CUDAExecutionProvider",
+                                          "CPUExecutionProvider")
+    assert not NodeParams.spec("backend").runtime and not NodeParams.spec("onnx_providers").runtime
+    for values, match in (({"backend": "tensorrt"}, "must be one of torch, onnxruntime"),
+                          ({"onnx_providers": ""}, "comma-separated list"),
+                          ({"onnx_providers": "CUDA;CPU"}, "comma-separated list"),
+                          ({"backend": "onnxruntime", "device": "mps"}, "not mps")):
+        with pytest.raises(ParamError, match=match):
+            NodeParams.from_dict(values)

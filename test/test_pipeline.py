@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 from diagnostic_msgs.msg import DiagnosticStatus
 
 from riav_ros import conversions as cv
@@ -337,3 +338,11 @@ def test_depth_range_follows_the_checkpoint_unless_set_and_crossed_ranges_are_re
     with pytest.raises(ParamError, match="0 takes the checkpoint's 0.5-8.0 m"):
         h.pipeline.update_params(h.pipeline.params.with_changes({"max_depth": 0.0, "min_depth": 9.0}))
     assert h.pipeline.depth_range == (0.5, 6.0)  # a refused change leaves the running range alone
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_a_cuda_device_torch_cannot_use_is_refused_not_replaced_by_the_cpu(tiny_checkpoint, tiny_model):
+    for backend in ("torch", "onnxruntime"):
+        with pytest.raises(ParamError, match="device=cuda but torch"):
+            DepthPipeline(_params(tiny_checkpoint, device="cuda", backend=backend), lambda key, msg: None,
+                          model=tiny_model)

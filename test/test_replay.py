@@ -146,6 +146,28 @@ def test_replaying_twice_gives_identical_bags(first_run, input_bag, bag_dir, par
     assert len(first) == len(second) > 0 and first == second  # message __eq__ compares every field
 
 
+@pytest.mark.slow
+def test_onnxruntime_backend_replays_the_torch_depths(first_run, input_bag, bag_dir, tiny_model, tiny_checkpoint,
+                                                      tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    params = make_params(overrides={"checkpoint": str(tiny_checkpoint), **TINY, "backend": "onnxruntime",
+                                    "onnx_providers": "CPUExecutionProvider"})
+    out = bag_dir / "onnxruntime.mcap"
+    summary = replay(input_bag, out, topics=DEMO_TOPICS, params=params, model=tiny_model)
+    torch_depth = _by_topic(_messages(first_run[1]), "/depth")
+    ort_depth = _by_topic(_messages(out), "/depth")
+    assert summary.predictions == first_run[0].predictions == len(ort_depth) and summary.drops == {}
+    assert [m.header.stamp for m in ort_depth] == [m.header.stamp for m in torch_depth]
+    ours = np.stack([cv.image_to_numpy(m) for m in ort_depth])
+    theirs = np.stack([cv.image_to_numpy(m) for m in torch_depth])
+    assert np.array_equal(np.isnan(ours), np.isnan(theirs))
+    close = np.abs(ours - theirs)[~np.isnan(theirs)] <= 1e-4  # bin-boundary pixels may pick a neighbour plane
+    assert close.mean() >= 0.995, close.mean()
+    # The first prediction has one measurement frame, the later ones two: one export each, in the tmp cache.
+    names = sorted(p.name for p in (tmp_path / "riav_ros" / "onnx").glob("*.onnx"))
+    assert [n.split("-")[2:5] for n in names] == [["T2", "96x64", "N2"], ["T2", "96x64", "N3"]]
+
+
 def test_window_max_frames_and_copied_inputs(input_bag, bag_dir, params, tiny_model):
     out = bag_dir / "window"  # a bag directory this time
     summary = replay(input_bag, out, topics=ReplayTopics(), params=params, model=tiny_model, start=1.0,
