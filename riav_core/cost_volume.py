@@ -40,33 +40,48 @@ def plane_sweep_correlation(ref: torch.Tensor, src: torch.Tensor, T: torch.Tenso
 
 
 class MatchingPyramid:
-    """Depth-only average pooling of the volume into `levels` levels, and the radius-r lookup at an index field."""
+    """Depth-only average pooling of the volume into `levels` levels, and the radius-r lookup at an index field.
+
+    The levels are kept side by side as one row per pixel, each level with two zeros on either side, so that one
+    lookup is one gather for all levels and taps.
+    """
 
     def __init__(self, volume: torch.Tensor, levels: int = 4, radius: int = 4):
         b, d, h, w = volume.shape
         self.shape = (b, h, w)
         self.radius = radius
         signal = volume.permute(0, 2, 3, 1).reshape(b * h * w, 1, 1, d)
-        self.levels = [signal]
-        for _ in range(levels - 1):
-            signal = F.avg_pool2d(signal, (1, 2), stride=(1, 2))
-            self.levels.append(signal)
+        curves, lengths = [], []
+        for level in range(levels):
+            if level:
+                signal = F.avg_pool2d(signal, (1, 2), stride=(1, 2))
+            curves.append(F.pad(signal.reshape(b * h * w, -1), (2, 2)))
+            lengths.append(signal.shape[-1])
+        self.curves = torch.cat(curves, 1)                                  # [BHW, Σ(L_l + 4)]
+        taps = 2 * radius + 1
+        offsets = [sum(n + 4 for n in lengths[:level]) for level in range(levels)]
+
+        def per_tap(values: list[float]) -> torch.Tensor:
+            return volume.new_tensor([float(v) for v in values for _ in range(taps)])
+
+        self._scale = per_tap([2.0 ** -level for level in range(levels)])   # exact: powers of two
+        self._taps = volume.new_tensor([float(t) for t in range(-radius, radius + 1)]).repeat(levels)
+        self._last = per_tap(lengths)                                       # L_l per tap
+        self._start = per_tap(offsets).long() + 2                           # where each level's curve begins
 
     def lookup(self, index: torch.Tensor) -> torch.Tensor:
         """index [B,1,H,W] in coarse-bin units -> [B, levels·(2r+1), H, W], level-major, taps −r…r.
 
-        Linear interpolation with zero padding outside each level, the same result as the authors'
-        `grid_sample(align_corners=True)` on a 1-row image.
+        Linear interpolation with zero padding outside each level: the authors' `grid_sample(align_corners=True)`
+        on a 1-row image, written as what it is (two gathers and a lerp per tap), which costs a fraction of it.
+        Positions are clamped to [−2, L]: everything outside (−1, L − 1] reads padding either way.
         """
         b, h, w = self.shape
-        taps = torch.arange(-self.radius, self.radius + 1, dtype=index.dtype, device=index.device)
-        centre = index.reshape(b * h * w, 1)
-        out = []
-        for level, signal in enumerate(self.levels):
-            length = signal.shape[-1]
-            x = centre / 2 ** level + taps                               # [BHW, 2r+1]
-            grid_x = 2 * x / (length - 1) - 1
-            grid = torch.stack([grid_x, torch.zeros_like(grid_x)], -1).view(b * h * w, 1, -1, 2)
-            sampled = F.grid_sample(signal, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-            out.append(sampled.view(b, h, w, -1))
-        return torch.cat(out, -1).permute(0, 3, 1, 2).contiguous()
+        x = index.reshape(b * h * w, 1) * self._scale + self._taps              # [BHW, levels·(2r+1)]
+        x = torch.minimum(torch.maximum(x, x.new_tensor(-2.0)), self._last)
+        lower = torch.floor(x)
+        frac = x - lower
+        at = lower.long() + self._start
+        low = torch.gather(self.curves, 1, at)
+        high = torch.gather(self.curves, 1, at + 1)
+        return (low * (1 - frac) + high * frac).view(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
