@@ -3,11 +3,16 @@
     python benchmarks/bench_model.py                      # the full table (several minutes on 2 cores)
     python benchmarks/bench_model.py --quick              # 320x256 only, 2 repeats
     python benchmarks/bench_model.py --variants full --iters 12 --sizes 320x256 --naive
+    python benchmarks/bench_model.py --quick --onnxruntime # + onnxruntime rows on the same inputs
 
 Each configuration runs in its own subprocess so its peak RSS is its own. `--naive` also times, in the same
 process and on the same inputs, an emulation of the authors' execution order (the whole depth pass recomputed
 for the corrected poses, the full 256-plane softmax, the whole attention matrix) to show what the restructuring
 saves; the authors' own timings on this machine type (ARCHITECTURE_FACTS.md §10) are printed alongside.
+`--onnxruntime` also runs the model's ONNX export under onnxruntime in the same process, on the same inputs,
+its repeats interleaved with torch's; its peak RSS is the process's high-water mark over its own calls (reset
+before them; it includes the torch model the backend keeps for further exports). The export itself (first use)
+is timed apart.
 """
 from __future__ import annotations
 
@@ -81,7 +86,27 @@ def naive_forward(model, images, K, c2w, iters):
     return one_pass(torch.stack(deltas, 1) @ T).depth
 
 
-def run_one(variant: str, iters: int, height: int, width: int, repeats: int, device: str, naive: bool) -> dict:
+def reset_peak_rss() -> bool:
+    """Reset the process's resident high-water mark (Linux); False where that is not possible."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss_mb() -> float:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def run_one(variant: str, iters: int, height: int, width: int, repeats: int, device: str, naive: bool,
+            onnxruntime: bool = False) -> dict:
     torch.manual_seed(0)
     model = build_model(variant, device=device)
     images, K, c2w = inputs(height, width, device)
@@ -103,13 +128,45 @@ def run_one(variant: str, iters: int, height: int, width: int, repeats: int, dev
 
     row = {"variant": variant, "iters": iters, "size": f"{width}x{height}",
            "seconds": timed(lambda: model(images, K, c2w, iters=iters))}
-    row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    row["peak_rss_mb"] = peak_rss_mb()
+    if onnxruntime:
+        row.update(onnxruntime_rows(model, images, K, c2w, iters, repeats, device, sync))
     if device.startswith("cuda"):
         row["peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2 ** 20
     if naive:
         row["naive_seconds"] = timed(lambda: naive_forward(model, images, K, c2w, iters))
         row["naive_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return row
+
+
+def onnxruntime_rows(model, images, K, c2w, iters: int, repeats: int, device: str, sync) -> dict:
+    """The ONNX export under onnxruntime beside torch: export time, interleaved medians, its own peak RSS."""
+    import tempfile
+
+    from riav_core.export import DEFAULT_PROVIDERS, OnnxRuntimeModel
+
+    providers = os.environ.get("RIAV_BENCH_ORT_PROVIDERS", ",".join(DEFAULT_PROVIDERS)).split(",")
+    with tempfile.TemporaryDirectory(prefix="riav_bench_onnx_") as cache, torch.no_grad():
+        runtime = OnnxRuntimeModel(model, device=device, providers=providers, cache_dir=cache)
+        start = time.perf_counter()
+        runtime(images, K, c2w, iters=iters)  # export + session + first run
+        first_s = time.perf_counter() - start
+        calls = {"torch": lambda: model(images, K, c2w, iters=iters),
+                 "onnxruntime": lambda: runtime(images, K, c2w, iters=iters)}
+        times = {name: [] for name in calls}
+        for _ in range(repeats):
+            for name, call in calls.items():
+                start = time.perf_counter()
+                call()
+                sync()
+                times[name].append(time.perf_counter() - start)
+        rss_reset = reset_peak_rss()
+        calls["onnxruntime"]()
+        ort_rss = peak_rss_mb() if rss_reset else float("nan")
+        active = runtime.providers_in_use[0]
+    return {"ort_seconds": statistics.median(times["onnxruntime"]),
+            "torch_seconds_interleaved": statistics.median(times["torch"]), "ort_peak_rss_mb": ort_rss,
+            "ort_first_call_s": first_s, "ort_provider": active.replace("ExecutionProvider", "")}
 
 
 def parameter_table() -> str:
@@ -136,13 +193,16 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--naive", action="store_true", help="also time the authors' execution order")
     parser.add_argument("--quick", action="store_true", help="320x256 only, 2 repeats")
+    parser.add_argument("--onnxruntime", action="store_true",
+                        help="also run the ONNX export under onnxruntime (providers: $RIAV_BENCH_ORT_PROVIDERS)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one configuration, print JSON
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.one:
         variant, iters, size = args.one.split(":")
         width, height = map(int, size.split("x"))
-        print(json.dumps(run_one(variant, int(iters), height, width, args.repeats, args.device, args.naive)))
+        print(json.dumps(run_one(variant, int(iters), height, width, args.repeats, args.device, args.naive,
+                                 args.onnxruntime)))
         return 0
     if args.quick:
         args.sizes, args.repeats = "320x256", 2
@@ -152,8 +212,7 @@ def main() -> int:
             for iters in map(int, args.iters.split(",")):
                 cmd = [sys.executable, __file__, "--one", f"{variant}:{iters}:{size}", "--repeats",
                        str(args.repeats), "--device", args.device, "--threads", str(args.threads)]
-                if args.naive:
-                    cmd.append("--naive")
+                cmd += ["--naive"] * args.naive + ["--onnxruntime"] * args.onnxruntime
                 out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
                 if out.returncode:
                     print(out.stderr, file=sys.stderr)
@@ -179,6 +238,16 @@ def main() -> int:
         official = OFFICIAL_SECONDS.get((r["variant"], r["iters"])) if r["size"] == "320x256" else None
         line += f" {official:.1f} | {official / r['seconds']:.2f}× |" if official else " – | – |"
         print(line)
+    if args.onnxruntime:
+        print("\nonnxruntime beside torch (same process, same inputs, repeats interleaved):\n")
+        print("| variant | iters | size | torch (s) | onnxruntime (s) | provider | torch/onnxruntime | "
+              "ort peak RSS (MB) | export + first call (s) |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['variant']} | {r['iters']} | {r['size']} | {r['torch_seconds_interleaved']:.2f} | "
+                  f"{r['ort_seconds']:.2f} | {r['ort_provider']} | "
+                  f"{r['torch_seconds_interleaved'] / r['ort_seconds']:.2f}x | {r['ort_peak_rss_mb']:.0f} | "
+                  f"{r['ort_first_call_s']:.1f} |")
     print("\nParameters per block (the paper's table rows):\n")
     print(parameter_table())
     return 0

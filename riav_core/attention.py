@@ -86,11 +86,12 @@ def asymmetric_attention(fmap: torch.Tensor, weights: ReferenceSelfAttention, ag
     pos_rows = pos_rows.reshape(b, heads, hw, h, 1)
     pos_cols = pos_cols.reshape(b, heads, hw, 1, w)
     v = aggregator.value_conv(fmap).view(b, heads, -1, hw).transpose(-1, -2)  # [B,n,HW,d]
-    out = torch.empty_like(v)
+    blocks = []
     for start in range(0, hw, query_block):
-        rows = slice(start, min(start + query_block, hw))
+        rows = slice(start, start + query_block)
         logits = (q[:, :, rows] @ k_t).view(b, heads, -1, h, w)
-        logits = logits + pos_rows[:, :, rows] + pos_cols[:, :, rows]
-        out[:, :, rows] = logits.view(b, heads, -1, hw).softmax(dim=-1) @ v
-    out = out.transpose(-1, -2).reshape(b, -1, h, w)                    # channel = head·d + d'
+        logits += pos_rows[:, :, rows]  # in place: each block's logits are 4·block·HW floats, allocated once
+        logits += pos_cols[:, :, rows]
+        blocks.append(logits.view(b, heads, -1, hw).softmax(dim=-1) @ v)
+    out = torch.cat(blocks, 2).transpose(-1, -2).reshape(b, -1, h, w)   # channel = head·d + d'
     return fmap + aggregator.scale_factor * aggregator.projection_layer(out)

@@ -169,7 +169,11 @@ def _pass_debug(result: DepthPass, name: str) -> dict[str, torch.Tensor | list[t
 
 def validate_inputs(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, iters: int,
                     depth_range: tuple[float, float]) -> None:
-    """Clear errors instead of silent garbage: shapes, sizes, finiteness, ranges."""
+    """Clear errors instead of silent garbage: shapes, sizes, finiteness, ranges.
+
+    The value checks are one fused reduction read back once: on a GPU every separate `.all()` would stall the
+    host until the device catches up.
+    """
     if images.dim() != 5 or images.shape[2] != 3:
         raise ValueError(f"images must be [B,N,3,H,W], got {tuple(images.shape)}")
     b, n, _, h, w = images.shape
@@ -181,16 +185,23 @@ def validate_inputs(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world
         raise ValueError(f"intrinsics must be [B,N,3,3] = {(b, n, 3, 3)}, got {tuple(intrinsics.shape)}")
     if tuple(cam_to_world.shape) != (b, n, 4, 4):
         raise ValueError(f"cam_to_world must be [B,N,4,4] = {(b, n, 4, 4)}, got {tuple(cam_to_world.shape)}")
-    if not torch.isfinite(intrinsics).all():
-        raise ValueError("intrinsics contain NaN or inf")
-    if not torch.isfinite(cam_to_world).all():
-        raise ValueError("cam_to_world contains NaN or inf")
-    if (intrinsics[..., 0, 0] <= 0).any() or (intrinsics[..., 1, 1] <= 0).any():
-        raise ValueError("focal lengths must be positive")
-    if not torch.isfinite(images).all():
-        raise ValueError("images contain NaN or inf")
     if iters < 1:
         raise ValueError(f"iters must be >= 1, got {iters}")
     lo, hi = depth_range
     if not (0 < lo < hi) or not all(map(lambda v: v == v and v != float("inf"), (lo, hi))):
         raise ValueError(f"depth_range must satisfy 0 < min < max < inf, got {depth_range}")
+    last_row = cam_to_world.new_tensor([0.0, 0.0, 0.0, 1.0])
+    failed = torch.stack([
+        ~torch.isfinite(intrinsics).all(),
+        ~torch.isfinite(cam_to_world).all(),
+        (intrinsics[..., 0, 0] <= 0).any() | (intrinsics[..., 1, 1] <= 0).any(),
+        ~torch.isfinite(images).all(),
+        ((cam_to_world[..., 3, :] - last_row).abs() > 1e-6).any(),
+    ]).tolist()
+    for bad, message in zip(failed, _VALUE_ERRORS):
+        if bad:
+            raise ValueError(message)
+
+
+_VALUE_ERRORS = ("intrinsics contain NaN or inf", "cam_to_world contains NaN or inf", "focal lengths must be positive",
+                 "images contain NaN or inf", "cam_to_world must be rigid transforms (last row [0, 0, 0, 1])")

@@ -40,7 +40,7 @@ class ConvGRU(nn.Module):
         z = torch.sigmoid(z_logit + cz)
         r = torch.sigmoid(r_logit + cr)
         q = torch.tanh(self.convq(torch.cat([r * h, x], 1)) + cq)
-        return (1 - z) * h + z * q
+        return torch.lerp(h, q, z)  # (1 − z)·h + z·q in one pass
 
 
 class MotionEncoder(nn.Module):

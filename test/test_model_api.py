@@ -96,6 +96,7 @@ def test_full_variant_returns_confidence_and_corrected_poses():
 @pytest.mark.parametrize("case, message", [
     ("size", "multiples of 32"), ("views", "N >= 2"), ("nan_pose", "cam_to_world"),
     ("inf_K", "intrinsics"), ("shape_K", "intrinsics must be"), ("iters", "iters"), ("range", "depth_range"),
+    ("zero_focal", "focal lengths"), ("nan_image", "images contain"), ("projective_pose", "rigid transforms"),
 ])
 def test_bad_inputs_raise_value_error(base_model, case, message):
     images, K, c2w = small_inputs()
@@ -116,5 +117,14 @@ def test_bad_inputs_raise_value_error(base_model, case, message):
         kwargs["iters"] = 0
     elif case == "range":
         kwargs["depth_range"] = (5.0, 1.0)
+    elif case == "zero_focal":
+        K = K.clone()
+        K[0, 1, 1, 1] = 0.0
+    elif case == "nan_image":
+        images = images.clone()
+        images[0, 0, 1, 5, 7] = float("nan")
+    elif case == "projective_pose":
+        c2w = c2w.clone()
+        c2w[0, 1, 3, 0] = 0.01
     with pytest.raises(ValueError, match=message):
         base_model(images, K, c2w, **kwargs)

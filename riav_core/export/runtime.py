@@ -80,6 +80,8 @@ class OnnxRuntimeModel:
         self.opset = opset
         self._weights_hash = weights_sha256(model)
         self._sessions: OrderedDict[ExportSpec, Any] = OrderedDict()
+        #: the providers of the most recently created session, best first (empty before the first call)
+        self.providers_in_use: tuple[str, ...] = ()
 
     # The attributes the pipeline and the tools read from a model.
     @property
@@ -111,6 +113,7 @@ class OnnxRuntimeModel:
             raise RuntimeError(f"device={self.device} but onnxruntime created the session on {active[0]} "
                                f"(CUDA libraries missing?); refusing to run on the CPU")
         log.info("onnxruntime session for %s on %s", path.name, ", ".join(active))
+        self.providers_in_use = tuple(active)
         self._sessions[spec] = session
         while len(self._sessions) > self.max_sessions:
             self._sessions.popitem(last=False)
