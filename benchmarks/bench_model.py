@@ -106,7 +106,7 @@ def peak_rss_mb() -> float:
 
 
 def run_one(variant: str, iters: int, height: int, width: int, repeats: int, device: str, naive: bool,
-            onnxruntime: bool = False) -> dict:
+            onnxruntime: bool = False, precision: str = "fp32") -> dict:
     torch.manual_seed(0)
     model = build_model(variant, device=device)
     images, K, c2w = inputs(height, width, device)
@@ -126,8 +126,8 @@ def run_one(variant: str, iters: int, height: int, width: int, repeats: int, dev
                 times.append(time.perf_counter() - start)
         return statistics.median(times)
 
-    row = {"variant": variant, "iters": iters, "size": f"{width}x{height}",
-           "seconds": timed(lambda: model(images, K, c2w, iters=iters))}
+    row = {"variant": variant, "iters": iters, "size": f"{width}x{height}", "precision": precision,
+           "seconds": timed(lambda: model(images, K, c2w, iters=iters, precision=precision))}
     row["peak_rss_mb"] = peak_rss_mb()
     if onnxruntime:
         row.update(onnxruntime_rows(model, images, K, c2w, iters, repeats, device, sync))
@@ -188,13 +188,16 @@ def main() -> int:
     parser.add_argument("--variants", default="full,pose,base")
     parser.add_argument("--iters", default="8,12,24")
     parser.add_argument("--sizes", default="320x256,640x480")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--precision", args.precision, "--repeats", type=int, default=3)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--naive", action="store_true", help="also time the authors' execution order")
     parser.add_argument("--quick", action="store_true", help="320x256 only, 2 repeats")
     parser.add_argument("--onnxruntime", action="store_true",
                         help="also run the ONNX export under onnxruntime (providers: $RIAV_BENCH_ORT_PROVIDERS)")
+    parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"),
+                        help="torch autocast precision (onnxruntime rows are always fp32)")
+    parser.add_argument("--json", type=Path, help="also write the rows to this JSON file")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one configuration, print JSON
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -202,7 +205,7 @@ def main() -> int:
         variant, iters, size = args.one.split(":")
         width, height = map(int, size.split("x"))
         print(json.dumps(run_one(variant, int(iters), height, width, args.repeats, args.device, args.naive,
-                                 args.onnxruntime)))
+                                 args.onnxruntime, args.precision)))
         return 0
     if args.quick:
         args.sizes, args.repeats = "320x256", 2
@@ -210,8 +213,8 @@ def main() -> int:
     for size in args.sizes.split(","):
         for variant in args.variants.split(","):
             for iters in map(int, args.iters.split(",")):
-                cmd = [sys.executable, __file__, "--one", f"{variant}:{iters}:{size}", "--repeats",
-                       str(args.repeats), "--device", args.device, "--threads", str(args.threads)]
+                cmd = [sys.executable, __file__, "--one", f"{variant}:{iters}:{size}", "--precision", args.precision,
+                       "--repeats", str(args.repeats), "--device", args.device, "--threads", str(args.threads)]
                 cmd += ["--naive"] * args.naive + ["--onnxruntime"] * args.onnxruntime
                 out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
                 if out.returncode:
@@ -219,7 +222,10 @@ def main() -> int:
                     continue
                 rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
                 print(f"  measured {variant} {iters} it {size}: {rows[-1]['seconds']:.2f} s", file=sys.stderr)
-    print(f"device {args.device}, {args.threads} threads, torch {torch.__version__}, median of {args.repeats}\n")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    print(f"device {args.device}, {args.threads} threads, torch {torch.__version__}, {args.precision}, "
+          f"median of {args.repeats}\n")
     head = "| variant | iters | size | latency (s) | peak RSS (MB) |"
     sep = "|---|---|---|---|---|"
     if args.device.startswith("cuda"):

@@ -6,6 +6,8 @@ then reads a 9-tap window around θ/2^ℓ from each of 4 pyramid levels (pooled 
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 
@@ -58,16 +60,8 @@ class MatchingPyramid:
             curves.append(F.pad(signal.reshape(b * h * w, -1), (2, 2)))
             lengths.append(signal.shape[-1])
         self.curves = torch.cat(curves, 1)                                  # [BHW, Σ(L_l + 4)]
-        taps = 2 * radius + 1
-        offsets = [sum(n + 4 for n in lengths[:level]) for level in range(levels)]
-
-        def per_tap(values: list[float]) -> torch.Tensor:
-            return volume.new_tensor([float(v) for v in values for _ in range(taps)])
-
-        self._scale = per_tap([2.0 ** -level for level in range(levels)])   # exact: powers of two
-        self._taps = volume.new_tensor([float(t) for t in range(-radius, radius + 1)]).repeat(levels)
-        self._last = per_tap(lengths)                                       # L_l per tap
-        self._start = per_tap(offsets).long() + 2                           # where each level's curve begins
+        self._scale, self._taps, self._last, self._start = _tap_tables(radius, tuple(lengths), volume.device,
+                                                                       volume.dtype)
 
     def lookup(self, index: torch.Tensor) -> torch.Tensor:
         """index [B,1,H,W] in coarse-bin units -> [B, levels·(2r+1), H, W], level-major, taps −r…r.
@@ -78,10 +72,26 @@ class MatchingPyramid:
         """
         b, h, w = self.shape
         x = index.reshape(b * h * w, 1) * self._scale + self._taps              # [BHW, levels·(2r+1)]
-        x = torch.minimum(torch.maximum(x, x.new_tensor(-2.0)), self._last)
+        x = torch.minimum(x.clamp(min=-2.0), self._last)
         lower = torch.floor(x)
         frac = x - lower
         at = lower.long() + self._start
         low = torch.gather(self.curves, 1, at)
         high = torch.gather(self.curves, 1, at + 1)
         return (low * (1 - frac) + high * frac).view(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
+
+
+@functools.lru_cache(maxsize=16)
+def _tap_tables(radius: int, lengths: tuple[int, ...], device: torch.device,
+                dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
+    """Per tap (level-major): the level's scale 2^-l (exact), the tap offset, the level length L_l and where the
+    level's curve starts in the concatenated row. Cached per device: no host-to-device copy per prediction."""
+    taps = 2 * radius + 1
+    offsets = [sum(n + 4 for n in lengths[:level]) for level in range(len(lengths))]
+
+    def per_tap(values: list[float]) -> torch.Tensor:
+        return torch.tensor([float(v) for v in values for _ in range(taps)], dtype=dtype, device=device)
+
+    scale = per_tap([2.0 ** -level for level in range(len(lengths))])
+    tap = torch.tensor([float(t) for t in range(-radius, radius + 1)], dtype=dtype, device=device)
+    return scale, tap.repeat(len(lengths)), per_tap(list(lengths)), per_tap(offsets).long() + 2

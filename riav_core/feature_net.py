@@ -6,6 +6,8 @@ The MnasNet layers are written here (no torchvision) with torchvision's index la
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -116,6 +118,12 @@ class FeatureFusion(nn.Module):
 
 
 def imagenet_normalize(images: torch.Tensor) -> torch.Tensor:
-    mean = images.new_tensor(IMAGENET_MEAN).view(-1, 3, 1, 1)
-    std = images.new_tensor(IMAGENET_STD).view(-1, 3, 1, 1)
+    mean, std = _imagenet_constants(images.device, images.dtype)
     return (images - mean) / std
+
+
+@functools.lru_cache(maxsize=8)
+def _imagenet_constants(device: torch.device, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Made once per device: a host-to-device copy per prediction would synchronise a GPU stream."""
+    return (torch.tensor(IMAGENET_MEAN, dtype=dtype, device=device).view(-1, 3, 1, 1),
+            torch.tensor(IMAGENET_STD, dtype=dtype, device=device).view(-1, 3, 1, 1))

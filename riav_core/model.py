@@ -190,13 +190,12 @@ def validate_inputs(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world
     lo, hi = depth_range
     if not (0 < lo < hi) or not all(map(lambda v: v == v and v != float("inf"), (lo, hi))):
         raise ValueError(f"depth_range must satisfy 0 < min < max < inf, got {depth_range}")
-    last_row = cam_to_world.new_tensor([0.0, 0.0, 0.0, 1.0])
     failed = torch.stack([
         ~torch.isfinite(intrinsics).all(),
         ~torch.isfinite(cam_to_world).all(),
         (intrinsics[..., 0, 0] <= 0).any() | (intrinsics[..., 1, 1] <= 0).any(),
         ~torch.isfinite(images).all(),
-        ((cam_to_world[..., 3, :] - last_row).abs() > 1e-6).any(),
+        (cam_to_world[..., 3, :3].abs() > 1e-6).any() | ((cam_to_world[..., 3, 3] - 1).abs() > 1e-6).any(),
     ]).tolist()
     for bad, message in zip(failed, _VALUE_ERRORS):
         if bad:
