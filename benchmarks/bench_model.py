@@ -188,7 +188,7 @@ def main() -> int:
     parser.add_argument("--variants", default="full,pose,base")
     parser.add_argument("--iters", default="8,12,24")
     parser.add_argument("--sizes", default="320x256,640x480")
-    parser.add_argument("--precision", args.precision, "--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--naive", action="store_true", help="also time the authors' execution order")

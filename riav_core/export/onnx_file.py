@@ -74,14 +74,15 @@ def weights_sha256(model: RIAVMVS) -> str:
     return digest.hexdigest()
 
 
-def example_inputs(spec: ExportSpec) -> tuple[torch.Tensor, ...]:
-    """Plausible inputs for tracing (nothing in the graph depends on their values)."""
+def example_inputs(spec: ExportSpec, device: torch.device | str = "cpu") -> tuple[torch.Tensor, ...]:
+    """Plausible inputs for tracing, on the model's device (nothing in the graph depends on their values)."""
     n, h, w = spec.views, spec.height, spec.width
     images = torch.full((1, n, 3, h, w), 0.5)
     K = torch.tensor([[float(w), 0.0, w / 2], [0.0, float(w), h / 2], [0.0, 0.0, 1.0]])
     cam_to_world = torch.eye(4).repeat(1, n, 1, 1)
     cam_to_world[0, :, 0, 3] = 0.1 * torch.arange(n)
-    return images, K.repeat(1, n, 1, 1), cam_to_world, torch.tensor([0.25, 20.0])
+    tensors = images, K.repeat(1, n, 1, 1), cam_to_world, torch.tensor([0.25, 20.0])
+    return tuple(t.to(device) for t in tensors)
 
 
 def export_onnx(model: RIAVMVS, path: str | Path, spec: ExportSpec, checkpoint_sha256: str = "",
@@ -105,7 +106,8 @@ def export_onnx(model: RIAVMVS, path: str | Path, spec: ExportSpec, checkpoint_s
             warnings.simplefilter("ignore", DeprecationWarning)
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
             warnings.filterwarnings("ignore", message="Constant folding - Only steps=1")
-            torch.onnx.export(graph, example_inputs(spec), str(tmp), dynamo=False, opset_version=spec.opset,
+            device = next(model.parameters()).device
+            torch.onnx.export(graph, example_inputs(spec, device), str(tmp), dynamo=False, opset_version=spec.opset,
                               input_names=list(INPUT_NAMES), output_names=list(output_names(model)),
                               do_constant_folding=True)
         proto = onnx.load(str(tmp))
