@@ -32,9 +32,9 @@ setup(
     ],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
-        # ONNX export (torch.onnx's dynamo exporter translates through onnxscript) and the onnxruntime backend;
+        # ONNX export (torch.onnx's TorchScript-based exporter needs only onnx) and the onnxruntime backend;
         # a GPU user swaps onnxruntime for onnxruntime-gpu, which provides the same module.
-        "onnx": ["onnx>=1.17", "onnxscript>=0.5", "onnxruntime>=1.20"],
+        "onnx": ["onnx>=1.17", "onnxruntime>=1.20"],
         "test": [
             "pytest",
             "pytest-timeout",
@@ -46,7 +46,6 @@ setup(
             "ros-jazzy-rclpy[fastrtps]",
             "ros-jazzy-common-interfaces",
             "onnx>=1.17",
-            "onnxscript>=0.5",
             "onnxruntime>=1.20",
         ],
     },

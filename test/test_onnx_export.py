@@ -99,7 +99,9 @@ def test_onnxruntime_matches_torch_with_random_weights_at_another_size(tmp_path)
     runtime = OnnxRuntimeModel(model, cache_dir=tmp_path, providers=["CPUExecutionProvider"])
     out = runtime(images, K, cam_to_world, iters=2, depth_range=(0.5, 8.0))
     reference, boundary = _torch_reference(model, images, K, cam_to_world, 2, (0.5, 8.0))
-    assert off_boundary_error(out["depth"], reference["depth"], boundary) <= DEPTH_TOL_M
+    err = off_boundary_error(out["depth"], reference["depth"], boundary)
+    print(f"random full 128x96: onnxruntime vs torch {err:.2e} m off {int(boundary.sum())} bin-boundary pixels")
+    assert err <= DEPTH_TOL_M
     assert off_boundary_error(out["confidence"], reference["confidence"], boundary) <= 1e-5
     assert boundary.sum().item() < 0.01 * boundary.numel()
 
