@@ -97,8 +97,8 @@ def test_onnxruntime_matches_torch_with_random_weights_at_another_size(tmp_path)
     cam_to_world = pose_from_axis_angle(torch.tensor([[[0.0, 0.0, 0.0], [0.01, -0.03, 0.02]]]),
                                         torch.tensor([[[0.3, -0.1, 1.0], [0.45, -0.1, 1.02]]]))
     runtime = OnnxRuntimeModel(model, cache_dir=tmp_path, providers=["CPUExecutionProvider"])
-    out = runtime(images, K, cam_to_world, iters=2, depth_range=(0.5, 8.0))
-    reference, boundary = _torch_reference(model, images, K, cam_to_world, 2, (0.5, 8.0))
+    out = runtime(images, K, cam_to_world, iters=1, depth_range=(0.5, 8.0))  # the fixture tests cover T > 1
+    reference, boundary = _torch_reference(model, images, K, cam_to_world, 1, (0.5, 8.0))
     err = off_boundary_error(out["depth"], reference["depth"], boundary)
     print(f"random full 128x96: onnxruntime vs torch {err:.2e} m off {int(boundary.sum())} bin-boundary pixels")
     assert err <= DEPTH_TOL_M
