@@ -145,6 +145,19 @@ def lookup_alone(height: int, width: int, repeats: int) -> tuple[float, float, f
     return statistics.median(t_new) * 1e3, statistics.median(t_old) * 1e3, diff
 
 
+def gru_update_alone(height: int, width: int, repeats: int) -> tuple[float, float]:
+    """The state update (1 − z)·h + z·q at the 1/4 resolution, 128 channels: lerp vs three ops, median ms."""
+    g = torch.Generator().manual_seed(0)
+    h, q, z = (torch.rand(1, 128, height // 4, width // 4, generator=g) for _ in range(3))
+    t_new, t_old = [], []
+    for _ in range(repeats):
+        for update, sink in ((lambda: torch.lerp(h, q, z), t_new), (lambda: (1 - z) * h + z * q, t_old)):
+            start = time.perf_counter()
+            update()
+            sink.append(time.perf_counter() - start)
+    return statistics.median(t_new) * 1e3, statistics.median(t_old) * 1e3
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", default="full,base")
@@ -159,10 +172,12 @@ def main() -> int:
           f"median of {args.repeats} (interleaved)\n")
     new_ms, old_ms, diff = lookup_alone(height, width, 20)
     print(f"pyramid lookup alone: {new_ms:.2f} ms (gather + lerp) vs {old_ms:.2f} ms (grid_sample), "
-          f"{old_ms / new_ms:.2f}x, max |Δ| {diff:.1e}\n")
+          f"{old_ms / new_ms:.2f}x, max |Δ| {diff:.1e}")
+    new_ms, old_ms = gru_update_alone(height, width, 20)
+    print(f"GRU state update alone: {new_ms:.2f} ms (lerp) vs {old_ms:.2f} ms ((1-z)h + zq), {old_ms / new_ms:.2f}x\n")
     print("| variant | configuration | forward (s) | vs current | max abs depth diff (m) |")
     print("|---|---|---|---|---|")
-    for variant in args.variants.split(","):
+    for variant in filter(None, args.variants.split(",")):  # --variants "" prints the single-operation rows only
         rows = measure(variant, args.iters, height, width, args.repeats)
         current = rows[0][1]
         for name, seconds, err in rows:
