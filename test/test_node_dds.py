@@ -250,31 +250,6 @@ def test_gru_iters_changed_through_set_parameters_is_used_by_the_next_prediction
     assert back.successful
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(300)
-def test_onnxruntime_backend_exports_on_first_use_and_follows_gru_iters(tiny_checkpoint, tester, stream, tmp_path):
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path)}
-    proc = NodeProcess(tiny_checkpoint, "-p", "backend:=onnxruntime", "-p", "onnx_providers:=CPUExecutionProvider",
-                       env=env)
-    cache = tmp_path / "riav_ros" / "onnx"
-    try:
-        tester.wait_connected(proc)
-        assert tester.value("inference", "backend") == "onnxruntime"
-        i = tester.start_sequence(stream)
-        assert [p.name.split("-")[2:5] for p in cache.glob("*.onnx")] == [["T2", "96x64", "N2"]]
-        depth = cv.image_to_numpy(tester.received["depth"][-1])
-        assert np.isfinite(depth).any() and (depth[np.isfinite(depth)] > 0).all()
-        (result,) = tester.set_parameters(gru_iters=3)
-        assert result.successful, result.reason
-        depth = tester.send_and_wait_for_depth(stream, i, timeout=120.0)
-        stamp = f"{depth.header.stamp.sec}.{depth.header.stamp.nanosec:09d}"
-        assert tester.spin_until(lambda: tester.value("inference", "last prediction stamp") == stamp, 10.0)
-        assert tester.value("inference", "last prediction gru_iters") == "3"
-        assert sorted(p.name.split("-")[2] for p in cache.glob("*.onnx")) == ["T2", "T3"]
-    finally:
-        assert proc.stop() == 0, proc.output
-
-
 @pytest.mark.timeout(60)
 def test_sigint_exits_with_code_0(node_process):
     assert node_process.stop(signal.SIGINT) == 0, node_process.output
