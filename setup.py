@@ -37,6 +37,9 @@ setup(
     ],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
+        # ONNX export (torch.onnx's TorchScript-based exporter needs only onnx) and the onnxruntime backend;
+        # a GPU user swaps onnxruntime for onnxruntime-gpu, which provides the same module.
+        "onnx": ["onnx>=1.17", "onnxruntime>=1.20"],
         "test": [
             "pytest",
             "pytest-timeout",
@@ -46,6 +49,8 @@ setup(
             "colcon-package-selection",
             "ros-jazzy-rclpy[fastrtps]",
             "ros-jazzy-common-interfaces",
+            "onnx>=1.17",
+            "onnxruntime>=1.20",
         ],
     },
     zip_safe=False,
@@ -59,6 +64,7 @@ setup(
             "riav-train = riav_core.train.cli:main",
             "riav-eval = riav_ros.eval_cli:main",
             "riav-average-checkpoints = riav_core.train.averaging:main",
+            "riav-export-onnx = riav_core.export.cli:main",
         ],
     },
 )

@@ -8,6 +8,8 @@
     checkpoint: ""                # empty = the project's default weights
     device: cpu                   # cpu, cuda, cuda:N, mps
     torch_threads: 0              # torch CPU threads; 0 = torch's default
+    backend: torch                # torch, onnxruntime (exported to ONNX on first use, cached)
+    onnx_providers: "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider"
     inference_width: 320          # pixels, multiple of 32
     inference_height: 256
     # inference (changeable at runtime; applied to the next prediction)

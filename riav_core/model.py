@@ -63,17 +63,18 @@ class RIAVMVS(nn.Module):
         Only F-Net, fusion and reference attention run: this is what matching pre-training supervises, and what
         one inspects to see whether the features match at all (the full pass starts its index field from it).
         """
-        (bins, _), K_quarter, T = self._geometry(images, intrinsics, cam_to_world, 1, depth_range)
+        bins, _ = self._validated_planes(images, intrinsics, cam_to_world, 1, depth_range)
         ref, src = self.depth.view_features(images)
-        volume = plane_sweep_correlation(ref, src, T, K_quarter, bins, self.config.correlation_scale)
+        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
+        volume = plane_sweep_correlation(ref, src, relative_poses(cam_to_world), K_quarter, bins,
+                                         self.config.correlation_scale)
         return volume, bins
 
-    def _geometry(self, images, intrinsics, cam_to_world, iters, depth_range):
-        """Validated inputs -> ((coarse, fine) planes, 1/4-scale intrinsics, ref→src relative poses [B,V,4,4])."""
+    def _validated_planes(self, images, intrinsics, cam_to_world, iters, depth_range):
+        """Validate the inputs and return the (coarse, fine) planes of the depth range (default: the checkpoint's)."""
         depth_range = (self.config.min_depth, self.config.max_depth) if depth_range is None else depth_range
         validate_inputs(images, intrinsics, cam_to_world, iters, depth_range)
-        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
-        return self.bins(depth_range, images.device), K_quarter, relative_poses(cam_to_world)
+        return self.bins(depth_range, images.device)
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                 iters: int | None = None, depth_range: tuple[float, float] | None = None,
@@ -91,17 +92,26 @@ class RIAVMVS(nn.Module):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         dtype = PRECISIONS[precision]
+        iters = self.config.default_iters if iters is None else int(iters)
+        planes = self._validated_planes(images, intrinsics, cam_to_world, iters, depth_range)
         with torch.autocast(images.device.type, dtype=dtype, enabled=dtype is not None):
-            out = self._forward(images, intrinsics, cam_to_world, iters, depth_range, return_iterations,
-                                pose_input_depth, keep_debug)
+            out = self.predict(images, intrinsics, cam_to_world, iters, planes, return_iterations,
+                               pose_input_depth, keep_debug)
         if dtype is not None:
             out = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out.items()}
         return out
 
-    def _forward(self, images, intrinsics, cam_to_world, iters, depth_range, return_iterations,
-                 pose_input_depth, keep_debug) -> dict[str, torch.Tensor | list[torch.Tensor]]:
-        iters = self.config.default_iters if iters is None else int(iters)
-        (bins, fine_bins), K_quarter, T = self._geometry(images, intrinsics, cam_to_world, iters, depth_range)
+    def predict(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, iters: int,
+                planes: tuple[torch.Tensor, torch.Tensor], return_iterations: bool = False,
+                pose_input_depth: torch.Tensor | None = None,
+                keep_debug: bool = False) -> dict[str, torch.Tensor | list[torch.Tensor]]:
+        """The forward pass proper, for already validated inputs and given (coarse, fine) planes [D], [D_fine].
+
+        No Python branch here depends on a tensor's value, so a tracer (the ONNX export) records it as one graph.
+        """
+        bins, fine_bins = planes
+        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
+        T = relative_poses(cam_to_world)
         n = images.shape[1]
         all_iters = return_iterations or self.training
         encoding = self.depth.encode(images, keep_debug)
@@ -159,7 +169,11 @@ def _pass_debug(result: DepthPass, name: str) -> dict[str, torch.Tensor | list[t
 
 def validate_inputs(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, iters: int,
                     depth_range: tuple[float, float]) -> None:
-    """Clear errors instead of silent garbage: shapes, sizes, finiteness, ranges."""
+    """Clear errors instead of silent garbage: shapes, sizes, finiteness, ranges.
+
+    The value checks are one fused reduction read back once: on a GPU every separate `.all()` would stall the
+    host until the device catches up.
+    """
     if images.dim() != 5 or images.shape[2] != 3:
         raise ValueError(f"images must be [B,N,3,H,W], got {tuple(images.shape)}")
     b, n, _, h, w = images.shape
@@ -171,16 +185,22 @@ def validate_inputs(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world
         raise ValueError(f"intrinsics must be [B,N,3,3] = {(b, n, 3, 3)}, got {tuple(intrinsics.shape)}")
     if tuple(cam_to_world.shape) != (b, n, 4, 4):
         raise ValueError(f"cam_to_world must be [B,N,4,4] = {(b, n, 4, 4)}, got {tuple(cam_to_world.shape)}")
-    if not torch.isfinite(intrinsics).all():
-        raise ValueError("intrinsics contain NaN or inf")
-    if not torch.isfinite(cam_to_world).all():
-        raise ValueError("cam_to_world contains NaN or inf")
-    if (intrinsics[..., 0, 0] <= 0).any() or (intrinsics[..., 1, 1] <= 0).any():
-        raise ValueError("focal lengths must be positive")
-    if not torch.isfinite(images).all():
-        raise ValueError("images contain NaN or inf")
     if iters < 1:
         raise ValueError(f"iters must be >= 1, got {iters}")
     lo, hi = depth_range
     if not (0 < lo < hi) or not all(map(lambda v: v == v and v != float("inf"), (lo, hi))):
         raise ValueError(f"depth_range must satisfy 0 < min < max < inf, got {depth_range}")
+    failed = torch.stack([
+        ~torch.isfinite(intrinsics).all(),
+        ~torch.isfinite(cam_to_world).all(),
+        (intrinsics[..., 0, 0] <= 0).any() | (intrinsics[..., 1, 1] <= 0).any(),
+        ~torch.isfinite(images).all(),
+        (cam_to_world[..., 3, :3].abs() > 1e-6).any() | ((cam_to_world[..., 3, 3] - 1).abs() > 1e-6).any(),
+    ]).tolist()
+    for bad, message in zip(failed, _VALUE_ERRORS):
+        if bad:
+            raise ValueError(message)
+
+
+_VALUE_ERRORS = ("intrinsics contain NaN or inf", "cam_to_world contains NaN or inf", "focal lengths must be positive",
+                 "images contain NaN or inf", "cam_to_world must be rigid transforms (last row [0, 0, 0, 1])")

@@ -35,6 +35,7 @@ from std_msgs.msg import Header
 
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
 from riav_core.text import clip_repr
+from riav_ros.backend import check_device, make_backend
 from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
                                   scale_intrinsics, transform_from_xyz_quat)
 from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError
@@ -258,18 +259,6 @@ class _Throttled:
         return text + (f" ({repeats} more since the last report)" if repeats else "")
 
 
-def check_device(device: str) -> None:
-    """ParamError when this torch build cannot run on ``device`` (e.g. cuda on a CPU-only wheel)."""
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        reason = "this torch build has no CUDA" if torch.version.cuda is None else "no CUDA device is visible"
-        raise ParamError(f"device={device!r}, but {reason} (torch {torch.__version__}); use device:=cpu or "
-                         "install a CUDA build of torch")
-    if device.startswith("cuda:") and int(device[5:]) >= torch.cuda.device_count():
-        raise ParamError(f"device={device!r}, but only {torch.cuda.device_count()} CUDA device(s) are visible")
-    if device == "mps" and not torch.backends.mps.is_available():
-        raise ParamError("device='mps', but MPS is not available here; use device:=cpu")
-
-
 def load_model_for(params: NodeParams) -> Any:
     """The model named by the parameters: ``checkpoint`` (empty = packaged default weights) on ``device``."""
     import riav_core
@@ -293,7 +282,7 @@ class DepthPipeline:
         self._clock = clock
         self._log = _Throttled(logger or logging.getLogger("riav_ros.pipeline"), clock=clock)
         self.stats = PipelineStats(clock)
-        self.model = model if model is not None else load_model_for(params)
+        self.model = make_backend(params, model if model is not None else load_model_for(params))
         params.depth_range(self.trained_depth_range)
         self.device = torch.device(params.device)
         self.wanted_outputs: frozenset[str] = frozenset(OUTPUT_KEYS)
@@ -331,6 +320,7 @@ class DepthPipeline:
         """Static facts for diagnostics."""
         return {"model_variant": str(getattr(self.model, "variant", "unknown")),
                 "checkpoint": self._params.checkpoint or "(default weights)", "device": str(self.device),
+                "backend": self._params.backend,
                 "inference_size": f"{self._params.inference_width}x{self._params.inference_height}"}
 
     @staticmethod

@@ -45,7 +45,8 @@ _stream_bases = itertools.count(1000.0, 100.0)  # every test jumps the clock: th
 class NodeProcess:
     """The console script in its own process group; output is collected by a thread so the pipe never fills."""
 
-    def __init__(self, checkpoint: Path, *extra: str, namespace: str = NAMESPACE) -> None:
+    def __init__(self, checkpoint: Path, *extra: str, namespace: str = NAMESPACE,
+                 env: dict[str, str] | None = None) -> None:
         self.namespace = namespace
         cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
                "-p", f"checkpoint:={checkpoint}", "-p", "inference_width:=96", "-p", "inference_height:=64",
@@ -53,7 +54,7 @@ class NodeProcess:
                "-p", "stale_input_timeout:=1.0",
                "-r", f"__ns:={namespace}", "-r", f"__node:={NODE}", "-r", "image:=camera/image_raw", *extra]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     start_new_session=True, env=os.environ.copy(), cwd=REPO)
+                                     start_new_session=True, env=env or os.environ.copy(), cwd=REPO)
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()

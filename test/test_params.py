@@ -131,3 +131,18 @@ def test_an_unknown_name_or_a_long_string_is_echoed_cut_short():
         with pytest.raises(ParamError) as err:
             NodeParams.from_dict(changes)
         assert "..." in str(err.value) and len(str(err.value)) < 200, str(err.value)[:300]
+
+
+def test_backend_and_provider_parameters():
+    params = NodeParams.from_dict({"backend": "onnxruntime", "onnx_providers": " CUDAExecutionProvider, "
+                                                                              "CPUExecutionProvider"})
+    assert params.provider_list == ("CUDAExecutionProvider", "CPUExecutionProvider")
+    assert NodeParams().provider_list == ("TensorrtExecutionProvider", "CUDAExecutionProvider",
+                                          "CPUExecutionProvider")
+    assert not NodeParams.spec("backend").runtime and not NodeParams.spec("onnx_providers").runtime
+    for values, match in (({"backend": "tensorrt"}, "must be one of torch, onnxruntime"),
+                          ({"onnx_providers": ""}, "comma-separated list"),
+                          ({"onnx_providers": "CUDA;CPU"}, "comma-separated list"),
+                          ({"backend": "onnxruntime", "device": "mps"}, "not mps")):
+        with pytest.raises(ParamError, match=match):
+            NodeParams.from_dict(values)
