@@ -55,6 +55,7 @@ setup(
             "riav-train = riav_core.train.cli:main",
             "riav-eval = riav_core.evaluation.cli:main",
             "riav-average-checkpoints = riav_core.train.averaging:main",
+            "riav-finetune = riav_ros.finetune:main",
         ],
     },
 )

@@ -278,6 +278,8 @@ class DepthPipeline:
         self._worker: threading.Thread | None = None
         self._stopping = False
         self.run_inline = False  # replay: run each job in the submitting call (no worker, no slot, no drops)
+        #: Fine-tuning: each keyframe job (reference, measurement keyframes) goes here instead of to the model.
+        self.job_sink: Callable[[Keyframe, list[Keyframe]], None] | None = None
 
     # -- configuration -----------------------------------------------------------------------------
 
@@ -407,6 +409,9 @@ class DepthPipeline:
     # -- the job slot ------------------------------------------------------------------------------
 
     def _submit(self, job: _Job) -> None:
+        if self.job_sink is not None:
+            self.job_sink(job.reference, job.measurements)
+            return
         if self.run_inline and self._worker is None:
             self._run(job)
             return

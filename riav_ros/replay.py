@@ -50,8 +50,8 @@ from riav_ros.evaluate import DepthEvaluator, EvaluationResult, output_stem, wri
 from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError
 from riav_ros.pipeline import DepthPipeline
 
-__all__ = ["ReplayTopics", "ReplaySummary", "ReplayError", "replay", "load_params_file", "parse_overrides",
-           "make_params", "main", "NODE_NAME", "POSE_TYPES"]
+__all__ = ["ReplayTopics", "ReplaySummary", "ReplayError", "replay", "resolve_topics", "load_params_file",
+           "parse_overrides", "make_params", "main", "NODE_NAME", "POSE_TYPES"]
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +235,7 @@ class Progress:
 
 # -------------------------------------------------------------------------------------------- replay
 
-def _resolve_topics(available: dict[str, TopicInfo], topics: ReplayTopics) -> ReplayTopics:
+def resolve_topics(available: dict[str, TopicInfo], topics: ReplayTopics) -> ReplayTopics:
     """Check names and types; a default name missing from the bag falls back to the only topic of its type."""
     defaults = ReplayTopics()
     listing = ", ".join(f"{t} [{i.type}]" for t, i in sorted(available.items())) or "(none)"
@@ -294,7 +294,7 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
     params = params or NodeParams()
     reader = BagReader(input)
     try:
-        topics = _resolve_topics(reader.topics, topics)
+        topics = resolve_topics(reader.topics, topics)
         pose_type = POSE_TYPES[reader.topics[topics.pose].type]
         if pose_type != params.pose_msg_type:
             params = params.with_changes({"pose_msg_type": pose_type}, allow_read_only=True)

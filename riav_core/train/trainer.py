@@ -18,7 +18,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -234,6 +234,8 @@ class Trainer:
         self._averaged_step = -1                #: the step last added to `average` (never add one twice)
         #: Set from a signal handler (riav-train's SIGTERM): the loop ends after the current step, then saves.
         self.stop_requested = False
+        #: Called with every step's row (loss parts, seconds, step) after the step: progress bars, monitors.
+        self.on_step: Callable[[dict[str, float]], None] | None = None
         self._resume()
         trained = MatchingStage(self.model) if config.objective == "matching" else self.model
         self.net = (DistributedDataParallel(trained, device_ids=[self.device.index] if self.device.type == "cuda"
@@ -258,6 +260,14 @@ class Trainer:
         if self.average is not None and state.get("average"):
             self.average = WeightAverage.restore(state["average"]["weights"])
             self._averaged_step = int(state["average"]["step"])
+        self.restore_extra_state(state)
+
+    def extra_state(self) -> dict[str, Any]:
+        """Entries a subclass adds to last.pt (e.g. fine-tuning's validation history); restored on resume."""
+        return {}
+
+    def restore_extra_state(self, state: dict[str, Any]) -> None:
+        """Take back what `extra_state` stored, from a resumed last.pt."""
 
     def save(self) -> None:
         if self.rank != 0:
@@ -269,6 +279,7 @@ class Trainer:
                  "python_rng": random.getstate()}
         if self.average is not None and self.average.count:
             state["average"] = {"weights": self.average.export(), "step": self._averaged_step}
+        state.update(self.extra_state())
         tmp = self.out_dir / "last.pt.tmp"
         torch.save(state, tmp)
         os.replace(tmp, self.out_dir / "last.pt")       # never leave a half-written resume file
@@ -381,6 +392,8 @@ class Trainer:
                 row["step"] = self.step
                 window.append(row)
                 self.history.append(row)
+                if self.on_step is not None:
+                    self.on_step(row)
                 if self.rank == 0 and (self.step % cfg.log_every == 0 or self.step == cfg.steps):
                     writer = self._log(log_path, window, writer)
                     window = []
@@ -422,9 +435,13 @@ class Trainer:
         print(f"riav-train: BatchNorm statistics re-measured over {used} samples", flush=True)
         return used
 
-    def _log(self, path: Path, window: list[dict[str, float]], writer):
-        keys = (["step", "loss", "matching", "plane_error", "peak_probability"] if self.config.objective == "matching"
+    def log_keys(self) -> list[str]:
+        """Columns of log.csv and the printed log line."""
+        return (["step", "loss", "matching", "plane_error", "peak_probability"] if self.config.objective == "matching"
                 else ["step", "loss", "sequence", "softargmin", "photometric", "matching", "abs_rel"]) + ["grad_norm", "lr", "seconds"]
+
+    def _log(self, path: Path, window: list[dict[str, float]], writer):
+        keys = self.log_keys()
         mean = {}
         for k in keys:
             values = [r[k] for r in window if k in r and not math.isnan(r[k])]

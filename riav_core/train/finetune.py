@@ -1,0 +1,400 @@
+"""Fine-tuning a checkpoint on the user's own posed recordings, with or without ground-truth depth.
+
+    sequences = [PosedSequence(images, K, cam_to_world, depth=None), ...]
+    result = finetune(sequences, FinetuneConfig(init_checkpoint="", out_dir="runs/ft", output="ft.pt", steps=200))
+
+Why: synthetic pre-training leaves a domain gap on real video; a robot's own recordings of its own world close
+it. Samples (reference + measurement frames) are the ones the node predicts at run time: each sequence's poses
+go through the DeepVideoMVS keyframe buffer (`keyframes.simulate`, the node's KeyframeBuffer), optionally plus
+the DVMVS training crawler's triplets; a sequence may also bring its own rows (riav-finetune records the
+pipeline's jobs). With depth on every training reference the authors' supervised objective is used
+(losses.total_loss), otherwise the self-supervised photometric one (self_supervised.py).
+
+The held-out tail of every sequence (the last `val_fraction` of its keyframe predictions) validates: mean
+minimum reprojection error, plus abs-rel/δ when it has ground truth. The start checkpoint is validated first,
+and `output` always holds the best-validating weights so far (the start's, if training never beat them).
+Everything else is riav-train's Trainer: resumable from out_dir/last.pt, SIGTERM-safe, log.csv.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset
+
+from .. import keyframes
+from ..checkpoint import DEFAULT_WEIGHTS, load_model, save_checkpoint
+from ..data import datasets
+from ..evaluation.metrics import MetricsAccumulator, MetricsConfig
+from .augment import color_augment
+from .self_supervised import SelfSupervisedConfig, self_supervised_loss, validation_photometric_error
+from .trainer import TrainConfig, Trainer
+
+SUPERVISION = ("auto", "supervised", "self_supervised")
+TRAINABLE = ("all", "no_features", "refinement")
+#: Modules trained by each `trainable` choice (prefixes of parameter names; "all" trains everything).
+_TRAINED_PREFIXES = {"refinement": ("depth.update_block.", "depth.prob_net.", "depth.context_zqr_convs.")}
+_FROZEN_PREFIXES = {"no_features": ("depth.feature_extractor.", "depth.feature_shrinker.")}
+
+
+@dataclass
+class PosedSequence:
+    """One recording in memory: frames in time order with their intrinsics and camera-to-world poses.
+
+    images [N,H,W,3] uint8 (or float in [0,1]) RGB; K [3,3] or [N,3,3] pixels at the images' size;
+    cam_to_world [N,4,4] metres, OpenCV optical axes (NaN rows = no pose); depth [N,H,W] metres of ground
+    truth (0 or NaN = invalid), or None; stamps [N] seconds (needed only by a keyframe timeout rule).
+    `samples` are explicit (reference, measurement…) frame-index rows; None lets the keyframe buffer choose.
+    """
+
+    images: np.ndarray
+    K: np.ndarray
+    cam_to_world: np.ndarray
+    depth: np.ndarray | None = None
+    stamps: np.ndarray | None = None
+    samples: Sequence[tuple[int, ...]] | None = None
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        n = len(self.images)
+        if np.asarray(self.images).ndim != 4 or np.asarray(self.images).shape[-1] != 3:
+            raise ValueError(f"images must be [N,H,W,3], got shape {np.asarray(self.images).shape}")
+        if np.asarray(self.cam_to_world).shape != (n, 4, 4):
+            raise ValueError(f"cam_to_world must be [{n},4,4], got {np.asarray(self.cam_to_world).shape}")
+        if np.asarray(self.K).shape not in ((3, 3), (n, 3, 3)):
+            raise ValueError(f"K must be [3,3] or [{n},3,3], got {np.asarray(self.K).shape}")
+        if self.depth is not None and np.asarray(self.depth).shape != np.asarray(self.images).shape[:3]:
+            raise ValueError(f"depth must be [N,H,W] = {np.asarray(self.images).shape[:3]}, "
+                             f"got {np.asarray(self.depth).shape}")
+        if self.stamps is not None and len(self.stamps) != n:
+            raise ValueError(f"got {len(self.stamps)} stamps for {n} frames")
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def intrinsics(self, frame: int) -> np.ndarray:
+        K = np.asarray(self.K, dtype=np.float64)
+        return K if K.ndim == 2 else K[frame]
+
+
+@dataclass
+class FinetuneConfig(TrainConfig):
+    """TrainConfig with fine-tuning defaults, plus how samples are chosen, validated and supervised."""
+
+    lr: float = 2e-5                       #: a fifth of the authors' from-scratch rate: the start is trained
+    lr_milestones: tuple[float, ...] = ()  #: constant learning rate
+    checkpoint_every: int = 25             #: also how often the held-out tail is validated
+    log_every: int = 5
+    preview_every: int = 0
+    #: The pose net's input is warped with the model's own depth, as at run time (real ground truth has holes).
+    gt_pose_input_prob: float = 0.0
+    output: str = "finetuned.pt"          #: the best-validating checkpoint (project format, load_model reads it)
+    #: "auto": supervised when every training reference has ground truth, else self-supervised.
+    supervision: str = "auto"
+    val_fraction: float = 0.2              #: held-out tail of each sequence's keyframe predictions
+    val_max_samples: int = 16              #: validation samples used (evenly spaced over the held-out tails)
+    val_iters: int = 0                     #: GRU iterations at validation (0 = `iters`)
+    n_measurement_frames: int = 2          #: measurement frames per sample, the node's n_measurement_frames
+    keyframe_config: keyframes.KeyframeConfig = field(default_factory=keyframes.KeyframeConfig)
+    crawler_samples: bool = False          #: also train on the DVMVS crawler's triplets (2 measurement frames)
+    #: Which parameters learn: "all", "no_features" (F-Net frozen), "refinement" (GRU and heads only).
+    trainable: str = "all"
+    smoothness_weight: float = 1e-3        #: self-supervised edge-aware smoothness weight
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.supervision not in SUPERVISION:
+            raise ValueError(f"supervision must be one of {SUPERVISION}, got {self.supervision!r}")
+        if self.trainable not in TRAINABLE:
+            raise ValueError(f"trainable must be one of {TRAINABLE}, got {self.trainable!r}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.crawler_samples and self.n_measurement_frames != 2:
+            raise ValueError("crawler_samples gives triplets: it needs n_measurement_frames = 2")
+
+
+# ------------------------------------------------------------------------------------------ samples
+
+def keyframe_rows(sequence: PosedSequence, n_measurement_frames: int,
+                  config: keyframes.KeyframeConfig = keyframes.KeyframeConfig()) -> list[tuple[int, ...]]:
+    """(reference, measurement…) of every prediction the node's keyframe buffer makes on this sequence with
+    exactly `n_measurement_frames` measurement frames, in time order (explicit `samples` win)."""
+    if sequence.samples is not None:
+        rows = [tuple(int(i) for i in row) for row in sequence.samples]
+    else:
+        poses = np.asarray(sequence.cam_to_world, dtype=np.float64)
+        stamps = None if sequence.stamps is None else [float(s) for s in sequence.stamps]
+        rows = [(ref, *meas) for ref, meas in keyframes.simulate(poses, n_measurement_frames, stamps=stamps,
+                                                                 **dataclasses.asdict(config))]
+    bad = [row for row in rows if not all(0 <= i < len(sequence) for i in row)]
+    if bad:
+        raise ValueError(f"sample {bad[0]} indexes outside the sequence's {len(sequence)} frames")
+    return [row for row in rows if len(row) == n_measurement_frames + 1]
+
+
+def split_tail(rows: Sequence[tuple[int, ...]], val_fraction: float) -> tuple[list[tuple[int, ...]], int]:
+    """Validation rows = the last `val_fraction` of the time-ordered predictions (at least one when the
+    fraction is > 0 and there are two or more); returns them and the first held-out frame index."""
+    if val_fraction <= 0 or len(rows) < 2:
+        return [], math.inf
+    held = min(len(rows) - 1, max(1, round(val_fraction * len(rows))))
+    tail = list(rows[-held:])
+    return tail, min(row[0] for row in tail)
+
+
+def build_samples(sequences: Sequence[PosedSequence], config: FinetuneConfig
+                  ) -> tuple[list[tuple[int, ...]], list[tuple[int, ...]]]:
+    """Training and validation rows (sequence index, reference, measurement…).
+
+    Training rows use only frames before the held-out tail, so no validation reference is ever trained on.
+    """
+    train, val = [], []
+    for s, sequence in enumerate(sequences):
+        rows = keyframe_rows(sequence, config.n_measurement_frames, config.keyframe_config)
+        tail, first_held = split_tail(rows, config.val_fraction)
+        candidates = list(rows)
+        if config.crawler_samples:
+            candidates += [tuple(t) for t in datasets.training_triplets(np.asarray(sequence.cam_to_world))]
+        train += [(s, *row) for row in candidates if max(row) < first_held]
+        val += [(s, *row) for row in tail]
+    return train, val
+
+
+def has_ground_truth(sequence: PosedSequence, frame: int, min_valid_pixels: int = 100) -> bool:
+    if sequence.depth is None:
+        return False
+    depth = np.asarray(sequence.depth[frame])
+    return int((np.isfinite(depth) & (depth > 0)).sum()) > min_valid_pixels
+
+
+class FinetuneDataset(Dataset):
+    """The training-sample dict of datasets.py (images, depth, intrinsics, cam_to_world, frame_indices) from
+    in-memory sequences, resized to the training size; depth is zeros (invalid) where there is none."""
+
+    def __init__(self, sequences: Sequence[PosedSequence], rows: Sequence[tuple[int, ...]], height: int,
+                 width: int) -> None:
+        self.sequences = list(sequences)
+        self.rows = [tuple(int(v) for v in row) for row in rows]
+        self.size_hw = (int(height), int(width))
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def _image(self, sequence: PosedSequence, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        image = np.asarray(sequence.images[frame])
+        image = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
+        K = datasets.scale_intrinsics(sequence.intrinsics(frame), image.shape[:2], self.size_hw)
+        return datasets.resize_image(image, self.size_hw), K
+
+    def __getitem__(self, index: int) -> dict[str, Tensor]:
+        s, *frames = self.rows[index]
+        sequence = self.sequences[s]
+        views = [self._image(sequence, f) for f in frames]
+        if sequence.depth is None:
+            depth = np.zeros(self.size_hw, dtype=np.float32)
+        else:
+            depth = np.nan_to_num(np.asarray(sequence.depth[frames[0]], dtype=np.float32), nan=0.0, posinf=0.0)
+            depth = datasets.resize_depth(np.where(depth > 0, depth, 0.0).astype(np.float32), self.size_hw)
+        return {"images": torch.from_numpy(np.stack([v[0] for v in views])).permute(0, 3, 1, 2).contiguous(),
+                "depth": torch.from_numpy(np.ascontiguousarray(depth))[None],
+                "intrinsics": torch.from_numpy(np.stack([v[1] for v in views])).float(),
+                "cam_to_world": torch.from_numpy(np.asarray(sequence.cam_to_world)[frames]).float(),
+                "frame_indices": torch.as_tensor(frames, dtype=torch.long)}
+
+
+# ------------------------------------------------------------------------------------------ trainer
+
+class FinetuneTrainer(Trainer):
+    """Trainer with the self-supervised objective, frozen parts, and validation that keeps the best weights."""
+
+    def __init__(self, config: FinetuneConfig, train_set: FinetuneDataset, val_set: FinetuneDataset,
+                 supervised: bool) -> None:
+        self.supervised = supervised
+        self.val_set = val_set
+        self.validations: list[dict[str, float]] = []
+        self.best: dict[str, float] | None = None
+        self.self_supervised_config = SelfSupervisedConfig(smoothness_weight=config.smoothness_weight)
+        #: Set from another thread or a signal handler: like `stop_requested`, read between steps and at save.
+        self.stop_event: threading.Event | None = None
+        super().__init__(config, train_set)
+        self._freeze()
+        self.criterion = "abs_rel" if any(
+            has_ground_truth(val_set.sequences[s], ref) for s, ref, *_ in val_set.rows) else "photometric"
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop_requested or (self.stop_event is not None and self.stop_event.is_set())
+
+    @stop_requested.setter
+    def stop_requested(self, value: bool) -> None:
+        self._stop_requested = value
+
+    # -- which parameters learn ----------------------------------------------------------------------
+    def _is_trained(self, name: str) -> bool:
+        choice = self.config.trainable
+        if choice in _TRAINED_PREFIXES:
+            return name.startswith(_TRAINED_PREFIXES[choice])
+        return not name.startswith(_FROZEN_PREFIXES.get(choice, ()))
+
+    def _freeze(self) -> None:
+        for name, parameter in self.model.named_parameters():
+            parameter.requires_grad_(self._is_trained(name))
+        self._set_train_mode()
+
+    def _set_train_mode(self) -> None:
+        """Train mode, except frozen modules: their BatchNorm statistics stay the start's."""
+        self.model.train()
+        for name, module in self.model.named_modules():
+            own = list(module.parameters(recurse=False))
+            if own and not any(p.requires_grad for p in own):
+                module.eval()
+
+    # -- objective -----------------------------------------------------------------------------------
+    def _loss(self, batch):
+        if self.supervised:
+            return super()._loss(batch)
+        cfg = self.config
+        batch = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in batch.items()}
+        images = color_augment(batch["images"]) if cfg.color_augment else batch["images"]
+        amp_dtype = self._amp_dtype
+        with torch.autocast(self.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+            out = self.net(images, batch["intrinsics"], batch["cam_to_world"], iters=cfg.iters,
+                           depth_range=(cfg.min_depth, cfg.max_depth))
+        loss, parts = self_supervised_loss(out, batch, cfg.iters, self.self_supervised_config)
+        self._last = (batch, out["depth"].detach())
+        return loss, {"loss": float(loss.detach()), **parts}
+
+    def log_keys(self) -> list[str]:
+        if self.supervised:
+            return super().log_keys()
+        return ["step", "loss", "photometric", "smoothness", "kept_pixels", "grad_norm", "lr", "seconds"]
+
+    # -- validation and the best checkpoint ----------------------------------------------------------
+    def validation_rows(self) -> list[int]:
+        """Evenly spaced indices into the validation set (at most val_max_samples)."""
+        n = len(self.val_set)
+        keep = min(n, max(1, self.config.val_max_samples))
+        return sorted({int(round(i * (n - 1) / max(keep - 1, 1))) for i in range(keep)}) if n else []
+
+    def validate(self) -> dict[str, float]:
+        """Photometric error (and depth metrics where there is ground truth) on the held-out tails."""
+        cfg = self.config
+        accumulator = MetricsAccumulator(MetricsConfig(min_depth=cfg.min_depth, max_depth=cfg.max_depth))
+        photometric = []
+        self.model.eval()
+        try:
+            with torch.no_grad():
+                for index in self.validation_rows():
+                    sample = {k: v[None].to(self.device) for k, v in self.val_set[index].items()}
+                    out = self.model(sample["images"], sample["intrinsics"], sample["cam_to_world"],
+                                     iters=cfg.val_iters or cfg.iters, depth_range=(cfg.min_depth, cfg.max_depth))
+                    photometric.append(validation_photometric_error(out, sample))
+                    if bool((sample["depth"] > 0).any()):
+                        accumulator.update(out["depth"][0].cpu(), sample["depth"][0].cpu())
+        finally:
+            self._set_train_mode()
+        means = accumulator.mean() if len(accumulator) else {}
+        return {"step": self.step, "photometric": float(np.nanmean(photometric)) if photometric else math.nan,
+                "abs_rel": means.get("abs_rel", math.nan), "a1": means.get("a1", math.nan),
+                "scored": len(accumulator)}
+
+    def validate_and_keep_best(self) -> dict[str, float]:
+        row = self.validate()
+        self.validations.append(row)
+        score = row[self.criterion]
+        improved = math.isfinite(score) and not score >= self.best[self.criterion] if self.best else True
+        if improved or not len(self.val_set):  # nothing held out: the output follows the latest weights
+            self.best = row
+            self._write_best()
+        if self.rank == 0:
+            print(f"riav-finetune: validation at step {self.step}: photometric {row['photometric']:.4f}"
+                  + (f", abs-rel {row['abs_rel']:.4f}, delta<1.25 {row['a1']:.4f}" if row["scored"] else "")
+                  + f" (best: step {self.best['step']})", flush=True)
+        return row
+
+    def _write_best(self) -> None:
+        output = Path(self.config.output)
+        tmp = output.with_name(output.name + ".tmp")
+        save_checkpoint(self.model, tmp, metadata={
+            "steps": self.step, "finetuned_from": self.config.init_checkpoint or str(DEFAULT_WEIGHTS),
+            "supervision": "supervised" if self.supervised else "self_supervised", "validation": self.best,
+            "train_config": dataclasses.asdict(self.config)})
+        os.replace(tmp, output)  # never a half-written checkpoint under the output name
+
+    def save(self) -> None:
+        if not self.stop_requested and not (self.validations and self.validations[-1]["step"] == self.step):
+            self.validate_and_keep_best()
+        super().save()
+
+    def extra_state(self) -> dict[str, Any]:
+        return {"finetune": {"validations": self.validations, "best": self.best}}
+
+    def restore_extra_state(self, state: dict[str, Any]) -> None:
+        saved = state.get("finetune") or {}
+        self.validations = list(saved.get("validations", []))
+        self.best = saved.get("best")
+
+    def run(self) -> list[dict[str, float]]:
+        if not self.validations:  # the start's score: the output is never worse than what training began with
+            self.validate_and_keep_best()
+        return super().run()
+
+
+# ------------------------------------------------------------------------------------------ entry point
+
+@dataclass
+class FinetuneResult:
+    trainer: FinetuneTrainer
+    train_samples: int
+    val_samples: int
+    supervised: bool
+
+    @property
+    def best(self) -> dict[str, float] | None:
+        return self.trainer.best
+
+
+def prepare(sequences: Sequence[PosedSequence], config: FinetuneConfig, overwrite: bool = False) -> FinetuneResult:
+    """Samples, objective and trainer for a run (nothing trained yet); `run()` on `.trainer` trains.
+
+    The start checkpoint fixes the variant and the planes; `output` is refused if it exists and this is not a
+    resumed run of `out_dir` (it is not ours to replace) unless `overwrite`.
+    """
+    start = load_model(config.init_checkpoint or None)
+    config = dataclasses.replace(config, variant=start.variant, min_depth=start.config.min_depth,
+                                 max_depth=start.config.max_depth,
+                                 init_checkpoint=config.init_checkpoint or str(DEFAULT_WEIGHTS))
+    resuming = config.resume and (Path(config.out_dir) / "last.pt").exists()
+    if Path(config.output).exists() and not (resuming or overwrite):
+        raise FileExistsError(f"{config.output} already exists and {config.out_dir} holds no run to resume "
+                              "(pass overwrite=True / --overwrite to replace it)")
+    train_rows, val_rows = build_samples(sequences, config)
+    if not train_rows:
+        raise ValueError("no training samples: the keyframe buffer chose no prediction with "
+                         f"{config.n_measurement_frames} measurement frames before the held-out tail "
+                         "(the recording is too short or the camera hardly moved)")
+    with_depth = [has_ground_truth(sequences[s], ref) for s, ref, *_ in train_rows]
+    supervised = all(with_depth) if config.supervision == "auto" else config.supervision == "supervised"
+    if supervised:  # samples whose reference has no ground truth (unmatched stamps, empty maps) are left out
+        train_rows = [row for row, ok in zip(train_rows, with_depth) if ok]
+        if not train_rows:
+            raise ValueError("supervised fine-tuning needs ground truth: no training reference has any")
+    train_set = FinetuneDataset(sequences, train_rows, config.height, config.width)
+    val_set = FinetuneDataset(sequences, val_rows, config.height, config.width)
+    trainer = FinetuneTrainer(config, train_set, val_set, supervised)
+    return FinetuneResult(trainer, len(train_rows), len(val_rows), supervised)
+
+
+def finetune(sequences: Sequence[PosedSequence], config: FinetuneConfig, overwrite: bool = False) -> FinetuneResult:
+    """Fine-tune on in-memory sequences; the best checkpoint is `config.output` (see the module docstring)."""
+    result = prepare(sequences, config, overwrite)
+    result.trainer.run()
+    return result
