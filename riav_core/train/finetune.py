@@ -216,7 +216,7 @@ class FinetuneTrainer(Trainer):
     """Trainer with the self-supervised objective, frozen parts, and validation that keeps the best weights."""
 
     def __init__(self, config: FinetuneConfig, train_set: FinetuneDataset, val_set: FinetuneDataset,
-                 supervised: bool) -> None:
+                 supervised: bool, model: Any = None) -> None:
         self.supervised = supervised
         self.val_set = val_set
         self.validations: list[dict[str, float]] = []
@@ -224,7 +224,7 @@ class FinetuneTrainer(Trainer):
         self.self_supervised_config = SelfSupervisedConfig(smoothness_weight=config.smoothness_weight)
         #: Set from another thread or a signal handler: like `stop_requested`, read between steps and at save.
         self.stop_event: threading.Event | None = None
-        super().__init__(config, train_set)
+        super().__init__(config, train_set, model)
         self._freeze()
         self.criterion = "abs_rel" if any(
             has_ground_truth(val_set.sequences[s], ref) for s, ref, *_ in val_set.rows) else "photometric"
@@ -362,16 +362,26 @@ class FinetuneResult:
         return self.trainer.best
 
 
+def choose_supervision(sequences: Sequence[PosedSequence], train_rows: list[tuple[int, ...]], supervision: str
+                       ) -> tuple[bool, list[tuple[int, ...]]]:
+    """(supervised?, the rows to train on): "auto" supervises when every training reference has ground truth;
+    supervised training leaves out the rows whose reference has none (unmatched stamps, empty maps)."""
+    with_depth = [has_ground_truth(sequences[s], ref) for s, ref, *_ in train_rows]
+    supervised = all(with_depth) if supervision == "auto" else supervision == "supervised"
+    if not supervised:
+        return False, list(train_rows)
+    kept = [row for row, ok in zip(train_rows, with_depth) if ok]
+    if not kept:
+        raise ValueError("supervised fine-tuning needs ground truth: no training reference has any")
+    return True, kept
+
+
 def prepare(sequences: Sequence[PosedSequence], config: FinetuneConfig, overwrite: bool = False) -> FinetuneResult:
     """Samples, objective and trainer for a run (nothing trained yet); `run()` on `.trainer` trains.
 
     The start checkpoint fixes the variant and the planes; `output` is refused if it exists and this is not a
     resumed run of `out_dir` (it is not ours to replace) unless `overwrite`.
     """
-    start = load_model(config.init_checkpoint or None)
-    config = dataclasses.replace(config, variant=start.variant, min_depth=start.config.min_depth,
-                                 max_depth=start.config.max_depth,
-                                 init_checkpoint=config.init_checkpoint or str(DEFAULT_WEIGHTS))
     resuming = config.resume and (Path(config.out_dir) / "last.pt").exists()
     if Path(config.output).exists() and not (resuming or overwrite):
         raise FileExistsError(f"{config.output} already exists and {config.out_dir} holds no run to resume "
@@ -381,15 +391,14 @@ def prepare(sequences: Sequence[PosedSequence], config: FinetuneConfig, overwrit
         raise ValueError("no training samples: the keyframe buffer chose no prediction with "
                          f"{config.n_measurement_frames} measurement frames before the held-out tail "
                          "(the recording is too short or the camera hardly moved)")
-    with_depth = [has_ground_truth(sequences[s], ref) for s, ref, *_ in train_rows]
-    supervised = all(with_depth) if config.supervision == "auto" else config.supervision == "supervised"
-    if supervised:  # samples whose reference has no ground truth (unmatched stamps, empty maps) are left out
-        train_rows = [row for row, ok in zip(train_rows, with_depth) if ok]
-        if not train_rows:
-            raise ValueError("supervised fine-tuning needs ground truth: no training reference has any")
+    supervised, train_rows = choose_supervision(sequences, train_rows, config.supervision)
+    start = load_model(config.init_checkpoint or None)  # the Trainer moves it to the training device
+    config = dataclasses.replace(config, variant=start.variant, min_depth=start.config.min_depth,
+                                 max_depth=start.config.max_depth,
+                                 init_checkpoint=config.init_checkpoint or str(DEFAULT_WEIGHTS))
     train_set = FinetuneDataset(sequences, train_rows, config.height, config.width)
     val_set = FinetuneDataset(sequences, val_rows, config.height, config.width)
-    trainer = FinetuneTrainer(config, train_set, val_set, supervised)
+    trainer = FinetuneTrainer(config, train_set, val_set, supervised, start)
     return FinetuneResult(trainer, len(train_rows), len(val_rows), supervised)
 
 

@@ -193,7 +193,8 @@ def _batches(loader: DataLoader, sampler: DistributedSampler | None) -> Iterator
 class Trainer:
     """One training run; `run()` trains until `config.steps` (resuming where `last.pt` left off)."""
 
-    def __init__(self, config: TrainConfig, dataset: Dataset | None = None):
+    def __init__(self, config: TrainConfig, dataset: Dataset | None = None, model: RIAVMVS | None = None):
+        """`model`: the already loaded `init_checkpoint` (saves reading it twice); trained in place."""
         self.config = config
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         if self.distributed and not dist.is_initialized():
@@ -211,7 +212,8 @@ class Trainer:
         self.dataset = dataset if dataset is not None else build_dataset(config)
 
         if config.init_checkpoint:
-            self.model: RIAVMVS = load_model(config.init_checkpoint, variant=config.variant)
+            self.model: RIAVMVS = model if model is not None else load_model(config.init_checkpoint,
+                                                                             variant=config.variant)
             started = (self.model.config.min_depth, self.model.config.max_depth)
             if started != (config.min_depth, config.max_depth) and self.rank == 0:
                 # Said aloud: a config that forgot min/max_depth would otherwise retrain on other planes unnoticed.

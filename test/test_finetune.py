@@ -1,0 +1,96 @@
+"""Fine-tuning from in-memory sequences: the node's samples, the held-out tail, resizing, the kept checkpoint."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import riav_core
+from riav_core import keyframes
+from riav_core.data import synthetic
+from riav_core.train.finetune import (FinetuneConfig, FinetuneDataset, PosedSequence, build_samples,
+                                      choose_supervision, prepare, split_tail)
+
+SEED = 10**6 + 5000  # held out: never a training seed
+
+
+@pytest.fixture(scope="module")
+def sequence() -> PosedSequence:
+    seq = synthetic.make_sequence(SEED, 45, 64, 96, fps=15.0)
+    images = (seq.images * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    return PosedSequence(images, seq.K.double().numpy(), seq.cam_to_world.double().numpy(),
+                         depth=seq.depths[:, 0].numpy(), name="seed")
+
+
+def test_samples_are_the_keyframe_buffers_predictions_and_the_tail_is_held_out(sequence):
+    expected = [(ref, *meas) for ref, meas in keyframes.simulate(sequence.cam_to_world, 2) if len(meas) == 2]
+    assert len(expected) >= 5
+    train, val = build_samples([sequence], FinetuneConfig(val_fraction=0.3))
+    held = round(0.3 * len(expected))
+    assert [row[1:] for row in val] == expected[-held:]
+    first_held = min(row[0] for row in expected[-held:])
+    assert [row[1:] for row in train] == [row for row in expected if max(row) < first_held]
+    assert all(max(row[1:]) < first_held for row in train)         # no held-out frame is ever trained on
+
+
+def test_split_tail_keeps_one_training_row():
+    rows = [(5, 1, 2), (9, 5, 2), (12, 9, 5)]
+    assert split_tail(rows, 0.9) == (rows[1:], 9)                   # never everything: one row stays to train
+    assert split_tail(rows, 0.0) == ([], float("inf"))
+
+
+def test_dataset_resizes_images_intrinsics_and_depth(sequence):
+    dataset = FinetuneDataset([sequence], [(0, 20, 10, 5)], height=32, width=64)
+    item = dataset[0]
+    assert item["images"].shape == (3, 3, 32, 64) and item["depth"].shape == (1, 32, 64)
+    K = sequence.K
+    sx, sy = 64 / 96, 32 / 64
+    # Pixel centres: cx' = (cx + 0.5)·s − 0.5 (area-averaging resize keeps centres aligned).
+    expected = [[K[0, 0] * sx, 0, (K[0, 2] + 0.5) * sx - 0.5], [0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0, 0, 1]]
+    assert item["intrinsics"][1].flatten().tolist() == pytest.approx(np.ravel(expected), rel=1e-6)
+    # Nearest depth: output pixel (r, c) reads input (2r + 1, floor((c + 0.5)·1.5)).
+    assert item["depth"][0, 3, 10].item() == pytest.approx(float(sequence.depth[20][7, 15]))
+    assert torch.equal(item["frame_indices"], torch.tensor([20, 10, 5]))
+
+
+def test_supervision_follows_the_ground_truth(sequence):
+    rows = [(0, 20, 10, 5), (0, 25, 20, 10)]
+    assert choose_supervision([sequence], rows, "auto") == (True, rows)
+    assert choose_supervision([sequence], rows, "self_supervised") == (False, rows)
+    holes = dataclasses.replace(sequence, depth=sequence.depth.copy())
+    holes.depth[25] = np.nan                                        # no ground truth for one reference
+    assert choose_supervision([holes], rows, "auto") == (False, rows)
+    assert choose_supervision([holes], rows, "supervised") == (True, rows[:1])
+    with pytest.raises(ValueError, match="ground truth"):
+        choose_supervision([dataclasses.replace(sequence, depth=None)], rows, "supervised")
+
+
+def test_output_of_another_run_is_not_replaced(sequence, tmp_path):
+    output = tmp_path / "mine.pt"
+    output.write_bytes(b"not yours")
+    config = FinetuneConfig(out_dir=str(tmp_path / "run"), output=str(output), steps=1)
+    with pytest.raises(FileExistsError):
+        prepare([sequence], config)
+    assert output.read_bytes() == b"not yours"
+
+
+@pytest.mark.slow
+def test_a_destructive_step_leaves_the_output_at_the_start_weights(sequence, tmp_path, single_torch_thread):
+    """The output is the best validation so far: one step at lr 1e-2 wrecks the weights and is not kept."""
+    config = FinetuneConfig(out_dir=str(tmp_path / "run"), output=str(tmp_path / "out.pt"), steps=1, lr=1e-2,
+                            iters=1, val_iters=1, val_fraction=0.3, val_max_samples=2, checkpoint_every=1,
+                            supervision="self_supervised", color_augment=False, trainable="no_features")
+    result = prepare([sequence], config)
+    start = {k: v.clone() for k, v in result.trainer.model.state_dict().items()}
+    result.trainer.run()
+    first, last = result.trainer.validations[0], result.trainer.validations[-1]
+    assert (first["step"], last["step"]) == (0, 1)
+    assert last["photometric"] > first["photometric"] and result.best["step"] == 0
+    kept = riav_core.load_model(tmp_path / "out.pt").state_dict()
+    trained = result.trainer.model.state_dict()
+    changed = [k for k in start if start[k].is_floating_point() and not torch.equal(start[k], trained[k])]
+    assert changed and not any(k.startswith("depth.feature_extractor.") for k in changed)   # F-Net frozen
+    for key in changed:
+        assert torch.allclose(kept[key], start[key].half().float(), atol=1e-3)             # the start's (fp16)
