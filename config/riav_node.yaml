@@ -13,6 +13,7 @@
     gru_iters: 12                 # 1..64
     min_depth: 0.0                # metres; 0 = the checkpoint's trained range (official ScanNet: 0.25-20; packaged: 0.4-10)
     max_depth: 0.0
+    depth_range_mode: fixed       # fixed | auto (planes follow the previous prediction within min..max)
     # keyframes (DeepVideoMVS rules)
     keyframe_buffer_size: 30      # read-only
     keyframe_pose_distance: 0.1

@@ -77,6 +77,9 @@ class NodeParams:
                           "for", runtime=True, min=0.0, max=100.0)
     max_depth: float = _p(0.0, "Farthest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=1000.0)
+    depth_range_mode: str = _p("fixed", "fixed: planes over min_depth-max_depth; auto: planes follow the previous "
+                               "prediction's depth percentiles within that range (reset on tracking loss, time "
+                               "jumps, low confidence)", runtime=True, choices=("fixed", "auto"))
     # -- keyframes (DeepVideoMVS rules) ------------------------------------------------------------
     keyframe_buffer_size: int = _p(30, "Keyframes kept for measurement-frame selection", min=2, max=200, step=1)
     keyframe_pose_distance: float = _p(0.1, "Combined pose distance from the last keyframe that makes a new "

@@ -33,6 +33,7 @@ import torch
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
+from riav_core.depth_range import AutoDepthRange
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
 from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
                                   scale_intrinsics, transform_from_xyz_quat)
@@ -273,6 +274,8 @@ class DepthPipeline:
             pose_buffer_size=params.pose_buffer_size, pose_from_camera=self._pose_from_camera(params),
             on_drop=self._on_sync_drop, on_reset=self._on_sync_reset)
         self.keyframes = self._make_keyframe_buffer(params)
+        self.auto_range = AutoDepthRange()  # depth_range_mode auto: the planes follow the previous prediction
+        self.last_planes = self.depth_range  # the plane range (metres) of the latest prediction
         self._slot: _Job | None = None
         self._slot_cond = threading.Condition()
         self._worker: threading.Thread | None = None
@@ -364,6 +367,7 @@ class DepthPipeline:
     def _on_sync_reset(self, reason: str) -> None:
         self.stats.reset()
         self.keyframes.reset()
+        self.auto_range.reset()
         self._log("warning", "time_jump", f"{reason}: pose, image and keyframe buffers were reset")
 
     def _handle_synced(self, frames: Iterable[SyncedFrame]) -> None:
@@ -379,6 +383,8 @@ class DepthPipeline:
             keyframe = Keyframe(frame.header, frame.stamp, frame.cam_to_world, frame.receipt_time, frame)
             decision = self.keyframes.try_new_keyframe(frame.cam_to_world, keyframe, frame.stamp)
             self.stats.decision(decision)
+            if decision in (KeyframeDecision.TRACKING_LOST, KeyframeDecision.RESTARTED):
+                self.auto_range.reset()
             if not decision.stored:
                 continue
             try:
@@ -497,21 +503,26 @@ class DepthPipeline:
             return
         self.stats.prediction(end_to_end_s=self._clock() - reference.receipt_time, model_s=model_s,
                               stamp=f"{reference.header.stamp.sec}.{reference.header.stamp.nanosec:09d}",
-                              gru_iters=params.gru_iters,
-                              n_measurement_frames=len(job.measurements))
+                              gru_iters=params.gru_iters, n_measurement_frames=len(job.measurements),
+                              planes_m=f"{self.last_planes[0]:.2f}-{self.last_planes[1]:.2f}")
 
     def _predict(self, job: _Job, params: NodeParams) -> tuple[np.ndarray, np.ndarray | None]:
         views = [job.reference, *job.measurements]
         images = torch.stack([v.tensor for v in views])[None].to(self.device)  # [1, N, 3, h, w]
         intrinsics = torch.from_numpy(np.stack([v.K_small for v in views])[None]).to(self.device, torch.float32)
         poses = torch.from_numpy(np.stack([v.cam_to_world for v in views])[None]).to(self.device, torch.float32)
+        planes = params.depth_range(self.trained_depth_range)
+        if params.depth_range_mode == "auto":
+            planes = self.auto_range.current(planes)
         with torch.inference_mode():
-            out = self.model(images, intrinsics, poses, iters=params.gru_iters,
-                             depth_range=params.depth_range(self.trained_depth_range))
+            out = self.model(images, intrinsics, poses, iters=params.gru_iters, depth_range=planes)
         depth = out["depth"][0, 0].float().cpu().numpy()
         confidence = out.get("confidence")
         if confidence is not None:
             confidence = confidence[0, 0].float().cpu().numpy()
+        if params.depth_range_mode == "auto":
+            self.auto_range.update(depth, confidence)
+        self.last_planes = planes
         return depth, confidence
 
     def _publish(self, reference: Keyframe, depth: np.ndarray, confidence: np.ndarray | None, outputs: set[str],

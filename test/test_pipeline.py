@@ -337,3 +337,17 @@ def test_depth_range_follows_the_checkpoint_unless_set_and_crossed_ranges_are_re
     with pytest.raises(ParamError, match="0 takes the checkpoint's 0.5-8.0 m"):
         h.pipeline.update_params(h.pipeline.params.with_changes({"max_depth": 0.0, "min_depth": 9.0}))
     assert h.pipeline.depth_range == (0.5, 6.0)  # a refused change leaves the running range alone
+
+
+def test_auto_depth_range_follows_the_previous_prediction_and_resets_on_a_time_jump(harness, synthetic_stream):
+    h = harness(depth_range_mode="auto")
+    h.feed(range(3))
+    first, second = (c["depth_range"] for c in h.model.calls)
+    assert first == (0.25, 20.0)                        # no previous prediction yet: the checkpoint's range
+    previous = cv.image_to_numpy(h.of("depth")[0])
+    low, high = np.percentile(previous[np.isfinite(previous)], [2, 98])
+    assert second != first and 0.25 <= second[0] <= max(low, 0.25) and min(high, 20.0) <= second[1] <= 20.0
+    assert h.pipeline.stats.snapshot().last_prediction["planes_m"] == f"{second[0]:.2f}-{second[1]:.2f}"
+    h.stream = synthetic_stream(t0=500.0)               # stamps jump backwards: buffers and the range reset
+    h.feed(range(2))
+    assert h.model.calls[-1]["depth_range"] == (0.25, 20.0)
