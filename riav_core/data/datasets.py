@@ -29,7 +29,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from riav_core import keyframes
-from riav_core.data import synthetic
+from riav_core.data import realism, synthetic
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -359,6 +359,8 @@ class SyntheticDatasetConfig:
     #: by ``sample.selection``. Why: the paper's crawler only yields pairs with real baseline, so a model
     #: trained on it never sees the little-baseline predictions a live camera produces.
     keyframe_share: float = 0.0
+    #: Camera effects on the rendered images (sensor noise, blur, exposure, lens, JPEG); see realism.py.
+    realism: realism.RealismConfig = realism.RealismConfig()
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.keyframe_share <= 1.0:
@@ -410,9 +412,9 @@ class SyntheticDataset(Dataset):
         seed, frames = self.frames_for(index)
         cfg = self.config
         K = synthetic.default_intrinsics(cfg.sample.height, cfg.sample.width, cfg.fov_x_deg)
-        sequence = synthetic.make_sequence(
-            seed, cfg.num_frames, cfg.sample.height, cfg.sample.width, cfg.fps, K,
-            cfg.scene, cfg.trajectory, cfg.noise, self.device, frame_indices=frames,
+        sequence = realism.render_realistic(
+            seed, cfg.num_frames, cfg.sample.height, cfg.sample.width, cfg.fps, cfg.realism, frame_indices=frames,
+            K=K, scene_config=cfg.scene, trajectory_config=cfg.trajectory, noise=cfg.noise, device=self.device,
         )
         return dict(
             images=sequence.images.cpu(),

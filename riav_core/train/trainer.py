@@ -80,6 +80,8 @@ class TrainConfig:
     #: Share of synthetic sequences sampled like the node's test-time keyframe buffer instead of the paper's
     #: crawler (see SyntheticDatasetConfig.keyframe_share); synthetic data only.
     keyframe_sample_share: float = 0.0
+    #: RealismConfig fields for the synthetic images (e.g. {read_noise_std: 0.01, jpeg_quality: 85}); see realism.py.
+    realism: dict[str, Any] = field(default_factory=dict)
     pose_noise_rotation_deg: float = 0.0   #: noise on the *given* poses (what the pose net learns to fix)
     pose_noise_translation_m: float = 0.0
     gt_pose_input_prob: float = 0.4        #: warp the pose-net input with ground truth this often (else pass 1)
@@ -148,15 +150,16 @@ def build_dataset(config: TrainConfig) -> Dataset:
     Synthetic seeds must stay below the benchmark's first seed, or the held-out figures would be scored on
     training scenes; an offset override that reaches it is refused rather than trained on.
     """
-    from ..data import datasets, synthetic
+    from ..data import datasets, realism, synthetic
     from ..evaluation.benchmark import TRAINING_SEED_LIMIT
 
     sample = datasets.SampleConfig(height=config.height, width=config.width)
     if config.data == "synthetic":
         noise = synthetic.NoiseConfig(pose_rotation_deg=config.pose_noise_rotation_deg,
                                       pose_translation_m=config.pose_noise_translation_m)
+        camera = realism.RealismConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.realism.items()})
         data_config = datasets.SyntheticDatasetConfig(num_frames=config.synthetic_frames, sample=sample, noise=noise,
-                                                      keyframe_share=config.keyframe_sample_share)
+                                                      keyframe_share=config.keyframe_sample_share, realism=camera)
         samples = config.steps * config.batch_size * config.grad_accumulation
         sequences = max(1, samples // data_config.samples_per_sequence + 1)
         if config.synthetic_seed_offset < 0 or config.synthetic_seed_offset + sequences > TRAINING_SEED_LIMIT:
