@@ -4,11 +4,12 @@
     python benchmarks/finetune_effect.py --minutes 5 --modes self_supervised --trainable refinement --lr 1e-4
 
 Held-out synthetic recordings (seeds 10^6+5000 ..., neither training, benchmark nor validation scenes) are
-rendered with sensor noise and treated like a user's bags: each sequence's frames go through the node's
-keyframe buffer; the first (1 - val_fraction) of its predictions train, the tail is held out. Each fine-tuning
-mode starts from the packaged weights with the same wall-clock budget; the table scores every method on the
-held-out tail's predictions and on the training part's (the frames of the same recordings a robot would
-fine-tune on and then see again), with the paper's metrics at the node's keyframe choices.
+rendered with sensor noise (with --realism also the camera effects of realism.py) and treated like a user's
+bags: each sequence's frames go through the node's keyframe buffer; the first (1 - val_fraction) of its
+predictions train, the tail is held out. Each fine-tuning mode starts from the packaged weights with the same
+wall-clock budget; the table scores every method on the held-out tail's predictions and on the training
+part's (the frames of the same recordings a robot would fine-tune on and then see again), with the paper's
+metrics at the node's keyframe choices.
 """
 from __future__ import annotations
 
@@ -19,13 +20,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from riav_core import load_model  # noqa: E402
-from riav_core.data import synthetic  # noqa: E402
+from riav_core.data import realism, synthetic  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.metrics import MetricsConfig  # noqa: E402
 from riav_core.train.finetune import FinetuneConfig, PosedSequence, build_samples, prepare  # noqa: E402
@@ -39,6 +39,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--frames", type=int, default=240, help="frames per sequence (30 fps)")
     p.add_argument("--size", default="160x128", help="WIDTHxHEIGHT of training and evaluation")
     p.add_argument("--image-noise", type=float, default=0.02, help="std of the sensor noise (images in [0, 1])")
+    p.add_argument("--realism", action="store_true", help="also the camera effects of CAMERA (blur, exposure and "
+                   "white-balance drift, vignetting, JPEG)")
     p.add_argument("--minutes", type=float, default=20.0, help="training wall time per fine-tuning mode")
     p.add_argument("--modes", default="self_supervised,supervised")
     p.add_argument("--lr", type=float, default=2e-5)
@@ -52,8 +54,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def render(seed: int, frames: int, height: int, width: int, image_noise: float) -> PosedSequence:
-    seq = synthetic.make_sequence(seed, frames, height, width, 30.0, noise=synthetic.NoiseConfig(image_std=image_noise))
+#: A hand-held consumer camera: noticeable noise, some blur, auto-exposure drift, a cheap lens, JPEG frames.
+CAMERA = realism.RealismConfig(read_noise_std=0.01, shot_noise=0.02, motion_blur_shutter=0.3, exposure_std=0.08,
+                               white_balance_std=0.03, vignetting=0.25, jpeg_quality=85)
+
+
+def render(seed: int, frames: int, height: int, width: int, image_noise: float,
+           camera: realism.RealismConfig) -> PosedSequence:
+    seq = realism.render_realistic(seed, frames, height, width, 30.0, camera,
+                                   noise=synthetic.NoiseConfig(image_std=image_noise))
     images = (seq.images.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
     return PosedSequence(images, seq.K.double().numpy(), seq.cam_to_world.double().numpy(),
                          depth=seq.depths[:, 0].numpy(), name=f"seed{seed}")
@@ -80,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     width, height = (int(v) for v in args.size.split("x"))
     started = time.monotonic()
-    sequences = [render(FINETUNE_FIRST_SEED + k, args.frames, height, width, args.image_noise)
+    camera = CAMERA if args.realism else realism.RealismConfig()
+    sequences = [render(FINETUNE_FIRST_SEED + k, args.frames, height, width, args.image_noise, camera)
                  for k in range(args.sequences)]
     print(f"rendered {args.sequences} x {args.frames} frames at {width}x{height} in "
           f"{time.monotonic() - started:.0f} s", flush=True)

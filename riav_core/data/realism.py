@@ -171,7 +171,8 @@ def render_realistic(seed: int, num_frames: int, height: int, width: int, fps: f
     if not config.enabled:
         return sequence
     frames = list(range(num_frames)) if frame_indices is None else [int(i) for i in frame_indices]
-    _, trajectory = synthetic.sequence_poses(seed, num_frames, fps, options.get("scene_config", synthetic.SceneConfig()),
+    _, trajectory = synthetic.sequence_poses(seed, num_frames, fps,
+                                             options.get("scene_config", synthetic.SceneConfig()),
                                              options.get("trajectory_config", synthetic.TrajectoryConfig()))
     following = trajectory[[min(f + 1, num_frames - 1) for f in frames]]
     sequence.images = apply_realism(sequence.images, sequence.depths, sequence.K, sequence.cam_to_world, following,

@@ -68,7 +68,7 @@ def auto_mask(min_error: torch.Tensor, identity: torch.Tensor) -> torch.Tensor:
 
 
 def edge_aware_smoothness(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-    """Mean of |∂x d*|·exp(−|∂x I|) + |∂y d*|·exp(−|∂y I|) with d* = inverse depth / its mean (scale-free)."""
+    """Mean |∂x d*|·exp(−|∂x I|) + mean |∂y d*|·exp(−|∂y I|), d* = inverse depth / its mean (scale-free)."""
     inverse = 1.0 / depth.clamp(min=1e-3)
     inverse = inverse / inverse.mean((2, 3), keepdim=True).clamp(min=1e-6)
     dx = (inverse[..., :, 1:] - inverse[..., :, :-1]).abs()
@@ -90,8 +90,8 @@ def photometric_term(reference: torch.Tensor, sources: torch.Tensor, depth: torc
     return (minimum * kept).sum() / kept.sum().clamp(min=1.0), kept.mean()
 
 
-def self_supervised_loss(out: dict, batch: dict, num_iters: int,
-                         config: SelfSupervisedConfig = SelfSupervisedConfig()) -> tuple[torch.Tensor, dict[str, float]]:
+def self_supervised_loss(out: dict, batch: dict, num_iters: int, config: SelfSupervisedConfig = SelfSupervisedConfig()
+                         ) -> tuple[torch.Tensor, dict[str, float]]:
     """The whole self-supervised objective for one batch; returns the loss and its parts (floats).
 
     Every GRU iteration's depth is scored (weights γ^(T−t−1), as the supervised sequence loss), and the cost
