@@ -51,6 +51,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out-dir", default="runs/finetune_effect")
     p.add_argument("--tag", default="", help="suffix of the run folders (compare settings side by side)")
+    p.add_argument("--no-baselines", action="store_true", help="score only the fine-tuned weights")
     return p.parse_args(argv)
 
 
@@ -105,8 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     start_model = load_model()
     depth_range = (start_model.config.min_depth, start_model.config.max_depth)
-    methods = {"plane sweep": bm.plane_sweep_method(depth_range, 64),
-               "packaged weights": bm.model_method(start_model, args.eval_iters)}
+    methods = {} if args.no_baselines else {"plane sweep": bm.plane_sweep_method(depth_range, 64),
+                                            "packaged weights": bm.model_method(start_model, args.eval_iters)}
     runs = {}
     for mode in [m for m in args.modes.split(",") if m]:
         run_dir = out_dir / f"{mode}{args.tag}"
@@ -122,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
                       "validations": result.trainer.validations}
         print(f"{mode}: {result.trainer.step} steps in {time.monotonic() - tick:.0f} s, best {result.best}",
               flush=True)
-        methods[f"{mode} fine-tuned"] = bm.model_method(load_model(run_dir / "best.pt"), args.eval_iters)
+        methods[f"{mode} fine-tuned{args.tag}"] = bm.model_method(load_model(run_dir / "best.pt"), args.eval_iters)
     table = {split: {name: score(method, samples) for name, method in methods.items()}
              for split, samples in splits.items()}
     report = {"args": vars(args), "runs": runs, "table": table, "torch": torch.__version__,

@@ -29,7 +29,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence, TextIO
+from typing import Any, Callable, Sequence, TextIO
 
 import numpy as np
 import torch
@@ -163,16 +163,18 @@ def read_bag_samples(path: str | Path, topics: ReplayTopics, params: NodeParams,
 class TrainingProgress:
     """One status line (step, loss, s/step, ETA): redrawn in place on a TTY, a plain line every 10 s otherwise."""
 
-    def __init__(self, stream: TextIO | None, first_step: int, steps: int | None, minutes: float | None) -> None:
+    def __init__(self, stream: TextIO | None, first_step: int, steps: int | None, minutes: float | None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.stream, self.first_step, self.steps, self.minutes = stream, first_step, steps, minutes
         self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
         self.period = 0.5 if self.tty else 10.0
-        self.started = time.monotonic()
+        self.clock = clock
+        self.started = clock()
         self._last = -math.inf
         self._losses: list[float] = []
 
     def eta_s(self, step: int) -> float:
-        elapsed = time.monotonic() - self.started
+        elapsed = self.clock() - self.started
         done = step - self.first_step
         by_time = 60 * self.minutes - elapsed if self.minutes else math.inf
         by_steps = (self.steps - step) * elapsed / done if self.steps and done > 0 else math.inf
@@ -180,7 +182,7 @@ class TrainingProgress:
 
     def __call__(self, row: dict[str, float]) -> None:
         self._losses = (self._losses + [row["loss"]])[-20:]
-        now = time.monotonic()
+        now = self.clock()
         if self.stream is None or now - self._last < self.period:
             return
         self._last = now
@@ -234,7 +236,7 @@ def _check_run_dir(run_dir: Path, overwrite: bool) -> None:
     state = run_dir / "last.pt"
     if state.exists():
         try:
-            if torch.load(state, map_location="cpu", weights_only=False).get("format") == TRAIN_STATE_FORMAT:
+            if torch.load(state, map_location="cpu", mmap=True, weights_only=False).get("format") == TRAIN_STATE_FORMAT:
                 return
         except Exception:  # unreadable: not ours to replace
             pass

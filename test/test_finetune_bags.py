@@ -134,3 +134,18 @@ def test_sigterm_saves_then_the_same_command_resumes_and_the_output_round_trips(
     foreign = tmp_path / "foreign.pt"
     foreign.write_bytes(b"keep")
     assert _run_cli(bag, foreign, "--steps", "1") == 1 and foreign.read_bytes() == b"keep"
+
+
+def test_progress_line_shows_loss_and_eta():
+    import io
+
+    times = iter([100.0, 110.0, 110.0, 112.0])
+    stream = io.StringIO()
+    bar = cli.TrainingProgress(stream, first_step=0, steps=10, minutes=None, clock=lambda: next(times))
+    bar({"step": 1, "loss": 0.5, "seconds": 10.0})      # t = 110 s: 1 step in 10 s, 9 left
+    bar({"step": 2, "loss": 0.3, "seconds": 2.0})       # t = 112 s: within 10 s of the last line, not printed
+    assert stream.getvalue() == ("finetune step 1/10 | loss 0.5000 (mean of last 1) | 10.0 s/step | "
+                                 "ETA 1.5 min\n")
+    timed = cli.TrainingProgress(io.StringIO(), first_step=0, steps=None, minutes=1.0,
+                                 clock=iter([130.0, 145.0]).__next__)
+    assert timed.eta_s(3) == pytest.approx(45.0)        # 15 s of a 1-minute budget used
