@@ -3,7 +3,7 @@
     riav-finetune BAG [BAG ...] -o OUT.pt [--checkpoint START] [--gt-depth T] [--image T] [--camera-info T]
                   [--pose T] [--params-file F] [-p name:=value ...] [--steps N | --minutes M] [--size WxH]
                   [--threads N] [--device D] [--val-fraction F] [--lr LR] [--iters N] [--trainable WHICH]
-                  [--work-dir DIR] [--overwrite] [--quiet]
+                  [--crawler-samples] [--work-dir DIR] [--overwrite] [--quiet]
 
 Every bag goes through the live node's own DepthPipeline (sync, undistortion, resizing to --size, DVMVS
 keyframe buffer; node parameters from --params-file / -p, as riav-replay), and each keyframe job the node
@@ -223,6 +223,7 @@ class FinetuneRequest:
     gt_tolerance_s: float = 1e-3
     seed: int = 0
     color_augment: bool = True
+    crawler_samples: bool = False
 
     @property
     def run_dir(self) -> Path:
@@ -271,6 +272,7 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None, stop
         val_fraction=request.val_fraction, lr=request.lr, iters=request.iters, val_iters=params.gru_iters,
         trainable=request.trainable, n_measurement_frames=params.n_measurement_frames,
         keyframe_config=keyframe_config, seed=request.seed, color_augment=request.color_augment,
+        crawler_samples=request.crawler_samples,
         supervision="supervised" if request.topics.gt_depth else "self_supervised")
     result = prepare(sequences, config, overwrite=request.overwrite)
     trainer = result.trainer
@@ -327,6 +329,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     "uses the node's gru_iters")
     ap.add_argument("--trainable", choices=TRAINABLE, default="all",
                     help="parameters that learn: all, no_features (F-Net frozen), refinement (GRU and heads)")
+    ap.add_argument("--crawler-samples", action="store_true", help="also train on the DVMVS training crawler's "
+                    "triplets over the keyframes (needs n_measurement_frames 2)")
     ap.add_argument("--work-dir", help="run state for resuming (default: OUTPUT with suffix .run)")
     ap.add_argument("--gt-tolerance", type=float, default=1e-3,
                     help="largest stamp difference between an image and its ground truth, s (default 0.001)")
@@ -379,7 +383,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         topics=ReplayTopics(args.image, args.camera_info, args.pose, args.gt_depth), params=params,
         steps=args.steps, minutes=args.minutes, val_fraction=args.val_fraction, lr=args.lr, iters=args.iters,
         trainable=args.trainable, work_dir=args.work_dir, overwrite=args.overwrite,
-        gt_tolerance_s=args.gt_tolerance, seed=args.seed)
+        gt_tolerance_s=args.gt_tolerance, seed=args.seed, crawler_samples=args.crawler_samples)
     _STOP_REQUESTED.clear()
     previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -94,3 +94,14 @@ def test_a_destructive_step_leaves_the_output_at_the_start_weights(sequence, tmp
     assert changed and not any(k.startswith("depth.feature_extractor.") for k in changed)   # F-Net frozen
     for key in changed:
         assert torch.allclose(kept[key], start[key].half().float(), atol=1e-3)             # the start's (fp16)
+
+
+def test_crawler_triplets_are_added_before_the_tail_only(sequence):
+    from riav_core.data.datasets import training_triplets
+
+    config = FinetuneConfig(val_fraction=0.3)
+    plain, val = build_samples([sequence], config)
+    both, _ = build_samples([sequence], dataclasses.replace(config, crawler_samples=True))
+    first_held = min(row[1] for row in val)
+    crawler = [row for row in training_triplets(sequence.cam_to_world) if max(row) < first_held]
+    assert crawler and both == plain + [(0, *row) for row in crawler]
