@@ -17,7 +17,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from riav_core import load_model  # noqa: E402
-from riav_core.depth_range import AutoDepthRange  # noqa: E402
+from riav_core.depth_range import AutoDepthRange, AutoRangeConfig  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.metrics import MetricsAccumulator  # noqa: E402
 
@@ -30,6 +30,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--sequences", type=int, default=8)
     p.add_argument("--max-predictions", type=int, default=40)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--near-margin", type=float, default=AutoRangeConfig.near_margin)
+    p.add_argument("--far-margin", type=float, default=AutoRangeConfig.far_margin)
+    p.add_argument("--min-ratio", type=float, default=AutoRangeConfig.min_ratio)
     return p.parse_args(argv)
 
 
@@ -43,7 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     model = load_model(args.checkpoint)
     outer = (model.config.min_depth, model.config.max_depth)
     scores = {"fixed": MetricsAccumulator(config.metrics_config), "auto": MetricsAccumulator(config.metrics_config)}
-    auto, sequence, widths = AutoDepthRange(), None, []
+    auto = AutoDepthRange(AutoRangeConfig(near_margin=args.near_margin, far_margin=args.far_margin,
+                                          min_ratio=args.min_ratio))
+    sequence, widths = None, []
     for sample in benchmark:
         if sample.sequence != sequence:
             auto.reset()
@@ -59,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
                 confidence = out.get("confidence")
                 auto.update(out["depth"][0, 0].numpy(), None if confidence is None else confidence[0, 0].numpy())
     print(f"{len(benchmark)} benchmark predictions at {width}x{height}, {args.iters} GRU iterations, "
-          f"planes {outer[0]:g}-{outer[1]:g} m; auto far/near ratio median {np.median(widths):.1f} "
+          f"planes {outer[0]:g}-{outer[1]:g} m; auto margins {args.near_margin:g}/{args.far_margin:g}, "
+          f"min ratio {args.min_ratio:g}: far/near ratio median {np.median(widths):.1f} "
           f"(fixed {outer[1] / outer[0]:.1f}), {auto.resets} resets on low confidence or sequence changes")
     print("| planes | abs-rel | abs (m) | rmse (m) | δ<1.25 |\n|---|---|---|---|---|")
     for mode, accumulator in scores.items():

@@ -22,9 +22,11 @@ import numpy as np
 class AutoRangeConfig:
     low_percentile: float = 2.0      #: of the valid predicted depths
     high_percentile: float = 98.0
-    near_margin: float = 0.7         #: near plane = low percentile × this
-    far_margin: float = 1.5          #: far plane = high percentile × this
-    min_ratio: float = 4.0           #: far / near at least this, so the planes never collapse onto one depth
+    #: Wide margins: on the synthetic benchmark 0.7 / 1.5 / 4 cost more accuracy than 0.5 / 2 / 8 (the packaged
+    #: weights' GRU learned its steps on 0.4-10 m planes, so narrow planes change what an index step means).
+    near_margin: float = 0.5         #: near plane = low percentile × this
+    far_margin: float = 2.0          #: far plane = high percentile × this
+    min_ratio: float = 8.0           #: far / near at least this, so the planes never collapse onto one depth
     min_confidence: float = 0.3      #: mean confidence (full variant) below which the range resets
     min_valid_fraction: float = 0.5  #: predictions with fewer valid pixels reset the range
 

@@ -9,6 +9,7 @@ import pytest
 from riav_core.depth_range import AutoDepthRange, AutoRangeConfig
 
 OUTER = (0.4, 10.0)
+NARROW = AutoRangeConfig(near_margin=0.7, far_margin=1.5, min_ratio=4.0)
 
 
 def _two_depths(near: float, far: float) -> np.ndarray:
@@ -22,19 +23,22 @@ def test_without_an_estimate_the_planes_are_the_outer_range():
 
 
 def test_range_is_the_percentiles_with_margins():
-    auto = AutoDepthRange()
+    auto = AutoDepthRange(NARROW)
     auto.update(_two_depths(1.0, 4.0))
     assert auto.current(OUTER) == pytest.approx((1.0 * 0.7, 4.0 * 1.5))
+    default = AutoDepthRange()                          # margins 0.5 / 2.0: 0.5-8 m, 16x (above the 8x minimum)
+    default.update(_two_depths(1.0, 4.0))
+    assert default.current(OUTER) == pytest.approx((0.5, 8.0))
 
 
 def test_range_is_clamped_to_the_outer_range():
-    auto = AutoDepthRange()
+    auto = AutoDepthRange(NARROW)
     auto.update(_two_depths(0.45, 9.0))                 # 0.315 and 13.5 m lie outside 0.4-10 m
     assert auto.current(OUTER) == pytest.approx(OUTER)
 
 
 def test_a_flat_scene_keeps_a_minimum_ratio_about_its_centre():
-    auto = AutoDepthRange(AutoRangeConfig(min_ratio=4.0))
+    auto = AutoDepthRange(NARROW)
     auto.update(np.full((8, 8), 2.0))                   # 1.4-3.0 m is a ratio of 2.14 only
     centre = math.sqrt(1.4 * 3.0)
     assert auto.current(OUTER) == pytest.approx((centre / 2, centre * 2))
@@ -43,7 +47,7 @@ def test_a_flat_scene_keeps_a_minimum_ratio_about_its_centre():
 
 
 def test_low_confidence_or_too_few_valid_pixels_reset_to_the_outer_range():
-    auto = AutoDepthRange()
+    auto = AutoDepthRange(NARROW)
     auto.update(_two_depths(1.0, 4.0), confidence=np.full((16, 16), 0.9))
     assert auto.current(OUTER) != OUTER
     auto.update(_two_depths(1.0, 4.0), confidence=np.full((16, 16), 0.1))
