@@ -80,7 +80,7 @@ class TrainConfig:
     #: Share of synthetic sequences sampled like the node's test-time keyframe buffer instead of the paper's
     #: crawler (see SyntheticDatasetConfig.keyframe_share); synthetic data only.
     keyframe_sample_share: float = 0.0
-    #: RealismConfig fields for the synthetic images (e.g. {read_noise_std: 0.01, jpeg_quality: 85}); see realism.py.
+    #: RealismConfig fields for the synthetic images, e.g. {read_noise_std: 0.01, jpeg_quality: 85} (realism.py).
     realism: dict[str, Any] = field(default_factory=dict)
     pose_noise_rotation_deg: float = 0.0   #: noise on the *given* poses (what the pose net learns to fix)
     pose_noise_translation_m: float = 0.0
@@ -157,7 +157,8 @@ def build_dataset(config: TrainConfig) -> Dataset:
     if config.data == "synthetic":
         noise = synthetic.NoiseConfig(pose_rotation_deg=config.pose_noise_rotation_deg,
                                       pose_translation_m=config.pose_noise_translation_m)
-        camera = realism.RealismConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.realism.items()})
+        camera = realism.RealismConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                          for k, v in config.realism.items()})
         data_config = datasets.SyntheticDatasetConfig(num_frames=config.synthetic_frames, sample=sample, noise=noise,
                                                       keyframe_share=config.keyframe_sample_share, realism=camera)
         samples = config.steps * config.batch_size * config.grad_accumulation
