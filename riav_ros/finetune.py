@@ -14,7 +14,8 @@ each bag's predictions is held out; OUT.pt is always the best-validating checkpo
 training never beats it) and is what the node (``checkpoint:=OUT.pt``), riav-replay and riav-eval load.
 
 The run's state lives in --work-dir (default OUT.run/): last.pt, model.pt (latest weights), log.csv. Running
-the same command again resumes from last.pt; Ctrl-C or SIGTERM stops after the current step and saves first.
+the same command again resumes from last.pt; Ctrl-C or SIGTERM stops after the current step (or validation)
+and saves first.
 
 Exit status: 0 done, 1 input/topic/model problem, 2 usage or parameter error, 130 interrupted.
 """
@@ -279,6 +280,7 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None, stop
     bar = TrainingProgress(progress, trainer.step, request.steps, request.minutes)
     trainer.on_step = bar
     trainer.stop_event = stop
+    _TRAINING.set()
     if progress is not None:
         progress.write(f"riav-finetune: {'supervised' if result.supervised else 'self-supervised'}, "
                        f"{result.train_samples} training / {result.val_samples} validation samples at "
@@ -287,6 +289,7 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None, stop
     try:
         trainer.run()
     finally:
+        _TRAINING.clear()
         bar.close()
     return result
 
@@ -351,14 +354,17 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return args
 
 
-#: Set by the CLI's SIGINT/SIGTERM handler (which also raises KeyboardInterrupt): the trainer stops after the
-#: current step and saves without validating, even if CPython swallowed the exception somewhere inside.
+#: Set by the CLI's SIGINT/SIGTERM handler: the trainer stops after the current step and saves without
+#: validating. While bags are read the handler also raises KeyboardInterrupt; during training it must not, or it
+#: could cut an optimiser step in half and save an optimiser state that cannot be resumed.
 _STOP_REQUESTED = threading.Event()
+_TRAINING = threading.Event()
 
 
 def _request_stop(signum: int, frame: Any) -> None:
     _STOP_REQUESTED.set()
-    raise KeyboardInterrupt
+    if not _TRAINING.is_set():
+        raise KeyboardInterrupt
 
 
 def main(argv: Sequence[str] | None = None) -> int:
