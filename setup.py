@@ -65,6 +65,7 @@ setup(
             "riav-eval = riav_ros.eval_cli:main",
             "riav-average-checkpoints = riav_core.train.averaging:main",
             "riav-export-onnx = riav_core.export.cli:main",
+            "riav-finetune = riav_ros.finetune:main",
         ],
     },
 )

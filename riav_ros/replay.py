@@ -63,8 +63,8 @@ from riav_ros.pipeline import DepthPipeline
 from riav_ros.replay_inputs import POSE_TYPES, ReplayError, ReplayTopics, resolve_topics
 from riav_ros.tf_poses import TfPoses, TransformLookupError, load_transform_tree
 
-__all__ = ["ReplayTopics", "ReplaySummary", "ReplayError", "replay", "load_params_file", "parse_overrides",
-           "make_params", "main", "NODE_NAME", "POSE_TYPES"]
+__all__ = ["ReplayTopics", "ReplaySummary", "ReplayError", "replay", "resolve_topics", "load_params_file",
+           "parse_overrides", "make_params", "main", "NODE_NAME", "POSE_TYPES"]
 
 log = logging.getLogger(__name__)
 

@@ -346,3 +346,17 @@ def test_a_cuda_device_torch_cannot_use_is_refused_not_replaced_by_the_cpu(tiny_
         with pytest.raises(ParamError, match="device='cuda', but"):
             DepthPipeline(_params(tiny_checkpoint, device="cuda", backend=backend), lambda key, msg: None,
                           model=tiny_model)
+
+
+def test_auto_depth_range_follows_the_previous_prediction_and_resets_on_a_time_jump(harness, synthetic_stream):
+    h = harness(depth_range_mode="auto")
+    h.feed(range(3))
+    first, second = (c["depth_range"] for c in h.model.calls)
+    assert first == (0.25, 20.0)                        # no previous prediction yet: the checkpoint's range
+    previous = cv.image_to_numpy(h.of("depth")[0])
+    low, high = np.percentile(previous[np.isfinite(previous)], [2, 98])
+    assert second != first and 0.25 <= second[0] <= max(low, 0.25) and min(high, 20.0) <= second[1] <= 20.0
+    assert h.pipeline.stats.snapshot().last_prediction["planes_m"] == f"{second[0]:.2f}-{second[1]:.2f}"
+    h.stream = synthetic_stream(t0=500.0)               # stamps jump backwards: buffers and the range reset
+    h.feed(range(2))
+    assert h.model.calls[-1]["depth_range"] == (0.25, 20.0)

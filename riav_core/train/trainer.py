@@ -19,7 +19,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -81,6 +81,8 @@ class TrainConfig:
     #: Share of synthetic sequences sampled like the node's test-time keyframe buffer instead of the paper's
     #: crawler (see SyntheticDatasetConfig.keyframe_share); synthetic data only.
     keyframe_sample_share: float = 0.0
+    #: RealismConfig fields for the synthetic images, e.g. {read_noise_std: 0.01, jpeg_quality: 85} (realism.py).
+    realism: dict[str, Any] = field(default_factory=dict)
     pose_noise_rotation_deg: float = 0.0   #: noise on the *given* poses (what the pose net learns to fix)
     pose_noise_translation_m: float = 0.0
     gt_pose_input_prob: float = 0.4        #: warp the pose-net input with ground truth this often (else pass 1)
@@ -149,15 +151,17 @@ def build_dataset(config: TrainConfig) -> Dataset:
     Synthetic seeds must stay below the benchmark's first seed, or the held-out figures would be scored on
     training scenes; an offset override that reaches it is refused rather than trained on.
     """
-    from ..data import datasets, synthetic
+    from ..data import datasets, realism, synthetic
     from ..evaluation.benchmark import TRAINING_SEED_LIMIT
 
     sample = datasets.SampleConfig(height=config.height, width=config.width)
     if config.data == "synthetic":
         noise = synthetic.NoiseConfig(pose_rotation_deg=config.pose_noise_rotation_deg,
                                       pose_translation_m=config.pose_noise_translation_m)
+        camera = realism.RealismConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                          for k, v in config.realism.items()})
         data_config = datasets.SyntheticDatasetConfig(num_frames=config.synthetic_frames, sample=sample, noise=noise,
-                                                      keyframe_share=config.keyframe_sample_share)
+                                                      keyframe_share=config.keyframe_sample_share, realism=camera)
         samples = config.steps * config.batch_size * config.grad_accumulation
         sequences = max(1, samples // data_config.samples_per_sequence + 1)
         if config.synthetic_seed_offset < 0 or config.synthetic_seed_offset + sequences > TRAINING_SEED_LIMIT:
@@ -211,7 +215,8 @@ def load_train_state(path: Path) -> dict[str, Any]:
 class Trainer:
     """One training run; `run()` trains until `config.steps` (resuming where `last.pt` left off)."""
 
-    def __init__(self, config: TrainConfig, dataset: Dataset | None = None):
+    def __init__(self, config: TrainConfig, dataset: Dataset | None = None, model: RIAVMVS | None = None):
+        """`model`: the already loaded `init_checkpoint` (saves reading it twice); trained in place."""
         self.config = config
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         if self.distributed and not dist.is_initialized():
@@ -229,7 +234,8 @@ class Trainer:
         self.dataset = dataset if dataset is not None else build_dataset(config)
 
         if config.init_checkpoint:
-            self.model: RIAVMVS = load_model(config.init_checkpoint, variant=config.variant)
+            self.model: RIAVMVS = model if model is not None else load_model(config.init_checkpoint,
+                                                                             variant=config.variant)
             started = (self.model.config.min_depth, self.model.config.max_depth)
             if started != (config.min_depth, config.max_depth) and self.rank == 0:
                 # Said aloud: a config that forgot min/max_depth would otherwise retrain on other planes unnoticed.
@@ -252,6 +258,8 @@ class Trainer:
         self._averaged_step = -1                #: the step last added to `average` (never add one twice)
         #: Set from a signal handler (riav-train's SIGTERM): the loop ends after the current step, then saves.
         self.stop_requested = False
+        #: Called with every step's row (loss parts, seconds, step) after the step: progress bars, monitors.
+        self.on_step: Callable[[dict[str, float]], None] | None = None
         self._resume()
         trained = MatchingStage(self.model) if config.objective == "matching" else self.model
         self.net = (DistributedDataParallel(trained, device_ids=[self.device.index] if self.device.type == "cuda"
@@ -276,6 +284,14 @@ class Trainer:
         if self.average is not None and state.get("average"):
             self.average = WeightAverage.restore(state["average"]["weights"])
             self._averaged_step = int(state["average"]["step"])
+        self.restore_extra_state(state)
+
+    def extra_state(self) -> dict[str, Any]:
+        """Entries a subclass adds to last.pt (e.g. fine-tuning's validation history); restored on resume."""
+        return {}
+
+    def restore_extra_state(self, state: dict[str, Any]) -> None:
+        """Take back what `extra_state` stored, from a resumed last.pt."""
 
     def save(self) -> None:
         if self.rank != 0:
@@ -287,6 +303,7 @@ class Trainer:
                  "python_rng": random.getstate()}
         if self.average is not None and self.average.count:
             state["average"] = {"weights": self.average.export(), "step": self._averaged_step}
+        state.update(self.extra_state())
         tmp = self.out_dir / "last.pt.tmp"
         torch.save(state, tmp)
         os.replace(tmp, self.out_dir / "last.pt")       # never leave a half-written resume file
@@ -399,6 +416,8 @@ class Trainer:
                 row["step"] = self.step
                 window.append(row)
                 self.history.append(row)
+                if self.on_step is not None:
+                    self.on_step(row)
                 if self.rank == 0 and (self.step % cfg.log_every == 0 or self.step == cfg.steps):
                     writer = self._log(log_path, window, writer)
                     window = []
@@ -440,9 +459,13 @@ class Trainer:
         print(f"riav-train: BatchNorm statistics re-measured over {used} samples", flush=True)
         return used
 
-    def _log(self, path: Path, window: list[dict[str, float]], writer):
-        keys = (["step", "loss", "matching", "plane_error", "peak_probability"] if self.config.objective == "matching"
+    def log_keys(self) -> list[str]:
+        """Columns of log.csv and the printed log line."""
+        return (["step", "loss", "matching", "plane_error", "peak_probability"] if self.config.objective == "matching"
                 else ["step", "loss", "sequence", "softargmin", "photometric", "matching", "abs_rel"]) + ["grad_norm", "lr", "seconds"]
+
+    def _log(self, path: Path, window: list[dict[str, float]], writer):
+        keys = self.log_keys()
         mean = {}
         for k in keys:
             values = [r[k] for r in window if k in r and not math.isnan(r[k])]
