@@ -7,6 +7,7 @@ reference-camera points into source-camera coordinates: P_src = T_j P_ref.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -31,12 +32,35 @@ def homogeneous_intrinsics(K: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def scale_intrinsics(K: torch.Tensor, scale_x: float, scale_y: float) -> torch.Tensor:
-    """Pure scaling of rows 0 and 1 (the official convention for the 1/2^s pyramid: no half-pixel shift)."""
+def pyramid_intrinsics(K: torch.Tensor, scale_x: float, scale_y: float) -> torch.Tensor:
+    """K of a 1/2^s feature map: pure scaling of rows 0 and 1, the authors' convention (no half-pixel shift).
+
+    The checkpoints learned with this convention, so the model keeps it; images resized by the caller use
+    `resize_intrinsics` instead.
+    """
     K = K.clone()
     K[..., 0, :] = K[..., 0, :] * scale_x
     K[..., 1, :] = K[..., 1, :] * scale_y
     return K
+
+
+def resize_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int], *,
+                      pixel_centres: bool = True) -> np.ndarray:
+    """Pixel intrinsics [3,3] of an image resized from ``src_size`` to ``dst_size``, both (width, height).
+
+    Pixel (x, y) is the integer index (pixel centres at integers). cv2.resize and torch's align_corners=False
+    map a centre u to (u + 0.5)·s − 0.5, hence fx' = s·fx and cx' = (cx + 0.5)·s − 0.5 (``pixel_centres``,
+    exact). ``pixel_centres=False`` gives DVMVS/RIAV's data loaders' cx' = s·cx, off by 0.5·(1 − s) px.
+    """
+    sx, sy = dst_size[0] / src_size[0], dst_size[1] / src_size[1]
+    shift = 0.5 if pixel_centres else 0.0
+    out = np.array(K, dtype=np.float64, copy=True)
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (out[0, 2] + shift) * sx - shift
+    out[1, 2] = (out[1, 2] + shift) * sy - shift
+    return out
 
 
 def affine_inverse(M: torch.Tensor) -> torch.Tensor:

@@ -18,7 +18,7 @@ from torch import nn
 from .config import ModelConfig, variant_config
 from .cost_volume import plane_sweep_correlation
 from .depth_net import DepthNet, DepthPass, UPSAMPLE
-from .geometry import inverse_depth_bins, relative_poses, scale_intrinsics, warp_with_depth
+from .geometry import inverse_depth_bins, pyramid_intrinsics, relative_poses, warp_with_depth
 from .pose_net import PoseDecoder, PoseEncoder, residual_pose
 
 SIZE_MULTIPLE = 32
@@ -65,7 +65,7 @@ class RIAVMVS(nn.Module):
         """
         bins, _ = self._validated_planes(images, intrinsics, cam_to_world, 1, depth_range)
         ref, src = self.depth.view_features(images)
-        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
+        K_quarter = pyramid_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
         volume = plane_sweep_correlation(ref, src, relative_poses(cam_to_world), K_quarter, bins,
                                          self.config.correlation_scale)
         return volume, bins
@@ -110,7 +110,7 @@ class RIAVMVS(nn.Module):
         No Python branch here depends on a tensor's value, so a tracer (the ONNX export) records it as one graph.
         """
         bins, fine_bins = planes
-        K_quarter = scale_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
+        K_quarter = pyramid_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
         T = relative_poses(cam_to_world)
         n = images.shape[1]
         all_iters = return_iterations or self.training

@@ -25,7 +25,7 @@ __all__ = [
     "IMAGE_ENCODINGS", "COLOR_ENCODINGS", "DISTORTION_COEFFICIENTS", "CameraModel",
     "stamp_to_seconds", "seconds_to_stamp", "copy_header",
     "image_to_numpy", "image_to_rgb8", "numpy_to_image", "depth_to_image",
-    "camera_info_to_camera", "make_camera_info", "scale_intrinsics",
+    "camera_info_to_camera", "make_camera_info",
     "depth_to_pointcloud", "pointcloud_to_numpy", "pack_rgb", "unpack_rgb",
     "quaternion_to_matrix", "matrix_to_quaternion", "transform_from_xyz_quat",
     "check_rigid_transform", "pose_msg_to_cam_to_world",
@@ -244,23 +244,6 @@ def camera_info_to_camera(msg: CameraInfo, rectified: bool = False) -> CameraMod
                               f"got {D.size}")
     return CameraModel(K=K, distortion_model=str(msg.distortion_model), D=D, width=int(msg.width),
                        height=int(msg.height), frame_id=str(msg.header.frame_id))
-
-
-def scale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
-    """K for an image resized from ``src_size`` to ``dst_size`` (both (width, height)).
-
-    Uses the pixel-centre convention of cv2.resize / torch align_corners=False: a pixel centre u maps to
-    (u + 0.5) * s - 0.5, so cx' = (cx + 0.5) * s - 0.5, not cx * s.
-    """
-    sx = dst_size[0] / src_size[0]
-    sy = dst_size[1] / src_size[1]
-    out = np.array(K, dtype=np.float64, copy=True)
-    out[0, 0] *= sx
-    out[0, 1] *= sx
-    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    out[1, 1] *= sy
-    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return out
 
 
 def make_camera_info(header: Header, K: np.ndarray, width: int, height: int) -> CameraInfo:

@@ -14,6 +14,7 @@ from typing import Mapping, Sequence
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+from riav_core.keyframes import KeyframeDecision
 from riav_ros.pipeline import INPUT_NAMES, StatsSnapshot
 
 __all__ = ["DiagnosticsBuilder", "values_of"]
@@ -73,8 +74,7 @@ class DiagnosticsBuilder:
         new_drops = {reason: count - self._previous_drops.get(reason, 0) for reason, count in stats.drops.items()
                      if count > self._previous_drops.get(reason, 0)}
         self._previous_drops = dict(stats.drops)
-        keyframes = sum(stats.decisions.get(name, 0) for name in
-                        ("FIRST", "KEYFRAME", "RESTARTED", "KEYFRAME_NO_PREDICTION"))
+        keyframes = sum(stats.decisions.get(decision.name, 0) for decision in KeyframeDecision if decision.stored)
         e2e_median, e2e_p95 = stats.end_to_end_ms
         model_median, model_p95 = stats.model_ms
         values = [KeyValue(key=key, value=str(value)) for key, value in model_info.items()]

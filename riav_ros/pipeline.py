@@ -34,12 +34,13 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from riav_core.depth_range import AutoDepthRange
+from riav_core.geometry import resize_intrinsics
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
 from riav_core.text import clip_repr
 from riav_ros.backend import check_device, make_backend
 from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
-                                  scale_intrinsics, transform_from_xyz_quat)
-from riav_ros.params import OUTPUT_KEYS, NodeParams, ParamError
+                                  transform_from_xyz_quat)
+from riav_ros.params import OUTPUT_KEYS, NodeParams
 from riav_ros.sync import FrameSynchronizer, SyncedFrame
 
 __all__ = ["DepthPipeline", "PipelineStats", "StatsSnapshot", "Keyframe", "Undistorter", "load_model_for",
@@ -52,6 +53,14 @@ INPUT_NAMES = ("image", "camera_info", "pose")
 
 # ------------------------------------------------------------------------------------------- statistics
 
+def median_p95(samples: Iterable[float]) -> tuple[float, float]:
+    """(median, 95th percentile) of the samples, NaN for none: the one summary every latency report uses."""
+    values = np.asarray(list(samples), dtype=np.float64)
+    if values.size == 0:
+        return math.nan, math.nan
+    return float(np.median(values)), float(np.percentile(values, 95))
+
+
 class _Window:
     """The last ``size`` samples of a duration, summarised as median and p95 in milliseconds."""
 
@@ -62,10 +71,7 @@ class _Window:
         self.samples.append(seconds)
 
     def summary(self) -> tuple[float, float]:
-        if not self.samples:
-            return math.nan, math.nan
-        ms = np.asarray(self.samples) * 1e3
-        return float(np.median(ms)), float(np.percentile(ms, 95))
+        return median_p95(seconds * 1e3 for seconds in self.samples)
 
 
 @dataclass(frozen=True)
@@ -428,7 +434,7 @@ class DepthPipeline:
         small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
         keyframe.rgb, keyframe.K = rgb, frame.camera.K
         keyframe.rgb_small = small
-        keyframe.K_small = scale_intrinsics(frame.camera.K, (width, height), size)
+        keyframe.K_small = resize_intrinsics(frame.camera.K, (width, height), size)
         keyframe.tensor = torch.from_numpy(small).permute(2, 0, 1).to(torch.float32).div_(255.0)
         keyframe.frame = None
 

@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import os
 import signal
 import sys
 import threading
@@ -45,7 +44,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence, TextIO
 
-import numpy as np
 import torch
 import yaml
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -59,7 +57,7 @@ from riav_ros.bag.output_safety import (UnsafeOutputError, bag_files, check_bag_
                                         refuse_existing, refuse_overlap)
 from riav_ros.evaluate import DepthEvaluator, EvaluationResult, evaluation_paths, write_results
 from riav_ros.params import OUTPUT_KEYS, OUTPUT_TOPICS, NodeParams, ParamError
-from riav_ros.pipeline import DepthPipeline
+from riav_ros.pipeline import DepthPipeline, median_p95
 from riav_ros.replay_inputs import POSE_TYPES, ReplayError, ReplayTopics, resolve_topics
 from riav_ros.tf_poses import TfPoses, TransformLookupError, load_transform_tree
 
@@ -147,19 +145,13 @@ class ReplaySummary:
     def bag_s_per_wall_s(self) -> float:
         return self.bag_s / self.wall_s if self.wall_s > 0 else math.nan
 
-    @staticmethod
-    def _median_p95(samples: list[float]) -> tuple[float, float]:
-        if not samples:
-            return math.nan, math.nan
-        return float(np.median(samples)), float(np.percentile(samples, 95))
-
     @property
     def latency_median_p95_ms(self) -> tuple[float, float]:
-        return self._median_p95(self.latency_ms)
+        return median_p95(self.latency_ms)
 
     @property
     def model_median_p95_ms(self) -> tuple[float, float]:
-        return self._median_p95(self.model_ms)
+        return median_p95(self.model_ms)
 
     def format(self) -> str:
         lat, mod = self.latency_median_p95_ms, self.model_median_p95_ms

@@ -11,6 +11,7 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Header
 
+from riav_core.geometry import resize_intrinsics
 from riav_ros import conversions as cv
 
 HEADER = Header(frame_id="cam_optical")
@@ -148,9 +149,9 @@ def test_all_zero_camera_info_is_rejected():
         cv.camera_info_to_camera(CameraInfo())
 
 
-def test_scale_intrinsics_keeps_the_image_centre_at_the_centre():
+def test_resize_intrinsics_keeps_the_image_centre_at_the_centre():
     K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
-    K2 = cv.scale_intrinsics(K, (640, 480), (320, 240))
+    K2 = resize_intrinsics(K, (640, 480), (320, 240))
     np.testing.assert_allclose(K2, [[250, 0, 159.5], [0, 250, 119.5], [0, 0, 1]])
 
 

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from riav_core import keyframes
+from riav_core.geometry import resize_intrinsics
 from riav_core.data.datasets import (
     SampleConfig,
     SceneDataset,
@@ -20,7 +21,6 @@ from riav_core.data.datasets import (
     pose_measures,
     read_scene,
     resize_depth,
-    scale_intrinsics,
     training_triplets,
 )
 
@@ -113,7 +113,8 @@ def test_resize_scales_intrinsics_to_the_pixels(tmp_path):
     centroid = np.array([(green * xs).sum(), (green * ys).sum()]) / green.sum()
     expected = _project(K_out, _blob_point_camera())
     assert np.abs(centroid - expected).max() < 0.08
-    naive = _project(scale_intrinsics(np.array([[FX, 0, CX], [0, FY, CY], [0, 0, 1]]), (SRC_H, SRC_W), (out_h, out_w), False), _blob_point_camera())
+    naive = _project(resize_intrinsics(np.array([[FX, 0, CX], [0, FY, CY], [0, 0, 1]]), (SRC_W, SRC_H), (out_w, out_h),
+                                       pixel_centres=False), _blob_point_camera())
     assert np.abs(centroid - naive).max() > 0.2, "the DVMVS convention is a quarter pixel off at half size"
     # Depth is resized with nearest neighbour: only original values, invalid strip kept.
     depth = sample["depth"][0]

@@ -84,7 +84,8 @@ def test_keyframes_are_predicted_with_outputs_stamped_like_the_reference(harness
         finite = values[np.isfinite(values)]
         assert finite.size > 0 and finite.min() > 0.0  # random weights: values need not respect the range
         assert (info.width, info.height) == (96, 64)
-        np.testing.assert_allclose(info.k.reshape(3, 3), cv.scale_intrinsics(h.stream.K, (160, 128), (96, 64)))
+        # 160x128 -> 96x64: fx = 120 * 0.6, cx = (79.5 + 0.5) * 0.6 - 0.5; fy = 120 * 0.5, cy = (63.5 + 0.5) * 0.5 - 0.5
+        np.testing.assert_allclose(info.k.reshape(3, 3), [[72.0, 0.0, 47.5], [0.0, 60.0, 31.5], [0.0, 0.0, 1.0]])
         assert (cloud.height, cloud.width) == (64, 96)
         pts = cv.pointcloud_to_numpy(cloud)
         keep = np.isfinite(values) & (values <= 10.0)

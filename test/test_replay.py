@@ -154,8 +154,8 @@ def test_onnxruntime_backend_replays_the_torch_depths(first_run, input_bag, bag_
                                     "onnx_providers": "CPUExecutionProvider"})
     out = bag_dir / "onnxruntime.mcap"
     summary = replay(input_bag, out, topics=DEMO_TOPICS, params=params, model=tiny_model)
-    torch_depth = _by_topic(_messages(first_run[1]), "/depth")
-    ort_depth = _by_topic(_messages(out), "/depth")
+    torch_depth = _by_topic(_messages(first_run[1]), "/depth/image")
+    ort_depth = _by_topic(_messages(out), "/depth/image")
     assert summary.predictions == first_run[0].predictions == len(ort_depth) and summary.drops == {}
     assert [m.header.stamp for m in ort_depth] == [m.header.stamp for m in torch_depth]
     ours = np.stack([cv.image_to_numpy(m) for m in ort_depth])

@@ -30,6 +30,7 @@ from torch.utils.data import Dataset
 
 from riav_core import keyframes
 from riav_core.data import realism, synthetic
+from riav_core.geometry import resize_intrinsics
 from riav_core.text import clip_repr
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -175,24 +176,6 @@ def penalty_sources(
 # --------------------------------------------------------------------------------------------------------
 
 
-def scale_intrinsics(K: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int], pixel_centres: bool = True) -> np.ndarray:
-    """Intrinsics [3,3] after resizing an image from ``from_hw`` to ``to_hw`` (height, width).
-
-    Pixel (x, y) is the integer index, i.e. pixel centres sit at integers. cv2/PIL resampling maps centres
-    as x' = (x + 0.5)·s − 0.5, hence fx' = s·fx and cx' = (cx + 0.5)·s − 0.5 (``pixel_centres=True``, exact).
-    ``pixel_centres=False`` gives DVMVS/RIAV's cx' = s·cx, off by 0.5·(1 − s) px (0.25 px at s = 1/2).
-    """
-    sy, sx = to_hw[0] / from_hw[0], to_hw[1] / from_hw[1]
-    K = np.asarray(K, dtype=np.float64).copy()
-    shift = 0.5 if pixel_centres else 0.0
-    K[0, 0] *= sx
-    K[0, 1] *= sx
-    K[1, 1] *= sy
-    K[0, 2] = (K[0, 2] + shift) * sx - shift
-    K[1, 2] = (K[1, 2] + shift) * sy - shift
-    return K
-
-
 def resize_image(image: np.ndarray, to_hw: tuple[int, int]) -> np.ndarray:
     """Area averaging when shrinking (no aliasing), bilinear when enlarging; both keep pixel centres aligned."""
     if image.shape[:2] == tuple(to_hw):
@@ -285,7 +268,7 @@ class SampleConfig:
     width: int = 320  # output image width, pixels
     selection: str = "triplets"  # "triplets" (DVMVS crawler, RIAV training) or "keyframes" (test-time-like)
     depth_units_per_metre: float = 1000.0  # depth PNG units (ScanNet / 7-Scenes exports: millimetres)
-    exact_pixel_centres: bool = True  # K scaling convention, see scale_intrinsics
+    exact_pixel_centres: bool = True  # K scaling convention, see geometry.resize_intrinsics
     crawler: CrawlerConfig = CrawlerConfig()
 
 
@@ -332,7 +315,8 @@ class SceneDataset(Dataset):
         images, intrinsics = [], []
         for frame in frames:
             image = load_rgb(scene.image_paths[frame])
-            intrinsics.append(scale_intrinsics(scene.K, image.shape[:2], out_hw, self.config.exact_pixel_centres))
+            intrinsics.append(resize_intrinsics(scene.K, image.shape[1::-1], out_hw[::-1],
+                                                pixel_centres=self.config.exact_pixel_centres))
             images.append(resize_image(image, out_hw))
         if scene.depth_paths is None:
             depth = np.zeros(out_hw, dtype=np.float32)

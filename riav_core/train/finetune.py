@@ -34,6 +34,7 @@ from .. import keyframes
 from ..checkpoint import DEFAULT_WEIGHTS, load_model, save_checkpoint
 from ..data import datasets
 from ..evaluation.metrics import MetricsAccumulator, MetricsConfig
+from ..geometry import resize_intrinsics
 from .augment import color_augment
 from .self_supervised import SelfSupervisedConfig, self_supervised_loss, validation_photometric_error
 from .trainer import TrainConfig, Trainer
@@ -191,7 +192,7 @@ class FinetuneDataset(Dataset):
     def _image(self, sequence: PosedSequence, frame: int) -> tuple[np.ndarray, np.ndarray]:
         image = np.asarray(sequence.images[frame])
         image = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
-        K = datasets.scale_intrinsics(sequence.intrinsics(frame), image.shape[:2], self.size_hw)
+        K = resize_intrinsics(sequence.intrinsics(frame), image.shape[1::-1], self.size_hw[::-1])
         return datasets.resize_image(image, self.size_hw), K
 
     def __getitem__(self, index: int) -> dict[str, Tensor]:
