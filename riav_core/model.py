@@ -63,17 +63,17 @@ class RIAVMVS(nn.Module):
         Only F-Net, fusion and reference attention run: this is what matching pre-training supervises, and what
         one inspects to see whether the features match at all (the full pass starts its index field from it).
         """
-        bins, _ = self._validated_planes(images, intrinsics, cam_to_world, 1, depth_range)
+        bins, _ = self._validated_planes(images, intrinsics, cam_to_world, depth_range)
         ref, src = self.depth.view_features(images)
         K_quarter = pyramid_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
         volume = plane_sweep_correlation(ref, src, relative_poses(cam_to_world), K_quarter, bins,
                                          self.config.correlation_scale)
         return volume, bins
 
-    def _validated_planes(self, images, intrinsics, cam_to_world, iters, depth_range):
+    def _validated_planes(self, images, intrinsics, cam_to_world, depth_range):
         """Validate the inputs and return the (coarse, fine) planes of the depth range (default: the checkpoint's)."""
         depth_range = (self.config.min_depth, self.config.max_depth) if depth_range is None else depth_range
-        validate_inputs(images, intrinsics, cam_to_world, iters, depth_range)
+        validate_inputs(images, intrinsics, cam_to_world, depth_range)
         return self.bins(depth_range, images.device)
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
@@ -93,7 +93,8 @@ class RIAVMVS(nn.Module):
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         dtype = PRECISIONS[precision]
         iters = self.config.default_iters if iters is None else int(iters)
-        planes = self._validated_planes(images, intrinsics, cam_to_world, iters, depth_range)
+        validate_iters(iters)
+        planes = self._validated_planes(images, intrinsics, cam_to_world, depth_range)
         with torch.autocast(images.device.type, dtype=dtype, enabled=dtype is not None):
             out = self.predict(images, intrinsics, cam_to_world, iters, planes, return_iterations,
                                pose_input_depth, keep_debug)
@@ -167,7 +168,13 @@ def _pass_debug(result: DepthPass, name: str) -> dict[str, torch.Tensor | list[t
     return {f"cost_volume_{name}": result.cost_volume, f"index_iters_{name}": result.index_iters}
 
 
-def validate_inputs(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, iters: int,
+def validate_iters(iters: int) -> None:
+    """GRU iterations per depth pass: at least one (zero would return the soft-argmin start as if refined)."""
+    if iters < 1:
+        raise ValueError(f"iters must be >= 1, got {iters}")
+
+
+def validate_inputs(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                     depth_range: tuple[float, float]) -> None:
     """Clear errors instead of silent garbage: shapes, sizes, finiteness, ranges.
 
@@ -185,8 +192,6 @@ def validate_inputs(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world
         raise ValueError(f"intrinsics must be [B,N,3,3] = {(b, n, 3, 3)}, got {tuple(intrinsics.shape)}")
     if tuple(cam_to_world.shape) != (b, n, 4, 4):
         raise ValueError(f"cam_to_world must be [B,N,4,4] = {(b, n, 4, 4)}, got {tuple(cam_to_world.shape)}")
-    if iters < 1:
-        raise ValueError(f"iters must be >= 1, got {iters}")
     lo, hi = depth_range
     if not (0 < lo < hi) or not all(map(lambda v: v == v and v != float("inf"), (lo, hi))):
         raise ValueError(f"depth_range must satisfy 0 < min < max < inf, got {depth_range}")

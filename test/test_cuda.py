@@ -64,7 +64,7 @@ def test_forward_core_never_waits_for_the_gpu_and_the_input_checks_once():
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
-                validate_inputs(images, K, c2w, 3, (0.25, 20.0))
+                validate_inputs(images, K, c2w, (0.25, 20.0))
         finally:
             torch.cuda.set_sync_debug_mode("default")
     assert len([w for w in caught if "synchroniz" in str(w.message)]) == 1

@@ -18,7 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from ..model import RIAVMVS, validate_inputs
+from ..model import RIAVMVS, validate_inputs, validate_iters
 from .cache import cached_export, default_cache_dir
 from .graph import INPUT_NAMES, output_names
 from .onnx_file import DEFAULT_OPSET, ExportSpec, weights_sha256
@@ -136,7 +136,8 @@ class OnnxRuntimeModel:
         config = self.model.config
         iters = config.default_iters if iters is None else int(iters)
         depth_range = (config.min_depth, config.max_depth) if depth_range is None else depth_range
-        validate_inputs(images, intrinsics, cam_to_world, iters, depth_range)
+        validate_iters(iters)
+        validate_inputs(images, intrinsics, cam_to_world, depth_range)
         if images.shape[0] != 1:
             raise ValueError(f"the ONNX graph takes one sample (batch 1), got a batch of {images.shape[0]}")
         n, _, height, width = images.shape[1:]
