@@ -152,7 +152,7 @@ def onnxruntime_rows(model, images, K, c2w, iters: int, repeats: int, device: st
     with tempfile.TemporaryDirectory(prefix="riav_bench_onnx_") as cache, torch.no_grad():
         runtime = OnnxRuntimeModel(model, device=device, providers=providers, cache_dir=cache)
         start = time.perf_counter()
-        runtime(images, K, c2w, iters=iters)  # export + session + first run
+        runtime(images, K, c2w, iters=iters)  # export + onnxruntime InferenceSession + first run
         first_s = time.perf_counter() - start
         calls = {"torch": lambda: model(images, K, c2w, iters=iters),
                  "onnxruntime": lambda: runtime(images, K, c2w, iters=iters)}

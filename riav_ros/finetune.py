@@ -45,9 +45,8 @@ from riav_ros.conversions import ConversionError
 from riav_ros.evaluate import ground_truth_metres
 from riav_ros.params import NodeParams, ParamError
 from riav_ros.pipeline import DepthPipeline, Keyframe
-from riav_ros.replay import POSE_TYPES, ReplayError, ReplayTopics, make_params, parse_overrides
-from riav_ros.replay_inputs import resolve_topics
-from riav_ros.tf_poses import TfPoses, TransformLookupError, load_transform_tree
+from riav_ros.replay import ReplayError, ReplayTopics, make_params, parse_overrides, resolve_inputs
+from riav_ros.tf_poses import TransformLookupError
 
 __all__ = ["BagSamples", "read_bag_samples", "finetune_bags", "main"]
 
@@ -137,18 +136,7 @@ def read_bag_samples(path: str | Path, topics: ReplayTopics, params: NodeParams,
     """Run one bag through the node's pipeline (at params' inference size) and keep its keyframe jobs."""
     reader = BagReader(path)
     try:
-        topics, tf_topics = resolve_topics(reader, topics)
-        tf_poses = None
-        if topics.pose_frames is not None:
-            try:
-                tf_poses = TfPoses(load_transform_tree(reader, tf_topics)[0], *topics.pose_frames)
-            except TransformLookupError as err:
-                raise ReplayError(f"--pose-frames {' '.join(topics.pose_frames)}: {err.detail}") from None
-            pose_type = "PoseStamped"
-        else:
-            pose_type = POSE_TYPES[reader.topics[topics.pose].type]
-        if pose_type != params.pose_msg_type:
-            params = params.with_changes({"pose_msg_type": pose_type}, allow_read_only=True)
+        topics, params, tf_poses = resolve_inputs(reader, topics, params)
         pipeline = DepthPipeline(params, lambda key, msg: None, model=model, logger=log)
         samples = BagSamples((params.inference_height, params.inference_width), gt_tolerance_s)
         pipeline.job_sink = samples.on_job

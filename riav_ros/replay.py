@@ -62,7 +62,7 @@ from riav_ros.replay_inputs import POSE_TYPES, ReplayError, ReplayTopics, resolv
 from riav_ros.tf_poses import TfPoses, TransformLookupError, load_transform_tree
 
 __all__ = ["ReplayTopics", "ReplaySummary", "ReplayError", "replay", "resolve_topics", "load_params_file",
-           "parse_overrides", "make_params", "main", "NODE_NAME", "POSE_TYPES"]
+           "parse_overrides", "make_params", "resolve_inputs", "main", "NODE_NAME", "POSE_TYPES"]
 
 log = logging.getLogger(__name__)
 
@@ -271,22 +271,30 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
     try:
         _check_paths(reader, output, topics.gt_depth is not None, overwrite)
         _refuse_unreadable(reader)
-        topics, tf_topics = resolve_topics(reader, topics)
-        tf_poses = None
-        if topics.pose_frames is not None:
-            try:
-                tf_poses = TfPoses(load_transform_tree(reader, tf_topics)[0], *topics.pose_frames)
-            except TransformLookupError as err:
-                raise ReplayError(f"--pose-frames {' '.join(topics.pose_frames)}: {err.detail}") from None
-            pose_type = "PoseStamped"
-        else:
-            pose_type = POSE_TYPES[reader.topics[topics.pose].type]
-        if pose_type != params.pose_msg_type:
-            params = params.with_changes({"pose_msg_type": pose_type}, allow_read_only=True)
+        topics, params, tf_poses = resolve_inputs(reader, topics, params)
         return _Replay(reader, output, topics, params, model, namespace, copy_inputs, overwrite, progress,
                        gt_tolerance_s, on_output, tf_poses).run(start, duration, max_frames)
     finally:
         reader.close()
+
+
+def resolve_inputs(reader: BagReader, topics: ReplayTopics,
+                   params: NodeParams) -> tuple[ReplayTopics, NodeParams, TfPoses | None]:
+    """The bag's input topics, the parameters with the pose type the bag holds, and the TF poses of
+    ``--pose-frames`` (None with a pose topic); ReplayError when the topics or the frames do not resolve."""
+    topics, tf_topics = resolve_topics(reader, topics)
+    tf_poses = None
+    if topics.pose_frames is not None:
+        try:
+            tf_poses = TfPoses(load_transform_tree(reader, tf_topics)[0], *topics.pose_frames)
+        except TransformLookupError as err:
+            raise ReplayError(f"--pose-frames {' '.join(topics.pose_frames)}: {err.detail}") from None
+        pose_type = "PoseStamped"
+    else:
+        pose_type = POSE_TYPES[reader.topics[topics.pose].type]
+    if pose_type != params.pose_msg_type:
+        params = params.with_changes({"pose_msg_type": pose_type}, allow_read_only=True)
+    return topics, params, tf_poses
 
 
 class _Replay:

@@ -144,7 +144,7 @@ NAMESPACE = "/riav_faults"
 
 
 class NodeProcess:
-    """riav-depth-node (tiny checkpoint, 96x64, 2 GRU iterations) in its own session; output read by a thread."""
+    """riav-depth-node (tiny checkpoint, 96x64, 2 GRU iterations) in its own process group; output read by a thread."""
 
     def __init__(self, checkpoint: Path, name: str, *extra: str) -> None:
         cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),

@@ -409,7 +409,7 @@ def test_outputs_are_computed_only_for_subscribed_topics(ros_context, tiny_model
 
 
 class _NodeProcess:
-    """riav-depth-node in its own session; output collected by a thread so the pipe never fills."""
+    """riav-depth-node in its own process group; output collected by a thread so the pipe never fills."""
 
     def __init__(self, checkpoint: Path, namespace: str, *extra: str) -> None:
         cmd = [str(BIN / "riav-depth-node"), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
