@@ -64,7 +64,7 @@ def test_a_completed_run_recalibrates_before_the_final_checkpoint(tmp_path, sing
 
 
 def test_a_run_from_other_weights_records_its_own_plane_range(tmp_path, single_torch_thread, capsys):
-    """Stage 2c starts from 0.25-20 m weights and trains on 0.4-10 m planes: its checkpoints must say 0.4-10."""
+    """A plane-range stage starts from 0.25-20 m weights and trains on 0.4-10 m planes: its checkpoints say 0.4-10."""
     import riav_core
     from riav_core.data.datasets import SampleConfig, SyntheticDataset, SyntheticDatasetConfig
     from riav_core.train.trainer import TrainConfig, Trainer

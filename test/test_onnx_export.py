@@ -55,11 +55,11 @@ def test_exported_file_passes_the_checker_and_records_its_origin(fixture_export)
     assert (meta["variant"], meta["gru_iters"], meta["width"], meta["height"], meta["views"], meta["opset"]) == (
         variant, "6", "160", "128", "3", "17")
     assert meta["version"] == importlib.metadata.version("riav_ros")
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    assert [(i.name, i.shape) for i in session.get_inputs()] == [
+    runner = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [(i.name, i.shape) for i in runner.get_inputs()] == [
         ("images", [1, 3, 3, 128, 160]), ("intrinsics", [1, 3, 3, 3]), ("cam_to_world", [1, 3, 4, 4]),
         ("depth_range", [2])]
-    outputs = [(o.name, o.shape) for o in session.get_outputs()]
+    outputs = [(o.name, o.shape) for o in runner.get_outputs()]
     expected = [("depth", [1, 1, 128, 160])] + ([("confidence", [1, 1, 128, 160])] if variant == "full" else [])
     assert outputs == expected
 
@@ -69,10 +69,10 @@ def test_onnxruntime_matches_torch_on_the_dev_fixture(fixture_export):
     variant, checkpoint, fixture, path = fixture_export
     inputs = (fixture["images"], fixture["intrinsics"], fixture["cam_to_world"])
     depth_range = (fixture["depth_min"], fixture["depth_max"])
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    runner = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     feeds = {"images": inputs[0].numpy(), "intrinsics": inputs[1].numpy(), "cam_to_world": inputs[2].numpy(),
              "depth_range": np.array(depth_range, np.float32)}
-    results = dict(zip([o.name for o in session.get_outputs()], session.run(None, feeds)))
+    results = dict(zip([o.name for o in runner.get_outputs()], runner.run(None, feeds)))
     reference, boundary = _torch_reference(load_model(checkpoint), *inputs, fixture["iters"], depth_range)
     depth = torch.from_numpy(results["depth"])
     err = off_boundary_error(depth, reference["depth"], boundary)
@@ -106,7 +106,7 @@ def test_onnxruntime_matches_torch_with_random_weights_at_another_size(tmp_path)
     assert boundary.sum().item() < 0.01 * boundary.numel()
 
 
-def test_sessions_are_cached_per_iteration_count_and_exported_once(tmp_path, tiny_model):
+def test_inference_graphs_are_cached_per_iteration_count_and_exported_once(tmp_path, tiny_model):
     runtime = OnnxRuntimeModel(tiny_model, cache_dir=tmp_path, providers=["CPUExecutionProvider"])
     images = torch.rand(1, 2, 3, 64, 96, generator=torch.Generator().manual_seed(0))
     K = torch.tensor([[80.0, 0.0, 48.0], [0.0, 80.0, 32.0], [0.0, 0.0, 1.0]]).repeat(1, 2, 1, 1)

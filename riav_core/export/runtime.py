@@ -3,10 +3,10 @@
     model = OnnxRuntimeModel(riav_core.load_model(path), device="cpu")
     out = model(images, intrinsics, cam_to_world, iters=12, depth_range=(0.25, 20.0))   # out["depth"], ...
 
-One session per (iters, width, height, views), created from the cached export (riav_core.export.cache) the first
+One onnxruntime InferenceSession per (iters, width, height, views), created from the cached export (riav_core.export.cache) the first
 time that combination is asked for, so a changed iteration count applies to the very next call. Execution
 providers are tried in the given order (default TensorRT, CUDA, CPU) among those this onnxruntime build has;
-with a CUDA device a session that would run on the CPU is an error, never a silent fallback.
+with a CUDA device an InferenceSession that would run on the CPU is an error, never a silent fallback.
 """
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ class OnnxRuntimeModel:
     """Callable like RIAVMVS at inference (batch 1, fp32), running per-configuration ONNX exports of `model`."""
 
     def __init__(self, model: RIAVMVS, *, device: str = "cpu", providers: Sequence[str] = DEFAULT_PROVIDERS,
-                 cache_dir: str | Path | None = None, threads: int | None = None, max_sessions: int = 4,
+                 cache_dir: str | Path | None = None, threads: int | None = None, max_graphs: int = 4,
                  opset: int = DEFAULT_OPSET) -> None:
         self._ort = import_onnxruntime()
         self.model = model
@@ -76,11 +76,11 @@ class OnnxRuntimeModel:
         self.providers = select_providers(tuple(providers), self._ort.get_available_providers(), device)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.threads = threads
-        self.max_sessions = max_sessions
+        self.max_graphs = max_graphs
         self.opset = opset
         self._weights_hash = weights_sha256(model)
-        self._sessions: OrderedDict[ExportSpec, Any] = OrderedDict()
-        #: the providers of the most recently created session, best first (empty before the first call)
+        self._graphs: OrderedDict[ExportSpec, Any] = OrderedDict()
+        #: the providers of the most recently created InferenceSession, best first (empty before the first call)
         self.providers_in_use: tuple[str, ...] = ()
 
     # The attributes the pipeline and the tools read from a model.
@@ -96,28 +96,28 @@ class OnnxRuntimeModel:
     def has_confidence(self) -> bool:
         return self.model.has_confidence
 
-    def session(self, spec: ExportSpec) -> Any:
-        """The onnxruntime session for `spec`, exporting and loading it on first use (least recently used go)."""
-        if spec in self._sessions:
-            self._sessions.move_to_end(spec)
-            return self._sessions[spec]
+    def graph(self, spec: ExportSpec) -> Any:
+        """The onnxruntime InferenceSession for `spec`, exporting and loading it on first use (least recently used go)."""
+        if spec in self._graphs:
+            self._graphs.move_to_end(spec)
+            return self._graphs[spec]
         path = cached_export(self.model, spec, self._weights_hash, self.cache_dir)
         options = self._ort.SessionOptions()
         threads = self.threads if self.threads is not None else torch.get_num_threads()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
-        session = self._ort.InferenceSession(str(path), sess_options=options,
+        graph = self._ort.InferenceSession(str(path), sess_options=options,
                                              providers=self._provider_options())
-        active = session.get_providers()
+        active = graph.get_providers()
         if self.device.startswith("cuda") and active[0] not in GPU_PROVIDERS:
-            raise RuntimeError(f"device={self.device} but onnxruntime created the session on {active[0]} "
+            raise RuntimeError(f"device={self.device} but onnxruntime placed the graph on {active[0]} "
                                f"(CUDA libraries missing?); refusing to run on the CPU")
-        log.info("onnxruntime session for %s on %s", path.name, ", ".join(active))
+        log.info("onnxruntime InferenceSession for %s on %s", path.name, ", ".join(active))
         self.providers_in_use = tuple(active)
-        self._sessions[spec] = session
-        while len(self._sessions) > self.max_sessions:
-            self._sessions.popitem(last=False)
-        return session
+        self._graphs[spec] = graph
+        while len(self._graphs) > self.max_graphs:
+            self._graphs.popitem(last=False)
+        return graph
 
     def _provider_options(self) -> list[Any]:
         out: list[Any] = []
@@ -141,10 +141,10 @@ class OnnxRuntimeModel:
         if images.shape[0] != 1:
             raise ValueError(f"the ONNX graph takes one sample (batch 1), got a batch of {images.shape[0]}")
         n, _, height, width = images.shape[1:]
-        session = self.session(ExportSpec(iters, width, height, n, self.opset))
+        graph = self.graph(ExportSpec(iters, width, height, n, self.opset))
         feeds = dict(zip(INPUT_NAMES, (_numpy(images), _numpy(intrinsics), _numpy(cam_to_world),
                                        np.asarray(depth_range, dtype=np.float32))))
-        results = session.run(list(output_names(self.model)), feeds)
+        results = graph.run(list(output_names(self.model)), feeds)
         return {name: torch.from_numpy(value).to(images.device)
                 for name, value in zip(output_names(self.model), results)}
 
