@@ -38,6 +38,7 @@ Choices where DeepVideoMVS leaves room, and what this module does:
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import enum
 import math
@@ -246,6 +247,15 @@ class _Entry(NamedTuple):
     frame: Any
 
 
+class KeyframeProposal(NamedTuple):
+    """`KeyframeBuffer.decide`'s answer: the decision, and the state `commit` installs with it."""
+
+    decision: KeyframeDecision
+    pose: np.ndarray
+    clock: _LossClock
+    generation: int
+
+
 class Measurement(NamedTuple):
     """A chosen measurement frame with the numbers behind the choice (for diagnostics)."""
 
@@ -281,6 +291,7 @@ class KeyframeBuffer:
         """Lifetime number of TRACKING_LOST clears (kept by `reset`)."""
         self.restart_count = 0
         """Lifetime number of RESTARTED clears (kept by `reset`)."""
+        self._generation = 0  # bumped by every commit and reset: a proposal belongs to one buffer state
 
     @classmethod
     def from_config(cls, config: KeyframeConfig) -> KeyframeBuffer:
@@ -312,42 +323,60 @@ class KeyframeBuffer:
         """Forget all keyframes and the invalid-pose history (e.g. a bag restart); the next frame is FIRST."""
         self._entries.clear()
         self._clock.reset()
+        self._generation += 1
 
     def try_new_keyframe(self, cam_to_world: np.ndarray, frame: Any = None,
                          stamp: float | None = None) -> KeyframeDecision:
         """Offer the next frame of the stream. `stamp` (seconds) is needed only by `tracking_lost_timeout_s`."""
+        proposal = self.decide(cam_to_world, stamp)
+        self.commit(proposal, frame)
+        return proposal.decision
+
+    def decide(self, cam_to_world: np.ndarray, stamp: float | None = None) -> KeyframeProposal:
+        """What offering this frame would do, without doing it: the buffer is unchanged until `commit`.
+
+        Why: a stored frame needs its payload (an undistorted, resized image) first, and preparing it may fail;
+        a frame whose preparation failed is simply never committed, as if it had not arrived.
+        """
         cfg = self._config
         pose = _as_pose(cam_to_world)
+        clock = copy.copy(self._clock)
         if not is_pose_valid(pose):
-            return self._on_invalid_pose(stamp)
-
-        silent_too_long = self._clock.on_valid(stamp)
-        if not self._entries:
-            self._entries.append(_Entry(pose, frame))
-            return KeyframeDecision.FIRST
+            if clock.on_invalid(stamp):
+                decision = KeyframeDecision.TRACKING_LOST if self._entries else KeyframeDecision.STILL_LOST
+            else:
+                decision = KeyframeDecision.INVALID
+        elif clock.on_valid(stamp):
+            decision = KeyframeDecision.RESTARTED if self._entries else KeyframeDecision.FIRST
+        elif not self._entries:
+            decision = KeyframeDecision.FIRST
         # Upstream passes the new pose first; keep the order so the value is bit-identical.
-        combined = _measures(pose, self._entries[-1].cam_to_world)[0]
-        if silent_too_long:
-            self._entries.clear()
-            self._entries.append(_Entry(pose, frame))
-            self.restart_count += 1
-            return KeyframeDecision.RESTARTED
-        if not combined >= cfg.keyframe_pose_distance:
-            return KeyframeDecision.SKIPPED
-        self._entries.append(_Entry(pose, frame))
-        if len(self._entries) - 1 < cfg.min_measurement_frames:
-            return KeyframeDecision.KEYFRAME_NO_PREDICTION
-        return KeyframeDecision.KEYFRAME
+        elif not _measures(pose, self._entries[-1].cam_to_world)[0] >= cfg.keyframe_pose_distance:
+            decision = KeyframeDecision.SKIPPED
+        elif len(self._entries) < cfg.min_measurement_frames:
+            decision = KeyframeDecision.KEYFRAME_NO_PREDICTION
+        else:
+            decision = KeyframeDecision.KEYFRAME
+        return KeyframeProposal(decision, pose, clock, self._generation)
 
-    def _on_invalid_pose(self, stamp: float | None) -> KeyframeDecision:
-        """DeepVideoMVS's invalid-pose rule: count it; clear the buffer once tracking is lost."""
-        if self._clock.on_invalid(stamp):
-            if self._entries:
-                self._entries.clear()
+    def commit(self, proposal: KeyframeProposal, frame: Any = None) -> None:
+        """Apply a `decide` result, storing `frame` as the payload when the decision stores one.
+
+        A proposal is valid only for the buffer state it was made on (the next `commit` or `reset` ends it).
+        """
+        if proposal.generation != self._generation:
+            raise RuntimeError("stale keyframe proposal: the buffer changed after decide(); decide again")
+        decision = proposal.decision
+        if decision in (KeyframeDecision.TRACKING_LOST, KeyframeDecision.RESTARTED):
+            self._entries.clear()
+            if decision is KeyframeDecision.TRACKING_LOST:
                 self.tracking_lost_count += 1
-                return KeyframeDecision.TRACKING_LOST
-            return KeyframeDecision.STILL_LOST
-        return KeyframeDecision.INVALID
+            else:
+                self.restart_count += 1
+        if decision.stored:
+            self._entries.append(_Entry(proposal.pose, frame))
+        self._clock = proposal.clock
+        self._generation += 1
 
     def _candidates(self) -> list[tuple[int, np.float64, np.float64, np.float64]]:
         """(buffer position, penalty, rotation, translation) of every past keyframe, oldest first."""

@@ -25,7 +25,7 @@ import time
 import traceback
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, NamedTuple
 
 import cv2
 import numpy as np
@@ -37,7 +37,7 @@ from riav_core.depth_range import AutoDepthRange
 from riav_core.geometry import resize_intrinsics
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
 from riav_core.text import clip_repr
-from riav_ros.backend import check_device, make_backend
+from riav_ros.backend import DepthBackend, check_device, make_backend
 from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
                                   transform_from_xyz_quat)
 from riav_ros.params import OUTPUT_KEYS, NodeParams
@@ -209,20 +209,26 @@ class Undistorter:
                          borderMode=cv2.BORDER_CONSTANT)
 
 
-@dataclass
+@dataclass(frozen=True)
 class Keyframe:
-    """Buffer payload of one synced frame; the image fields are filled only once it is stored as a keyframe."""
+    """A prepared keyframe: the buffer's payload, a reference once and a measurement frame after that."""
 
     header: Header
     stamp: float
     cam_to_world: np.ndarray
     receipt_time: float
-    frame: SyncedFrame | None  # released after preparation
-    rgb: np.ndarray | None = None  # (H, W, 3) uint8, undistorted, camera resolution
-    K: np.ndarray | None = None  # camera-resolution intrinsics (of the undistorted image)
-    rgb_small: np.ndarray | None = None  # (h, w, 3) uint8 at inference resolution
-    K_small: np.ndarray | None = None
-    tensor: torch.Tensor | None = None  # (3, h, w) float32 in [0, 1]
+    rgb: np.ndarray  # (H, W, 3) uint8, undistorted, camera resolution
+    K: np.ndarray  # camera-resolution intrinsics (of the undistorted image)
+    rgb_small: np.ndarray  # (h, w, 3) uint8 at inference resolution
+    K_small: np.ndarray
+    tensor: torch.Tensor  # (3, h, w) float32 in [0, 1]
+
+
+class _Active(NamedTuple):
+    """The parameters in force and the plane range they resolve to, swapped as one (the worker reads both)."""
+
+    params: NodeParams
+    planes: tuple[float, float]  # metres
 
 
 @dataclass
@@ -284,13 +290,12 @@ class DepthPipeline:
         check_device(params.device)
         if params.torch_threads:
             torch.set_num_threads(params.torch_threads)
-        self._params = params
         self._sink = sink
         self._clock = clock
         self._log = _Throttled(logger or logging.getLogger("riav_ros.pipeline"), clock=clock)
         self.stats = PipelineStats(clock)
-        self.model = make_backend(params, model if model is not None else load_model_for(params))
-        params.depth_range(self.trained_depth_range)
+        self.model: DepthBackend = make_backend(params, model if model is not None else load_model_for(params))
+        self._active = _Active(params, params.depth_range(self.trained_depth_range))
         self.device = torch.device(params.device)
         self.wanted_outputs: frozenset[str] = frozenset(OUTPUT_KEYS)
         self._undistort = Undistorter()
@@ -313,26 +318,30 @@ class DepthPipeline:
 
     @property
     def params(self) -> NodeParams:
-        return self._params
+        return self._active.params
+
+    @property
+    def _params(self) -> NodeParams:
+        return self._active.params
 
     @property
     def trained_depth_range(self) -> tuple[float, float]:
         """The loaded checkpoint's plane range (metres); min_depth / max_depth = 0 select it."""
-        config = getattr(self.model, "config", None)
-        return (float(getattr(config, "min_depth", 0.25)), float(getattr(config, "max_depth", 20.0)))
+        return float(self.model.config.min_depth), float(self.model.config.max_depth)
 
     @property
     def depth_range(self) -> tuple[float, float]:
-        """The planes the next prediction uses (metres)."""
-        return self._params.depth_range(self.trained_depth_range)
+        """The planes the next prediction uses (metres), resolved when the parameters were set."""
+        return self._active.planes
 
     @property
     def model_info(self) -> dict[str, str]:
         """Static facts for diagnostics."""
-        return {"model_variant": str(getattr(self.model, "variant", "unknown")),
-                "checkpoint": self._params.checkpoint or "(default weights)", "device": str(self.device),
-                "backend": self._params.backend,
-                "inference_size": f"{self._params.inference_width}x{self._params.inference_height}"}
+        params = self._params
+        return {"model_variant": str(self.model.variant),
+                "checkpoint": params.checkpoint or "(default weights)", "device": str(self.device),
+                "backend": params.backend,
+                "inference_size": f"{params.inference_width}x{params.inference_height}"}
 
     @staticmethod
     def _pose_from_camera(params: NodeParams) -> np.ndarray | None:
@@ -349,8 +358,8 @@ class DepthPipeline:
     def update_params(self, params: NodeParams) -> None:
         """Apply runtime-changeable parameters; the next prediction uses them (read-only ones must not differ)."""
         params.validate()
-        params.depth_range(self.trained_depth_range)  # a range crossed against the checkpoint's is refused too
-        old, self._params = self._params, params
+        planes = params.depth_range(self.trained_depth_range)  # a range crossed against the checkpoint's is refused
+        old, self._active = self._params, _Active(params, planes)
         self._sync.max_pose_gap = params.max_pose_gap
         self._sync.max_time_jump = params.max_time_jump
         self._sync.pose_from_camera = self._pose_from_camera(params)
@@ -406,37 +415,38 @@ class DepthPipeline:
                                   f"non-zero coefficients and is not supported (use plumb_bob, rational_polynomial "
                                   f"or equidistant, or rectified images): frame dropped")
                 continue
-            keyframe = Keyframe(frame.header, frame.stamp, frame.cam_to_world, frame.receipt_time, frame)
-            decision = self.keyframes.try_new_keyframe(frame.cam_to_world, keyframe, frame.stamp)
+            # decide -> prepare -> commit: only a prepared frame enters the buffer, and a frame that cannot be
+            # prepared leaves it as it was (dropped, as if it had never arrived).
+            proposal = self.keyframes.decide(frame.cam_to_world, frame.stamp)
+            decision = proposal.decision
+            keyframe = None
+            if decision.stored:
+                try:
+                    keyframe = self._prepare(frame)
+                except Exception as err:  # a frame OpenCV cannot process must not stop the stream
+                    self.stats.drop("preprocess_error")
+                    self._log.error("preprocess_error", f"could not prepare frame at {frame.stamp:.3f} s: "
+                                    f"{clip_repr(err)}")
+                    continue
+            self.keyframes.commit(proposal, keyframe)
             self.stats.decision(decision)
-            if decision in (KeyframeDecision.TRACKING_LOST, KeyframeDecision.RESTARTED):
+            if decision.resets_state:
                 self.auto_range.reset()
-            if not decision.stored:
-                continue
-            try:
-                self._prepare(keyframe)
-            except Exception as err:  # a frame OpenCV cannot process must not stop the stream
-                self.stats.drop("preprocess_error")
-                self._log.error("preprocess_error", f"could not prepare frame at {frame.stamp:.3f} s: {err}")
-                self.keyframes.reset()  # the unprepared payload must never become a measurement frame
-                continue
             if decision is KeyframeDecision.KEYFRAME:
                 measurements = self.keyframes.get_best_measurement_frames(self._params.n_measurement_frames)
                 self._submit(_Job(keyframe, measurements))
 
-    def _prepare(self, keyframe: Keyframe) -> None:
+    def _prepare(self, frame: SyncedFrame) -> Keyframe:
         """Undistort, resize to the inference size and scale K; done once per keyframe, reused as measurement."""
-        frame, params = keyframe.frame, self._params
+        params = self._params
         rgb = self._undistort(frame.rgb, frame.camera)
         height, width = rgb.shape[:2]
         size = (params.inference_width, params.inference_height)
         shrink = size[0] < width and size[1] < height
         small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-        keyframe.rgb, keyframe.K = rgb, frame.camera.K
-        keyframe.rgb_small = small
-        keyframe.K_small = resize_intrinsics(frame.camera.K, (width, height), size)
-        keyframe.tensor = torch.from_numpy(small).permute(2, 0, 1).to(torch.float32).div_(255.0)
-        keyframe.frame = None
+        return Keyframe(frame.header, frame.stamp, frame.cam_to_world, frame.receipt_time, rgb, frame.camera.K,
+                        small, resize_intrinsics(frame.camera.K, (width, height), size),
+                        torch.from_numpy(small).permute(2, 0, 1).to(torch.float32).div_(255.0))
 
     # -- the job slot ------------------------------------------------------------------------------
 
@@ -509,11 +519,12 @@ class DepthPipeline:
     def _enabled_outputs(self, params: NodeParams) -> set[str]:
         enabled = {"depth": params.publish_depth, "depth/camera_info": params.publish_depth,
                    "points": params.publish_points,
-                   "confidence": params.publish_confidence and bool(getattr(self.model, "has_confidence", False))}
+                   "confidence": params.publish_confidence and self.model.has_confidence}
         return {key for key in self.wanted_outputs if enabled.get(key, False)}
 
     def _run(self, job: _Job) -> None:
-        params = self._params  # read once: a parameter change applies from the next prediction
+        active = self._active  # read once: a parameter change applies from the next prediction
+        params = active.params
         outputs = self._enabled_outputs(params)
         reference = job.reference
         if not outputs & _MODEL_OUTPUTS:
@@ -521,7 +532,7 @@ class DepthPipeline:
             return
         try:
             started = self._clock()
-            depth, confidence = self._predict(job, params)
+            depth, confidence = self._predict(job, active)
             model_s = self._clock() - started
         except Exception as err:  # one bad frame (or a model bug on odd input) must not stop the node
             self.stats.drop("model_error")
@@ -542,12 +553,12 @@ class DepthPipeline:
                               gru_iters=params.gru_iters, n_measurement_frames=len(job.measurements),
                               planes_m=f"{self.last_planes[0]:.2f}-{self.last_planes[1]:.2f}")
 
-    def _predict(self, job: _Job, params: NodeParams) -> tuple[np.ndarray, np.ndarray | None]:
+    def _predict(self, job: _Job, active: _Active) -> tuple[np.ndarray, np.ndarray | None]:
         views = [job.reference, *job.measurements]
         images = torch.stack([v.tensor for v in views])[None].to(self.device)  # [1, N, 3, h, w]
         intrinsics = torch.from_numpy(np.stack([v.K_small for v in views])[None]).to(self.device, torch.float32)
         poses = torch.from_numpy(np.stack([v.cam_to_world for v in views])[None]).to(self.device, torch.float32)
-        planes = params.depth_range(self.trained_depth_range)
+        params, planes = active
         if params.depth_range_mode == "auto":
             planes = self.auto_range.current(planes)
         with torch.inference_mode():

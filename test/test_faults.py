@@ -107,6 +107,37 @@ def test_executor_survives_a_warning_then_a_camera_info_with_too_few_coefficient
 
 
 
+def test_a_frame_that_cannot_be_prepared_leaves_the_keyframe_buffer_as_it_was(tiny_checkpoint, tiny_model,
+                                                                               synthetic_stream,
+                                                                               single_torch_thread):
+    """Keyframes 0 and 1 are stored, 2 fails in preparation (too wide for cv2.remap), 3 is still predicted
+    from the keyframes before the failure: the failure costs one frame, not the buffer's history."""
+    import numpy as np
+
+    from riav_ros import conversions as cv
+
+    outputs: list = []
+    pipeline = _pipeline(tiny_checkpoint, tiny_model, outputs)
+    stream = synthetic_stream()
+    for i in range(4):
+        if i == 2:
+            image = cv.numpy_to_image(np.zeros((2, 33_000, 3), np.uint8), "rgb8")
+            image.header = stream.image(i).header
+            info = stream.camera_info(i, d=(-0.2, 0.05, 0.001, 0.0, 0.0), width=33_000)
+            info.height = 2
+        else:
+            image, info = stream.image(i), stream.camera_info(i)
+        pipeline.on_camera_info(info)
+        pipeline.on_pose(stream.pose(i))
+        pipeline.on_image(image)
+        pipeline.process_pending()
+    snap = pipeline.stats.snapshot()
+    assert snap.drops == {"preprocess_error": 1} and snap.predictions == 2
+    assert [msg.header.stamp for key, msg in outputs if key == "depth"] == [stream.image(1).header.stamp,
+                                                                           stream.image(3).header.stamp]
+    assert [kf.stamp for kf in pipeline.keyframes.frames] == pytest.approx([stream.stamp(k) for k in (0, 1, 3)])
+
+
 def test_executor_survives_a_preprocess_error_after_a_warning(tiny_checkpoint, tiny_model, synthetic_stream,
                                                              single_torch_thread, capfd):
     """OpenCV cannot remap images 32,767 px or wider: a distorted 33,000 x 2 frame fails in preparation."""

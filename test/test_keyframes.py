@@ -227,6 +227,49 @@ def test_reset_and_bad_input():
         buf.get_best_measurement_frames(-1)
 
 
+def test_decide_changes_nothing_until_commit():
+    """An uncommitted frame is as if it never came: the next frame is measured from the last committed one."""
+    buf = KeyframeBuffer()
+    buf.try_new_keyframe(pose(), "origin")
+    proposal = buf.decide(pose(centre=(0.2, 0, 0)))
+    assert proposal.decision is D.KEYFRAME and len(buf) == 1
+    assert buf.decide(pose(centre=(0.2, 0, 0))).decision is D.KEYFRAME  # asking twice gives the same answer
+    # 0.05 m from the committed keyframe at 0: too close (with 0.2 committed it would be 0.15 m: a keyframe).
+    assert buf.try_new_keyframe(pose(centre=(0.05, 0, 0)), "near") is D.SKIPPED
+    committed = KeyframeBuffer()
+    committed.try_new_keyframe(pose(), "origin")
+    committed.commit(committed.decide(pose(centre=(0.2, 0, 0))), "far")
+    assert committed.try_new_keyframe(pose(centre=(0.05, 0, 0)), "near") is D.KEYFRAME
+    assert committed.frames == ("origin", "far", "near")
+
+
+def test_uncommitted_invalid_poses_never_count_towards_tracking_loss():
+    buf = KeyframeBuffer()
+    buf.try_new_keyframe(pose(), 0)
+    for _ in range(40):
+        assert buf.decide(NAN).decision is D.INVALID
+    assert buf.invalid_count == 0 and len(buf) == 1
+    for _ in range(30):
+        buf.commit(buf.decide(NAN))
+    proposal = buf.decide(NAN)
+    assert proposal.decision is D.TRACKING_LOST and len(buf) == 1  # the 31st clears, once committed
+    buf.commit(proposal)
+    assert len(buf) == 0 and buf.tracking_lost_count == 1
+
+
+def test_a_stale_proposal_is_refused():
+    buf = KeyframeBuffer()
+    first = buf.decide(pose())
+    buf.commit(buf.decide(pose()), "a")
+    with pytest.raises(RuntimeError, match="stale"):
+        buf.commit(first, "b")
+    proposal = buf.decide(pose(centre=(0.2, 0, 0)))
+    buf.reset()
+    with pytest.raises(RuntimeError, match="stale"):
+        buf.commit(proposal, "c")
+    assert len(buf) == 0
+
+
 # ------------------------------------------------------------------------------------- measurement frames
 
 def buffer_at(xs, **options) -> KeyframeBuffer:
