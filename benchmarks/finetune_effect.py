@@ -42,6 +42,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--realism", action="store_true", help="also the camera effects of CAMERA (blur, exposure and "
                    "white-balance drift, vignetting, JPEG)")
     p.add_argument("--minutes", type=float, default=20.0, help="training wall time per fine-tuning mode")
+    p.add_argument("--steps", type=int, default=0, help="optimiser steps per mode (0 = until --minutes); a "
+                   "step budget gives the same result on a loaded and an idle machine")
     p.add_argument("--modes", default="self_supervised,supervised")
     p.add_argument("--lr", type=float, default=2e-5)
     p.add_argument("--train-iters", type=int, default=4)
@@ -97,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{time.monotonic() - started:.0f} s", flush=True)
     base = FinetuneConfig(height=height, width=width, val_fraction=args.val_fraction, lr=args.lr,
                           iters=args.train_iters, val_iters=args.train_iters, trainable=args.trainable,
-                          steps=10**9, max_minutes=args.minutes, num_threads=args.threads, log_every=10)
+                          steps=args.steps or 10**9, max_minutes=args.minutes if not args.steps else 0.0, num_threads=args.threads, log_every=10)
     train_rows, val_rows = build_samples(sequences, base)
     splits = {"held-out tail": eval_samples(sequences, val_rows),
               "training part": eval_samples(sequences, train_rows)}
