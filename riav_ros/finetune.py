@@ -22,11 +22,10 @@ Exit status: 0 done, 1 input/topic/model problem, 2 usage or parameter error, 13
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +38,7 @@ import yaml
 from riav_core.checkpoint import CheckpointError, load_model
 from riav_core.keyframes import KeyframeConfig
 from riav_core.train.finetune import TRAINABLE, FinetuneConfig, FinetuneResult, PosedSequence, prepare
+from riav_core.train.stopping import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_core.train.trainer import TRAIN_STATE_FORMAT
 from riav_ros.bag import BagError, BagReader
 from riav_ros.conversions import ConversionError
@@ -251,15 +251,18 @@ def _check_run_dir(run_dir: Path, overwrite: bool) -> None:
                           "--work-dir)")
 
 
-def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None, stop: Any = None) -> FinetuneResult:
-    """Read the bags through the pipeline, then fine-tune (resuming the work dir's run when there is one)."""
+def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None,
+                  stop: StopRequest | None = None) -> FinetuneResult:
+    """Read the bags through the pipeline, then fine-tune (resuming the work dir's run when there is one).
+
+    ``stop``: the CLI's installed StopRequest; while training, a signal ends the run after the current step."""
     run_dir = request.run_dir
     _check_run_dir(run_dir, request.overwrite)
     model = load_model(request.checkpoint or None, device=request.params.device)
     sequences = []
     for bag in request.bags:
         sequence, samples = read_bag_samples(bag, request.topics, request.params, model, request.gt_tolerance_s,
-                                             stop)
+                                             stop.event if stop is not None else None)
         if progress is not None:
             gt = (f", ground truth {samples.ground_truth_messages} messages"
                   f" ({samples.ground_truth_errors} unreadable)" if request.topics.gt_depth else "")
@@ -284,17 +287,17 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None, stop
     trainer = result.trainer
     bar = TrainingProgress(progress, trainer.step, request.steps, request.minutes)
     trainer.on_step = bar
-    trainer.stop_event = stop
-    _TRAINING.set()
+    if stop is not None:
+        trainer.stop_event = stop.event
     if progress is not None:
         progress.write(f"riav-finetune: {'supervised' if result.supervised else 'self-supervised'}, "
                        f"{result.train_samples} training / {result.val_samples} validation samples at "
                        f"{config.width}x{config.height}, {config.iters} GRU iterations (validation "
                        f"{params.gru_iters}), from step {trainer.step}, state in {run_dir}\n")
     try:
-        trainer.run()
+        with stop.training() if stop is not None else contextlib.nullcontext():
+            trainer.run()
     finally:
-        _TRAINING.clear()
         bar.close()
     return result
 
@@ -361,19 +364,6 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return args
 
 
-#: Set by the CLI's SIGINT/SIGTERM handler: the trainer stops after the current step and saves without
-#: validating. While bags are read the handler also raises KeyboardInterrupt; during training it must not, or it
-#: could cut an optimiser step in half and save an optimiser state that cannot be resumed.
-_STOP_REQUESTED = threading.Event()
-_TRAINING = threading.Event()
-
-
-def _request_stop(signum: int, frame: Any) -> None:
-    _STOP_REQUESTED.set()
-    if not _TRAINING.is_set():
-        raise KeyboardInterrupt
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Console-script entry point; see the module docstring for options and exit status."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -398,24 +388,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         steps=args.steps, minutes=args.minutes, val_fraction=args.val_fraction, lr=args.lr, iters=args.iters,
         trainable=args.trainable, work_dir=args.work_dir, overwrite=args.overwrite,
         gt_tolerance_s=args.gt_tolerance, seed=args.seed, crawler_samples=args.crawler_samples)
-    _STOP_REQUESTED.clear()
-    previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # SIGINT/SIGTERM: while bags are read, KeyboardInterrupt; while training, stop after the current step and
+    # save (riav_core.train.stopping, shared with riav-train).
+    stop = StopRequest()
     try:
-        result = finetune_bags(request, progress=None if args.quiet else sys.stderr, stop=_STOP_REQUESTED)
+        with stop.installed():
+            result = finetune_bags(request, progress=None if args.quiet else sys.stderr, stop=stop)
     except KeyboardInterrupt:
         print(f"riav-finetune: interrupted; state saved in {request.run_dir} (run the command again to resume)"
               if (request.run_dir / "last.pt").exists() else "riav-finetune: interrupted", file=sys.stderr)
-        return 130
+        return INTERRUPTED_EXIT_CODE
     except (ReplayError, BagError, ParamError, CheckpointError, ValueError, OSError) as err:
         print(f"riav-finetune: {err}", file=sys.stderr)
         return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     trainer = result.trainer
     if trainer.stop_requested:
-        print(f"riav-finetune: stopped at step {trainer.step}; state saved in {request.run_dir}", file=sys.stderr)
-        return 130
+        print(f"riav-finetune: stopped by {stop.name} at step {trainer.step}; state saved in {request.run_dir}",
+              file=sys.stderr)
+        return INTERRUPTED_EXIT_CODE
     best = result.best or {}
     print(f"riav-finetune: {trainer.step} steps; best validation at step {best.get('step')}: photometric "
           f"{best.get('photometric', math.nan):.4f}"

@@ -182,8 +182,8 @@ def test_clamped_predictions_still_receive_gradient():
 
 
 def test_a_stop_request_ends_the_run_after_the_current_step_and_saves(tmp_path):
-    """riav-train's SIGTERM handler sets `stop_requested` besides raising SystemExit; the flag alone must end
-    the loop (if the exception is swallowed) with the state saved at that step."""
+    """`stop_requested` (what riav-train's and riav-finetune's signal handler request) ends the loop after the
+    current step with the state saved at that step."""
     from riav_core.data.datasets import SampleConfig, SyntheticDataset, SyntheticDatasetConfig
     from riav_core.train.trainer import TrainConfig, Trainer
 

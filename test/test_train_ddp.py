@@ -40,8 +40,9 @@ def test_torchrun_two_processes_train_and_checkpoint(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_sigterm_stops_training_cleanly_and_saves_state(tmp_path):
-    """A background job cannot be Ctrl-C'd (it ignores SIGINT); SIGTERM must still leave a resumable state."""
-    import torch
+    """A background job cannot be Ctrl-C'd (it ignores SIGINT); SIGTERM must still leave a resumable state: the
+    step in flight finishes and is logged, then last.pt and model.pt are saved at that step, exit 130."""
+    from riav_core.train.trainer import load_train_state
 
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "riav_core.train.cli", "-s", "objective=matching", "-s", "height=64",
@@ -51,15 +52,20 @@ def test_sigterm_stops_training_cleanly_and_saves_state(tmp_path):
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
-        while "step=2 " not in (line := proc.stdout.readline()):
+        while not (line := proc.stdout.readline()).startswith("step=1 "):
             assert line, proc.stderr.read()[-2000:]
         proc.send_signal(signal.SIGTERM)
-        proc.wait(60)
+        rest, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 128 + signal.SIGTERM
-    state = torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=False)
-    assert state["step"] >= 2                      # saved at the step it was stopped, not at a checkpoint
+    assert proc.returncode == 130, stderr[-2000:]
+    logged = [int(text.split()[0].removeprefix("step=")) for text in [line, *rest.splitlines()]
+              if text.startswith("step=")]
+    assert logged == list(range(1, len(logged) + 1))              # every completed step logged once
+    state = load_train_state(tmp_path / "last.pt")                # torch.load(..., weights_only=True)
+    assert state["step"] == len(logged)                          # saved at the step it stopped, not a checkpoint's
+    assert [int(r["step"]) for r in csv.DictReader(Path(tmp_path, "log.csv").open())] == logged
+    assert f"stopped by SIGTERM after step {len(logged)}" in stderr
     assert load_model(tmp_path / "model.pt").variant == "full"

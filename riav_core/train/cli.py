@@ -2,17 +2,20 @@
 
 Runs on CPU, on one GPU, or on several with `torchrun --nproc_per_node=N -m riav_core.train.cli ...`
 (DistributedDataParallel; each process reads WORLD_SIZE/RANK/LOCAL_RANK from torchrun).
+
+Exit status: 0 done, 130 stopped by SIGINT or SIGTERM (after the current step, with last.pt and model.pt
+saved: the same command resumes).
 """
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from pathlib import Path
 
 import yaml
 
 from ..text import clip_repr
+from .stopping import INTERRUPTED_EXIT_CODE, StopRequest
 from .trainer import TrainConfig, Trainer
 
 
@@ -37,19 +40,25 @@ def main(argv: list[str] | None = None) -> int:
         values = yaml.safe_load(args.config.read_text()) or {}
     values.update(parse_overrides(args.set))
     config = TrainConfig.from_dict(values)
-    trainer = Trainer(config)
-    # SIGTERM (kill, a scheduler's stop) must end like Ctrl-C: through the trainer's `finally`, which saves
-    # last.pt and model.pt. Background jobs ignore SIGINT, so this is the one way to stop them cleanly. The
-    # flag stops the loop even if CPython swallows the SystemExit inside an internal callback.
-    def stop(signum: int, frame) -> None:
-        trainer.stop_requested = True
-        sys.exit(128 + signum)
-
-    signal.signal(signal.SIGTERM, stop)
-    print(f"riav-train: {config.variant} at {config.height}x{config.width}, {config.iters} iterations, "
-          f"steps {trainer.step}->{config.steps}, device {trainer.device}, out {config.out_dir}", flush=True)
-    trainer.run()
-    return 128 + signal.SIGTERM if trainer.stop_requested else 0
+    # SIGINT and SIGTERM (kill, a scheduler's stop; background jobs ignore SIGINT) end the run after the
+    # current optimiser step, through the trainer's save of last.pt and model.pt (riav_core.train.stopping).
+    stop = StopRequest()
+    try:
+        with stop.installed():
+            trainer = Trainer(config)
+            trainer.stop_event = stop.event
+            print(f"riav-train: {config.variant} at {config.height}x{config.width}, {config.iters} iterations, "
+                  f"steps {trainer.step}->{config.steps}, device {trainer.device}, out {config.out_dir}", flush=True)
+            with stop.training():
+                trainer.run()
+    except KeyboardInterrupt:  # outside trainer.run (setting up): no step to finish
+        print(f"riav-train: interrupted ({stop.name}) before training", file=sys.stderr, flush=True)
+        return INTERRUPTED_EXIT_CODE
+    if stop.event.is_set():
+        print(f"riav-train: stopped by {stop.name} after step {trainer.step}; state saved in {config.out_dir} "
+              "(run the command again to resume)", file=sys.stderr, flush=True)
+        return INTERRUPTED_EXIT_CODE
+    return 0
 
 
 if __name__ == "__main__":

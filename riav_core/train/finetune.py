@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -223,20 +222,10 @@ class FinetuneTrainer(Trainer):
         self.validations: list[dict[str, float]] = []
         self.best: dict[str, float] | None = None
         self.self_supervised_config = SelfSupervisedConfig(smoothness_weight=config.smoothness_weight)
-        #: Set from another thread or a signal handler: like `stop_requested`, read between steps and at save.
-        self.stop_event: threading.Event | None = None
         super().__init__(config, train_set, model)
         self._freeze()
         self.criterion = "abs_rel" if any(
             has_ground_truth(val_set.sequences[s], ref) for s, ref, *_ in val_set.rows) else "photometric"
-
-    @property
-    def stop_requested(self) -> bool:
-        return self._stop_requested or (self.stop_event is not None and self.stop_event.is_set())
-
-    @stop_requested.setter
-    def stop_requested(self, value: bool) -> None:
-        self._stop_requested = value
 
     # -- which parameters learn ----------------------------------------------------------------------
     def _is_trained(self, name: str) -> bool:

@@ -15,6 +15,7 @@ import math
 import os
 import pickle
 import random
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -256,8 +257,10 @@ class Trainer:
         self.history: list[dict[str, float]] = []
         self.average: WeightAverage | None = WeightAverage() if config.average_start is not None else None
         self._averaged_step = -1                #: the step last added to `average` (never add one twice)
-        #: Set from a signal handler (riav-train's SIGTERM): the loop ends after the current step, then saves.
+        #: Set to stop: the loop ends after the current step, then saves. ``stop_event`` is the same request from
+        #: a signal handler or another thread (riav_core.train.stopping.StopRequest.event).
         self.stop_requested = False
+        self.stop_event: threading.Event | None = None
         #: Called with every step's row (loss parts, seconds, step) after the step: progress bars, monitors.
         self.on_step: Callable[[dict[str, float]], None] | None = None
         self._resume()
@@ -267,6 +270,14 @@ class Trainer:
                     if self.distributed else trained)
         self.loss_config = LossConfig(clamp_prediction=config.clamp_prediction,
                                       matching_weight=config.matching_weight)
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop_requested or (self.stop_event is not None and self.stop_event.is_set())
+
+    @stop_requested.setter
+    def stop_requested(self, value: bool) -> None:
+        self._stop_requested = value
 
     # ---------------------------------------------------------------------------------------------------------
     def _resume(self) -> None:
