@@ -23,7 +23,9 @@ speed; there is no DDS, no clock and no thread, so two runs give identical bags.
   ``<stem>_previews/`` next to OUTPUT.
 * A damaged INPUT replays whatever BagReader salvages; the summary lists what was skipped; an INPUT of
   which nothing could be read is an error. Ctrl-C (or SIGTERM) stops the replay but still finishes OUTPUT
-  and the metrics (exit 130); any other error finishes OUTPUT too.
+  and the metrics (exit 130); any other error finishes OUTPUT too. A failed write of OUTPUT (disk full, file
+  size limit) ends the replay with exit 1: OUTPUT is closed after the last chunk written whole, so every
+  message before the failure stays readable, and the metrics of the predictions made are written.
 * Nothing is lost: OUTPUT and the metrics are never replaced without ``--overwrite``, which replaces only
   the files this run writes; an OUTPUT that is, contains or lies inside INPUT is refused (output_safety).
   Each prediction is flushed to OUTPUT in a complete chunk as soon as it is made, so a replay killed by
@@ -52,7 +54,7 @@ from riav_core.checkpoint import CheckpointError
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
 from riav_core.text import clip_repr
-from riav_ros.bag import BagError, BagReader, BagWriter
+from riav_ros.bag import BagError, BagReader, BagWriteError, BagWriter
 from riav_ros.bag.output_safety import (UnsafeOutputError, bag_files, check_bag_output, check_output_dir,
                                         refuse_existing, refuse_overlap)
 from riav_ros.evaluate import DepthEvaluator, EvaluationResult, evaluation_paths, write_results
@@ -357,6 +359,7 @@ class _Replay:
         summary, pipeline = self.summary, self.pipeline
         first_ns: int | None = None
         started = time.monotonic()
+        failed: BagWriteError | None = None
         try:
             with BagWriter(self.output, overwrite=self.overwrite) as self.writer:
                 if self.copy_inputs:
@@ -374,15 +377,23 @@ class _Replay:
                         if self.copy_inputs:
                             self.writer.write(topic, msg, log_time_ns)
                         self._dispatch(topic, msg)
+                        if self.writer.error is not None:  # failed in the pipeline's sink, which counts it
+                            raise self.writer.error
                         summary.bag_s = (log_time_ns - first_ns) / 1e9
                         progress.update(summary.bag_s, summary.frames, summary.predictions)
                 except KeyboardInterrupt:
                     summary.interrupted = True
+        except BagWriteError as err:  # raised again by close(), which ended OUTPUT after its last whole chunk
+            failed = err
         finally:
             summary.wall_s = time.monotonic() - started
             progress.update(summary.bag_s, summary.frames, summary.predictions, force=True)
             progress.close()
             self._finish()
+        if failed is not None:
+            kept = self.writer.topic_counts.get(self.out_topics["depth"], 0)
+            raise ReplayError(f"{failed}; replay stopped after {summary.predictions} predictions; OUTPUT closed "
+                              f"holding the first {kept} of them ({failed.kept_messages} messages)")
         if first_ns is None and self.reader.skipped and not summary.interrupted:
             damage = ", ".join(f"{k} {v}" for k, v in self.reader.skipped.items())
             raise ReplayError(f"nothing in {self.reader.path} could be read (skipped: {damage}); "

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import resource
 import shutil
 import signal
 import subprocess
@@ -18,13 +19,14 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+import yaml
 from geometry_msgs.msg import PoseStamped
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 from rclpy.serialization import deserialize_message
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from riav_ros.bag import BagReader, BagWriter
 from riav_ros.demo import DEMO_TOPICS, make_demo_bag
@@ -292,3 +294,105 @@ def test_a_bag_of_which_nothing_can_be_read_is_an_error(demo_bag, tmp_path, tiny
         assert replay_main(_args(tiny_checkpoint, bag, "-o", tmp_path / f"{bag.stem}_out.mcap")) == 1, bag
         err = capsys.readouterr().err
         assert f"nothing in {bag} could be read" in err, err
+
+
+# ------------------------------------------------------------------------------------- OUTPUT cannot be written
+
+def _file_size_limit(limit: int):
+    """preexec_fn: files the process writes may not grow past ``limit`` bytes (RLIMIT_FSIZE). With SIGXFSZ
+    ignored, the write that would pass it fails with EFBIG ("File too large"), as a full disk fails with ENOSPC."""
+    def apply() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return apply
+
+
+_OUTPUT_TYPES = {"/depth/image": Image, "/depth/camera_info": CameraInfo, "/points": PointCloud2}
+
+
+def _mcap_messages(path: Path) -> list[tuple[str, int, object]]:
+    """(topic, log time, message) of every message, read by the mcap library's ordinary (seeking) reader.
+
+    Messages, not CDR bytes: rclpy's serializer leaves the alignment padding uninitialised."""
+    with open(path, "rb") as fh:
+        return [(channel.topic, message.log_time, deserialize_message(message.data, _OUTPUT_TYPES[channel.topic]))
+                for _, channel, message in make_reader(fh).iter_messages(log_time_order=False)]
+
+
+@pytest.mark.parametrize("case", ["flush after a prediction", "chunk filled inside the pipeline's sink"])
+def test_an_output_that_cannot_be_written_ends_the_replay_with_exit_1_and_keeps_what_came_before(
+        case, demo_bag, tmp_path, tiny_checkpoint):
+    """The write that passes the limit is the chunk flushed after a prediction (small outputs), or, with a point
+    cloud bigger than BagWriter's 4 MiB chunk (640x480 at the camera's resolution), the chunk the mcap writer
+    closes while the pipeline writes the outputs. Either way: exit 1 with one line saying why, and OUTPUT ends
+    after its last whole chunk, holding exactly the first messages of a run that could write everything."""
+    extra: list[str] = []
+    bag, limit = demo_bag, None
+    if case.startswith("chunk"):
+        bag = make_demo_bag(tmp_path / "vga.mcap", frames=6, width=640, height=480, fps=FPS).path
+        extra, limit = ["-p", "output_resolution:=camera"], 6_000_000
+    full = tmp_path / "full.mcap"
+    assert replay_main(_args(tiny_checkpoint, bag, "-o", full, *extra)) == 0
+    everything = _mcap_messages(full)
+    depths = [m for m in everything if m[0] == "/depth/image"]
+    assert len(depths) >= 2
+    limit = limit or full.stat().st_size // 2
+
+    out = tmp_path / "limited.mcap"
+    proc = subprocess.run([str(BIN / "riav-replay"), *_args(tiny_checkpoint, bag, "-o", out, *extra)],
+                          preexec_fn=_file_size_limit(limit), capture_output=True, text=True, timeout=120,
+                          env=os.environ.copy())
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"riav-replay: could not write {out}: File too large; replay stopped after "), last
+    assert "Traceback" not in proc.stderr
+    if case.startswith("chunk"):
+        assert "could not publish the outputs" in proc.stderr   # the pipeline counted it; the replay stopped
+
+    kept = _mcap_messages(out)                                   # a finished file: no error from the reader
+    kept_depths = [m for m in kept if m[0] == "/depth/image"]
+    assert 0 < len(kept_depths) < len(depths)
+    assert kept == everything[:len(kept)]                        # the same messages, in the same order
+    assert f"OUTPUT closed holding the first {len(kept_depths)} of them ({len(kept)} messages)" in last
+    assert out.stat().st_size <= limit
+    with BagReader(out) as reader:
+        assert [m.topic for m in reader.messages()] == [m[0] for m in kept] and not reader.skipped
+
+
+_WRITE_UNTIL_IT_FAILS = """
+import sys
+from geometry_msgs.msg import PoseStamped
+from riav_ros.bag import BagWriteError, BagWriter
+writer = BagWriter(sys.argv[1], compression="none")
+written = 0
+try:
+    for i in range(100_000):
+        msg = PoseStamped()
+        msg.pose.position.x = float(i)
+        writer.write("/pose", msg, 1_000 + i)
+        writer.flush()                                  # one chunk per message
+        written += 1
+except BagWriteError as err:
+    print(written, err, flush=True)
+try:
+    writer.close()
+except BagWriteError as err:
+    print("close:", err.kept_messages)
+"""
+
+
+def test_a_bag_directory_whose_file_cannot_grow_is_closed_after_its_last_whole_chunk(tmp_path):
+    out = tmp_path / "bag"
+    proc = subprocess.run([sys.executable, "-c", _WRITE_UNTIL_IT_FAILS, str(out)], capture_output=True, text=True,
+                          preexec_fn=_file_size_limit(20_000), timeout=60, env=os.environ.copy())
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    first, closing = proc.stdout.strip().splitlines()
+    written = int(first.split()[0])
+    assert written > 10 and first.endswith(f"could not write {out / 'bag_0.mcap'}: File too large")
+    assert closing == f"close: {written}"                  # every flushed message kept, the failed one not
+    with open(out / "bag_0.mcap", "rb") as fh:
+        xs = [deserialize_message(m.data, PoseStamped).pose.position.x for _, _, m in make_reader(fh).iter_messages()]
+    assert xs == [float(i) for i in range(written)]
+    meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["message_count"] == written
+    assert meta["topics_with_message_count"][0]["message_count"] == written

@@ -54,6 +54,12 @@ file without summary that holds every chunk flushed before: ``flush()`` and the 
 ``flush_period_s`` (default 1 s) close the open chunk and fsync the file; BagReader and mcap's
 StreamReader read such a file up to its last complete chunk (BagReader also salvages a chunk cut short).
 
+A failed write of the file (disk full, file size limit, I/O error) raises ``BagWriteError`` (an OSError) and
+every later call raises it again: nothing more is written into a file whose last record may be half done.
+``close()`` then cuts the file back to its last whole chunk and ends it there (DataEnd, a Footer without
+summary, the magic), so every MCAP reader reads all messages before the failure; ``metadata.yaml`` counts
+those, and ``close()`` raises the error too.
+
 Overwriting (output_safety): ``overwrite=True`` replaces only the files the writer writes (the bare
 file, or ``<dir>/<dir>_0.mcap`` and ``metadata.yaml``); a bag directory holding anything else is refused,
 and a symlink at an output path is replaced, never written through.
@@ -63,11 +69,11 @@ from __future__ import annotations
 from .qos import playback_qos, qos_to_dicts
 from .reader import BagMessage, BagReader, RawMessage, TopicInfo
 from .schema import message_class, message_definition, normalize_type_name, type_hash
-from .writer import BagWriter
+from .writer import BagWriteError, BagWriter
 
 # Public too, though (as before the split) outside __all__:
 from .reader import BagError  # noqa: F401
 from .writer import LIBRARY, METADATA_VERSION, ROS_DISTRO  # noqa: F401
 
-__all__ = ["BagWriter", "BagReader", "BagMessage", "RawMessage", "TopicInfo", "message_definition",
+__all__ = ["BagWriter", "BagWriteError", "BagReader", "BagMessage", "RawMessage", "TopicInfo", "message_definition",
            "type_hash", "message_class", "normalize_type_name", "qos_to_dicts", "playback_qos"]

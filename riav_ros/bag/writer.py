@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import atexit
+import contextlib
 import logging
 import os
 import threading
@@ -9,10 +10,12 @@ import time
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import yaml
-from mcap.writer import CompressionType, Writer
+from mcap.data_stream import RecordBuilder
+from mcap.records import DataEnd, Footer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from rclpy.qos import QoSProfile
 from rclpy.serialization import serialize_message
 
@@ -39,6 +42,60 @@ def _finish_open_writers() -> None:
             writer.close()
         except Exception as exc:  # noqa: BLE001 - best effort at exit
             log.warning("could not finish %s at exit: %s", writer.path, exc)
+
+
+class BagWriteError(OSError):
+    """Writing the bag file failed (disk full, file too large, I/O error): the writer takes no more messages.
+
+    ``close()`` still ends the file after the last chunk written whole, so everything before the failure
+    stays readable; ``kept_messages`` is then the number of messages the file holds.
+    """
+
+    def __init__(self, path: Path, cause: OSError) -> None:
+        super().__init__(cause.errno, cause.strerror or str(cause), str(path))
+        self.cause = cause
+        self.kept_messages = 0
+
+    def __str__(self) -> str:
+        return f"could not write {self.filename}: {self.strerror}"
+
+
+class _UnbufferedFile:
+    """The bag file as the mcap Writer sees it: every write goes to the OS at once.
+
+    A buffered file could fail on a later call while holding bytes taken for written; here each Writer call
+    that returns has put whole records on disk, so ``position`` after it is a record boundary to cut back to.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.raw = open(path, "xb", buffering=0)  # exclusive: never clobber a file that appeared meanwhile
+        self.position = 0
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data).cast("B")
+        while view:
+            written = self.raw.write(view)
+            self.position += written
+            view = view[written:]
+        return len(data)
+
+    def tell(self) -> int:
+        return self.position
+
+    def flush(self) -> None:
+        """Nothing is buffered here; durability is BagWriter.flush's fsync."""
+
+    def fileno(self) -> int:
+        return self.raw.fileno()
+
+    def cut(self, size: int) -> None:
+        """Drop everything after ``size`` bytes (what a failed write left half done)."""
+        os.ftruncate(self.raw.fileno(), size)
+        self.raw.seek(size)
+        self.position = size
+
+    def close(self) -> None:
+        self.raw.close()
 
 
 @dataclass
@@ -81,7 +138,7 @@ class BagWriter:
         self._unflushed_since: float | None = None  # monotonic time of the oldest message not yet flushed
         self._lock = threading.RLock()
         self._closed = False
-        self._file = open(self.mcap_path, "xb")  # exclusive: never clobber a file that appeared meanwhile
+        self._file = _UnbufferedFile(self.mcap_path)
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression])
             self._writer.start(profile="ros2", library=LIBRARY)
@@ -93,6 +150,9 @@ class BagWriter:
         self._t_min: int | None = None
         self._t_max: int | None = None
         self.message_count = 0
+        #: The first failed write of the file; from then on every call raises it and close() cuts back to _kept.
+        self.error: BagWriteError | None = None
+        self._kept = self._on_disk()
         _OPEN_WRITERS.add(self)
 
     def _prepare_output(self, overwrite: bool) -> None:
@@ -148,13 +208,14 @@ class BagWriter:
             log_time = int(log_time_ns)
             if log_time < 0:
                 raise ValueError(f"log_time_ns must be >= 0, got {log_time}")
-            self._writer.add_message(channel_id=t.channel_id, log_time=log_time, data=data,
-                                     publish_time=log_time if publish_time_ns is None else int(publish_time_ns),
-                                     sequence=t.count & 0xFFFFFFFF)
             t.count += 1
             self.message_count += 1
             self._t_min = log_time if self._t_min is None else min(self._t_min, log_time)
             self._t_max = log_time if self._t_max is None else max(self._t_max, log_time)
+            with self._writing():  # a full chunk is written out here, this message included
+                self._writer.add_message(channel_id=t.channel_id, log_time=log_time, data=data,
+                                         publish_time=log_time if publish_time_ns is None else int(publish_time_ns),
+                                         sequence=(t.count - 1) & 0xFFFFFFFF)
             now = time.monotonic()
             if self._unflushed_since is None:
                 self._unflushed_since = now
@@ -167,13 +228,56 @@ class BagWriter:
             self._check_open()
             if self._unflushed_since is None:
                 return
-            self._writer.flush()
-            os.fsync(self._file.fileno())
+            with self._writing():
+                self._writer.flush()
+                os.fsync(self._file.fileno())
             self._unflushed_since = None
 
     def _check_open(self) -> None:
         if self._closed:
             raise ValueError(f"BagWriter for {self.path} is closed")
+        if self.error is not None:
+            raise self.error
+
+    # -- write failures --------------------------------------------------------------------------
+
+    def _on_disk(self) -> tuple[int, int, dict[str, int], int | None, int | None]:
+        """(file size, messages, per-topic counts, first and last log time) of what the file holds whole."""
+        return (self._file.position, self.message_count, {n: t.count for n, t in self._topics.items()},
+                self._t_min, self._t_max)
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[None]:
+        """One Writer call: a failure of the file makes the writer failed; a call that wrote has put every
+        message added so far on disk (chunks are written whole, with the messages, schemas and channels
+        waiting in them), so the file up to here is kept."""
+        before = self._file.position
+        try:
+            yield
+        except OSError as exc:
+            self.error = BagWriteError(self.mcap_path, exc)
+            raise self.error from exc
+        if self._file.position != before:
+            self._kept = self._on_disk()
+
+    def _end_after_failure(self) -> None:
+        """Cut the file back to its last whole chunk and end it there with DataEnd, a Footer without summary and
+        the closing magic, so every MCAP reader reads what precedes (linearly). If even that cannot be
+        written, the file ends at the cut: streaming readers and BagReader read it up to there."""
+        size, self.message_count, counts, self._t_min, self._t_max = self._kept
+        for name, topic in self._topics.items():
+            topic.count = counts.get(name, 0)
+        self._topics = {name: topic for name, topic in self._topics.items() if name in counts}
+        self.error.kept_messages = self.message_count
+        self._file.cut(size)
+        ending = RecordBuilder()
+        DataEnd(data_section_crc=0).write(ending)
+        Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(ending)
+        try:
+            self._file.write(ending.end() + MCAP0_MAGIC)
+            os.fsync(self._file.fileno())
+        except OSError:
+            self._file.cut(size)
 
     # -- finishing -------------------------------------------------------------------------------
 
@@ -198,25 +302,47 @@ class BagWriter:
         }
 
     def close(self) -> None:
-        """Finish the file (metadata record, summary, indexes, Statistics) and metadata.yaml. Idempotent."""
+        """Finish the file (metadata record, summary, indexes, Statistics) and metadata.yaml. Idempotent.
+
+        After a write failure (``error``) the file is ended after its last whole chunk instead (see
+        ``_end_after_failure``), metadata.yaml counts what it holds, and ``error`` is raised."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
             _OPEN_WRITERS.discard(self)
-            meta = self._metadata()
             try:
-                try:
-                    body = yaml.safe_dump(meta, sort_keys=False, default_flow_style=False)
-                    self._writer.add_metadata("rosbag2", {"serialized_metadata": body})
-                finally:
-                    self._writer.finish()
+                if self.error is None:
+                    try:
+                        with self._writing():
+                            self._writer.flush()  # the open chunk first: kept even if the summary cannot be
+                        with self._writing():
+                            body = yaml.safe_dump(self._metadata(), sort_keys=False, default_flow_style=False)
+                            self._writer.add_metadata("rosbag2", {"serialized_metadata": body})
+                            self._writer.finish()
+                    except BagWriteError:
+                        pass  # ended below, after the last whole chunk
+                if self.error is not None:
+                    self._end_after_failure()
             finally:
                 self._file.close()
             if not self.bare_file:
-                text = yaml.safe_dump({"rosbag2_bagfile_information": meta}, sort_keys=False,
+                text = yaml.safe_dump({"rosbag2_bagfile_information": self._metadata()}, sort_keys=False,
                                       default_flow_style=False)
-                write_atomically(self.path / "metadata.yaml", text.encode("utf-8"), overwrite=True)
+                try:
+                    write_atomically(self.path / "metadata.yaml", text.encode("utf-8"), overwrite=True)
+                except OSError as exc:
+                    if self.error is None:
+                        raise
+                    log.warning("%s: metadata.yaml not written either (%s); readers scan the .mcap", self.path, exc)
+            if self.error is not None:
+                raise self.error
+
+    @property
+    def topic_counts(self) -> dict[str, int]:
+        """Messages written per topic (after a failed write and close: those the file holds)."""
+        with self._lock:
+            return {name: topic.count for name, topic in self._topics.items()}
 
     @property
     def closed(self) -> bool:
