@@ -42,9 +42,10 @@ import signal
 import sys
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence, TextIO
+from typing import Any, Callable, Iterator, Sequence, TextIO
 
 import torch
 import yaml
@@ -54,7 +55,7 @@ from riav_core.checkpoint import CheckpointError
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
 from riav_core.text import clip_repr
-from riav_ros.bag import BagError, BagReader, BagWriteError, BagWriter
+from riav_ros.bag import BagError, BagReader, BagWriteError, BagWriter, RawMessage
 from riav_ros.bag.output_safety import (UnsafeOutputError, bag_files, check_bag_output, check_output_dir,
                                         refuse_existing, refuse_overlap)
 from riav_ros.evaluate import DepthEvaluator, EvaluationResult, evaluation_paths, write_results
@@ -288,7 +289,7 @@ def resolve_inputs(reader: BagReader, topics: ReplayTopics,
     tf_poses = None
     if topics.pose_frames is not None:
         try:
-            tf_poses = TfPoses(load_transform_tree(reader, tf_topics)[0], *topics.pose_frames)
+            tf_poses = TfPoses(load_transform_tree(reader, tf_topics)[0], *topics.pose_frames, topics=tuple(tf_topics))
         except TransformLookupError as err:
             raise ReplayError(f"--pose-frames {' '.join(topics.pose_frames)}: {err.detail}") from None
         pose_type = "PoseStamped"
@@ -321,6 +322,7 @@ class _Replay:
         self.evaluator: DepthEvaluator | None = None
         self.writer: BagWriter | None = None
         self.log_time_ns = 0
+        self.input_skipped: Counter[str] = Counter()  # what the reader skipped, over every pass of the run
 
     def _sink(self, key: str, msg: Any) -> None:
         topic = self.out_topics[key]
@@ -355,6 +357,10 @@ class _Replay:
                 preview_dir=evaluation_paths(self.output).previews, overwrite=self.overwrite)
         pose = t.pose if self.tf_poses is None else None
         wanted = [x for x in (t.image, t.camera_info, pose, t.gt_depth) if x is not None]
+        # With --pose-frames the poses come from every /tf and /tf_static message of the bag (the tree was
+        # loaded whole), so a copy of the inputs carries all of them: those before the window, those in it (in
+        # log-time order with the rest) and those after it.
+        copy_tf = list(self.tf_poses.topics) if self.copy_inputs and self.tf_poses is not None else []
         progress = Progress(self.progress_stream, span)
         summary, pipeline = self.summary, self.pipeline
         first_ns: int | None = None
@@ -363,26 +369,49 @@ class _Replay:
         try:
             with BagWriter(self.output, overwrite=self.overwrite) as self.writer:
                 if self.copy_inputs:
-                    for name in wanted:
+                    for name in wanted + copy_tf:
                         info = self.reader.topics[name]
-                        self.writer.add_topic(name, info.type, qos=info.qos or None)
+                        self.writer.add_topic(name, info.type, qos=info.qos or None,
+                                              schema=self.reader.schema_text(info.type),
+                                              topic_type_hash=info.type_hash or None)
+                    if copy_tf and lo is not None:
+                        self._copy_all(self.reader.raw_messages(topics=copy_tf, end_ns=lo))
+                stopped_at: int | None = None  # log time of the image max_frames stopped before
+                copied_tf_at_end: Counter[tuple[str, int, bytes]] = Counter()  # TF copied at the loop's last stamp
+                messages = self._counted(self.reader.raw_messages(topics=wanted + copy_tf, start_ns=lo, end_ns=hi))
                 try:
-                    for topic, _, log_time_ns, msg in self.reader.messages(topics=wanted, start_ns=lo, end_ns=hi):
+                    for raw in messages:
                         if _STOP_REQUESTED.is_set():
                             raise KeyboardInterrupt  # a signal whose own KeyboardInterrupt was swallowed
+                        topic, log_time_ns = raw.topic, raw.log_time_ns
                         if topic == t.image and max_frames is not None and summary.frames >= max_frames:
+                            stopped_at = log_time_ns
                             break
+                        if self.copy_inputs:
+                            self.writer.write(topic, raw.data, log_time_ns, raw.publish_time_ns)
+                        if topic in copy_tf:  # the transform tree holds it already
+                            if copied_tf_at_end and next(iter(copied_tf_at_end))[1] != log_time_ns:
+                                copied_tf_at_end.clear()
+                            copied_tf_at_end[(topic, log_time_ns, raw.data)] += 1
+                            continue
+                        message = self.reader.decode(raw)
+                        if message is None:  # counted in reader.skipped
+                            continue
                         first_ns = log_time_ns if first_ns is None else first_ns
                         self.log_time_ns = log_time_ns
-                        if self.copy_inputs:
-                            self.writer.write(topic, msg, log_time_ns)
-                        self._dispatch(topic, msg)
+                        self._dispatch(topic, message.msg)
                         if self.writer.error is not None:  # failed in the pipeline's sink, which counts it
                             raise self.writer.error
                         summary.bag_s = (log_time_ns - first_ns) / 1e9
                         progress.update(summary.bag_s, summary.frames, summary.predictions)
+                    messages.close()
+                    rest = stopped_at if stopped_at is not None else hi
+                    if copy_tf and rest is not None:
+                        self._copy_all(self.reader.raw_messages(topics=copy_tf, start_ns=rest), copied_tf_at_end)
                 except KeyboardInterrupt:
                     summary.interrupted = True
+                finally:
+                    messages.close()
         except BagWriteError as err:  # raised again by close(), which ended OUTPUT after its last whole chunk
             failed = err
         finally:
@@ -394,11 +423,29 @@ class _Replay:
             kept = self.writer.topic_counts.get(self.out_topics["depth"], 0)
             raise ReplayError(f"{failed}; replay stopped after {summary.predictions} predictions; OUTPUT closed "
                               f"holding the first {kept} of them ({failed.kept_messages} messages)")
-        if first_ns is None and self.reader.skipped and not summary.interrupted:
-            damage = ", ".join(f"{k} {v}" for k, v in self.reader.skipped.items())
+        if first_ns is None and self.input_skipped and not summary.interrupted:
+            damage = ", ".join(f"{k} {v}" for k, v in self.input_skipped.items())
             raise ReplayError(f"nothing in {self.reader.path} could be read (skipped: {damage}); "
                               f"{self.output} holds no predictions")
         return summary
+
+    def _counted(self, messages: Iterator[RawMessage]) -> Iterator[RawMessage]:
+        """``messages``, adding what the reader skipped in this pass to the summary's input damage."""
+        try:
+            yield from messages
+        finally:
+            messages.close()
+            self.input_skipped.update(getattr(self.reader, "skipped", None) or {})
+
+    def _copy_all(self, messages: Iterator[RawMessage], already: Counter[tuple[str, int, bytes]] | None = None) -> None:
+        """Copy recorded messages to OUTPUT as they are, less those in ``already`` (copied by the read loop)."""
+        already = Counter(already or {})
+        for raw in self._counted(messages):
+            key = (raw.topic, raw.log_time_ns, raw.data)
+            if already[key] > 0:
+                already[key] -= 1
+                continue
+            self.writer.write(raw.topic, raw.data, raw.log_time_ns, raw.publish_time_ns)
 
     def _dispatch(self, topic: str, msg: Any) -> None:
         """Hand one message to the pipeline (or the evaluator) and time the predictions it completes."""
@@ -448,7 +495,7 @@ class _Replay:
         s = self.summary
         s.synced, s.predictions, s.drops = snap.synced_frames, snap.predictions, dict(snap.drops)
         s.keyframes = sum(n for name, n in snap.decisions.items() if KeyframeDecision[name].stored)
-        s.input_skipped = dict(self.reader.skipped) if getattr(self.reader, "skipped", None) else {}
+        s.input_skipped = dict(self.input_skipped)
         if self.writer is not None and self.writer.closed:
             s.files.append(self.output)
         if self.evaluator is not None:

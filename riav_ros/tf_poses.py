@@ -53,8 +53,10 @@ def load_transform_tree(reader: BagReader, topics: list[str]) -> tuple[Transform
 class TfPoses:
     """Poses of ``camera`` in ``world`` at image stamps, as PoseStamped messages for DepthPipeline.on_pose."""
 
-    def __init__(self, tree: TransformTree, world: str, camera: str) -> None:
+    def __init__(self, tree: TransformTree, world: str, camera: str, topics: tuple[str, ...] = ()) -> None:
+        """``topics``: the bag topics the tree was loaded from (what a copy of the inputs must carry)."""
         self.tree, self.world, self.camera = tree, world.lstrip("/"), camera.lstrip("/")
+        self.topics = tuple(topics)
         if not tree.path_exists(self.world, self.camera):
             tree.lookup(self.world, self.camera, 0.0)  # raises the no_path error that lists the frames
 

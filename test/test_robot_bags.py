@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -153,6 +154,39 @@ def test_a_tf_gap_drops_the_image_with_a_counted_reason(bags, tiny_model):
     summary = replay(shifted, root / "shifted.mcap", params=params, model=tiny_model,
                      topics=ReplayTopics(pose_frames=TF_FRAMES))
     assert summary.drops == {"pose_gap": 2, "pose_timeout": 1} and summary.synced == 0
+
+
+@pytest.mark.parametrize("window", [{}, {"start": 0.3, "duration": 1.1}, {"max_frames": 3}],
+                         ids=["whole bag", "time window", "max frames"])
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_copied_inputs_carry_every_tf_message_the_poses_came_from(bags, tmp_path, tiny_model, storage, window):
+    """--copy-inputs with --pose-frames: OUTPUT holds every /tf and /tf_static message, byte for byte as
+    recorded, in log-time order with the rest (also the ones before a --start and after the window or
+    --max-frames, which the poses used too), /tf_static still latched; so the copy replays by itself."""
+    bag, params = bags[storage], make_params(overrides=SMALL)
+    out = tmp_path / "copy.mcap"
+    summary = replay(bag.path, out, params=params, model=tiny_model, copy_inputs=True,
+                     topics=ReplayTopics(pose_frames=TF_FRAMES), **window)
+    assert summary.predictions >= 1 and summary.drops == {}
+    tf_topics = ["/tf", "/tf_static"]
+    with BagReader(bag.path) as reader:
+        recorded = [(m.topic, m.log_time_ns, m.data) for m in reader.raw_messages(topics=tf_topics)]
+    assert len(recorded) == 1 + 2 * FRAMES - 1
+    with BagReader(out) as reader:
+        assert [(m.topic, m.log_time_ns, m.data) for m in reader.raw_messages(topics=tf_topics)] == recorded
+        assert reader.topics["/tf_static"].qos[0]["durability"] == "transient_local"
+        static = next(reader.messages(topics=["/tf_static"])).msg           # decoded from the copied schema
+        assert sorted(ts.child_frame_id for ts in static.transforms) == ["camera_optical", "odom"]
+    with open(out, "rb") as fh:                                             # file order, not the index's
+        log_times = [m.log_time for _, _, m in make_reader(fh).iter_messages(log_time_order=False)]
+    assert log_times == sorted(log_times)
+    again = replay(out, tmp_path / "again.mcap", params=params, model=tiny_model,
+                   topics=ReplayTopics(pose_frames=TF_FRAMES))
+    assert again.predictions == summary.predictions
+    first, second = _depths(out), _depths(tmp_path / "again.mcap")
+    assert sorted(first) == sorted(second)
+    for stamp, depth in first.items():
+        np.testing.assert_array_equal(second[stamp], depth)
 
 
 # ---------------------------------------------------------------------------------------- topic choice

@@ -527,19 +527,26 @@ class BagReader:
         (riav_ros.bag.dynamic_types) into rosbags objects with the same field names.
         """
         for raw in self.raw_messages(topics, start_ns, end_ns):
-            cls = message_class(raw.type)
-            decode = None if cls is not None else self._decoders.get(raw.type, *self.schema_text(raw.type))
-            if cls is None and decode is None:
-                self._problem(self.skipped, "unknown_type", f"{self.path}: type {raw.type} ({raw.topic}) is not "
-                              "installed and the bag does not define it; message skipped")
-                continue
-            try:
-                msg = deserialize_message(raw.data, cls) if cls is not None else decode(raw.data)
-            except Exception as exc:  # noqa: BLE001 - rclpy raises RMWError and friends
-                self._problem(self.skipped, "deserialize_error", f"{self.path}: a {raw.type} message on "
-                              f"{raw.topic} at {raw.log_time_ns} ns does not deserialize ({exc}); skipped")
-                continue
-            yield BagMessage(raw.topic, raw.type, raw.log_time_ns, msg)
+            message = self.decode(raw)
+            if message is not None:
+                yield message
+
+    def decode(self, raw: RawMessage) -> BagMessage | None:
+        """One message of ``raw_messages`` deserialized, as ``messages`` yields it; None (counted in ``skipped``
+        as unknown_type or deserialize_error) when it cannot be."""
+        cls = message_class(raw.type)
+        decode = None if cls is not None else self._decoders.get(raw.type, *self.schema_text(raw.type))
+        if cls is None and decode is None:
+            self._problem(self.skipped, "unknown_type", f"{self.path}: type {raw.type} ({raw.topic}) is not "
+                          "installed and the bag does not define it; message skipped")
+            return None
+        try:
+            msg = deserialize_message(raw.data, cls) if cls is not None else decode(raw.data)
+        except Exception as exc:  # noqa: BLE001 - rclpy raises RMWError and friends
+            self._problem(self.skipped, "deserialize_error", f"{self.path}: a {raw.type} message on "
+                          f"{raw.topic} at {raw.log_time_ns} ns does not deserialize ({exc}); skipped")
+            return None
+        return BagMessage(raw.topic, raw.type, raw.log_time_ns, msg)
 
     __iter__ = messages
 

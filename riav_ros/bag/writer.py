@@ -166,8 +166,14 @@ class BagWriter:
     # -- topics and messages ---------------------------------------------------------------------
 
     def add_topic(self, topic: str, msg_type: str | type,
-                  qos: QoSProfile | dict | Sequence[QoSProfile | dict] | str | None = None) -> None:
-        """Declare a topic; ``qos`` is what the publisher offered (default: rclpy's default profile)."""
+                  qos: QoSProfile | dict | Sequence[QoSProfile | dict] | str | None = None,
+                  schema: tuple[str, str] | None = None, topic_type_hash: str | None = None) -> None:
+        """Declare a topic; ``qos`` is what the publisher offered (default: rclpy's default profile).
+
+        ``schema`` = (encoding, definition text) to record instead of the installed definition, and
+        ``topic_type_hash`` the hash to record: for copying a bag's topic as it was recorded
+        (``BagReader.schema_text``, ``TopicInfo.type_hash``), also of a type that is not installed (tf2_msgs).
+        """
         type_name = normalize_type_name(msg_type)
         with self._lock:
             self._check_open()
@@ -176,15 +182,16 @@ class BagWriter:
                 if known.type != type_name:
                     raise ValueError(f"topic {topic} already has type {known.type}, not {type_name}")
                 return
-            if type_name not in self._schemas:
-                text = message_definition(type_name)
-                self._schemas[type_name] = self._writer.register_schema(
-                    name=type_name, encoding="ros2msg", data=text.encode("utf-8"))
             profiles = qos_to_dicts(qos)
-            thash = type_hash(type_name)
-            cid = self._writer.register_channel(
-                topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name],
-                metadata={"offered_qos_profiles": _dump_qos(profiles), "topic_type_hash": thash})
+            thash = topic_type_hash or type_hash(type_name)
+            with self._writing():  # schemas and channels go into the open chunk, which they may fill
+                if type_name not in self._schemas:
+                    encoding, text = schema if schema and schema[1] else ("ros2msg", message_definition(type_name))
+                    self._schemas[type_name] = self._writer.register_schema(
+                        name=type_name, encoding=encoding, data=text.encode("utf-8"))
+                cid = self._writer.register_channel(
+                    topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name],
+                    metadata={"offered_qos_profiles": _dump_qos(profiles), "topic_type_hash": thash})
             cls = msg_type if isinstance(msg_type, type) else message_class(type_name)
             self._topics[topic] = _WTopic(topic, type_name, cls, cid, profiles, thash)
 
