@@ -5,7 +5,9 @@ Why: training and testing multi-view depth needs images whose depth and poses ar
 in torch (ray-plane / ray-box / ray-sphere, nearest hit), so the depth is the exact z-depth of the hit point.
 Textures are 3-D procedural functions of the hit point (world or object coordinates) and shading is
 Lambertian (view independent), so every view of a surface point has the same colour: the sequences are
-photometrically multi-view consistent, which is what plane sweeps and cost volumes assume.
+photometrically multi-view consistent, which is what plane sweeps and cost volumes assume. Two options, off by
+default, make them less ideal on purpose (``SceneConfig``): glossy surfaces, whose highlight moves with the
+viewpoint, and multi-scale textures, from millimetre grain to patterns metres across.
 
 Conventions: world frame z up, floor at z = 0, room spanning [room_min, room_max] (metres). Poses are
 camera-to-world 4x4, camera axes OpenCV (x right, y down, z forward). Pixel (x, y) is the integer
@@ -23,6 +25,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 from torch import Tensor
+
+from ..text import clip_repr
 
 _NO_HIT = float("inf")
 
@@ -50,10 +54,35 @@ class SceneConfig:
     wall_object_bias: float = 0.6  # chance that a floor object is placed within 1 m of a wall
     low_texture_prob: float = 0.15  # chance that a surface is nearly uniform (hard for matching)
     noise_frequency_cpm: tuple[float, float] = (0.8, 6.0)  # base value-noise frequency, cycles per metre
+    #: Glossy surfaces (0 = none, today's Lambertian rooms): this share of surfaces adds a Blinn-Phong highlight
+    #: of the sun and the lamp that moves with the viewpoint, so their points change colour between views as
+    #: polished floors and tables do. Drawn from a stream of their own: the rest of the scene stays the same.
+    glossy_prob: float = 0.0
+    specular_strength: tuple[float, float] = (0.3, 1.2)  # highlight peak per unit of light, as a diffuse white
+    shininess: tuple[float, float] = (10.0, 200.0)  # Blinn-Phong exponent, log-uniform (broad sheen .. sharp)
+    #: Multi-scale textures (0 = none): this share of the textured surfaces multiplies every pattern frequency
+    #: by a log-uniform factor from `texture_scale_factor` and adds a fine grain whose wavelength is log-uniform
+    #: in `grain_wavelength_m`; their patterns fade out where a period spans fewer than 4 pixels (gone at 2), as
+    #: a camera averages them out. Drawn from the same separate stream as the gloss.
+    multiscale_texture_prob: float = 0.0
+    texture_scale_factor: tuple[float, float] = (0.3, 3.0)  # base noise wavelengths ~5 cm .. ~4 m
+    grain_wavelength_m: tuple[float, float] = (0.003, 0.03)  # wood grain, fabric, carpet
+    grain_amplitude: tuple[float, float] = (0.1, 0.3)  # relative albedo modulation by the grain
     ambient: tuple[float, float] = (0.2, 0.45)  # ambient light level
     sun_intensity: tuple[float, float] = (0.25, 0.6)  # directional light
     lamp_intensity: tuple[float, float] = (0.0, 0.6)  # point light under the ceiling
     exposure: tuple[float, float] = (0.85, 1.15)  # global gain after normalising the light sum
+
+    def __post_init__(self) -> None:
+        for name in ("low_texture_prob", "glossy_prob", "multiscale_texture_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} is a probability (0-1), got {clip_repr(getattr(self, name))}")
+        for name, smallest in (("specular_strength", 0.0), ("grain_amplitude", 0.0), ("shininess", 1.0),
+                               ("texture_scale_factor", 1e-3), ("grain_wavelength_m", 1e-4)):
+            low, high = getattr(self, name)
+            if not smallest <= low <= high:
+                raise ValueError(f"{name} must be a range {smallest:g} <= low <= high, "
+                                 f"got {clip_repr(getattr(self, name))}")
 
 
 @dataclass(frozen=True)
@@ -131,6 +160,21 @@ class Materials:
     phase: Tensor  # [M] radians
     detail_amplitude: Tensor  # [M] relative albedo modulation by fine noise
     detail_frequency: Tensor  # [M] cycles per metre
+    specular: Tensor  # [M] Blinn-Phong highlight strength (0 = Lambertian)
+    shininess: Tensor  # [M] Blinn-Phong exponent
+    grain_amplitude: Tensor  # [M] relative albedo modulation by the fine grain (0 = none)
+    grain_frequency: Tensor  # [M] cycles per metre
+    antialiased: Tensor  # [M] 1 = patterns fade out below the pixel footprint (multi-scale surfaces), 0 = point sampled
+
+    @property
+    def glossy(self) -> bool:
+        """Whether any surface has a highlight (else shading skips the view-dependent term)."""
+        return bool((self.specular > 0).any())
+
+    @property
+    def multiscale(self) -> bool:
+        """Whether any surface is antialiased (else texturing needs no pixel footprint)."""
+        return bool((self.antialiased > 0).any())
 
 
 @dataclass
@@ -247,8 +291,9 @@ def axis_angle_to_matrix(axis_angle: Tensor) -> Tensor:
 # --------------------------------------------------------------------------------------------------------
 
 
-def _random_material(g: torch.Generator, config: SceneConfig) -> dict[str, Tensor]:
-    """One surface's texture: a dominant pattern mixed with some value noise, or a near-uniform surface."""
+def _random_material(g: torch.Generator, config: SceneConfig) -> tuple[dict[str, Tensor], bool]:
+    """One surface's texture: a dominant pattern mixed with some value noise, or a near-uniform surface
+    (then the flag is True)."""
     low_texture = _scalar(g, 0.0, 1.0) < config.low_texture_prob
 
     def color() -> Tensor:  # a grey level plus a tint of random saturation (indoor colours are muted)
@@ -286,7 +331,35 @@ def _random_material(g: torch.Generator, config: SceneConfig) -> dict[str, Tenso
         phase=_uniform(g, 0.0, 2.0 * math.pi, 1)[0],
         detail_amplitude=torch.tensor(detail, dtype=torch.float64),
         detail_frequency=_uniform(g, 12.0, 30.0, 1)[0],
-    )
+    ), low_texture
+
+
+def _log_uniform(g: torch.Generator, low: float, high: float) -> float:
+    return math.exp(_scalar(g, math.log(low), math.log(high)))
+
+
+def _surface_finish(g: torch.Generator, config: SceneConfig, material: dict[str, Tensor], low_texture: bool) -> None:
+    """Add gloss and multi-scale texture to one surface's material in place, as `config` asks.
+
+    Every surface makes the same draws whatever the options, so turning one option on leaves the other's surfaces
+    as they are, and the scene as it is without both (the draws come from their own generator).
+    """
+    glossy = _scalar(g, 0.0, 1.0) < config.glossy_prob
+    specular = _scalar(g, *config.specular_strength)
+    shininess = _log_uniform(g, *config.shininess)
+    multiscale = _scalar(g, 0.0, 1.0) < config.multiscale_texture_prob and not low_texture
+    scale = _log_uniform(g, *config.texture_scale_factor)
+    grain_wavelength = _log_uniform(g, *config.grain_wavelength_m)
+    grain_amplitude = _scalar(g, *config.grain_amplitude)
+    material["specular"] = torch.tensor(specular if glossy else 0.0, dtype=torch.float64)
+    material["shininess"] = torch.tensor(shininess, dtype=torch.float64)
+    material["grain_amplitude"] = torch.tensor(grain_amplitude if multiscale else 0.0, dtype=torch.float64)
+    material["grain_frequency"] = torch.tensor(1.0 / grain_wavelength, dtype=torch.float64)
+    material["antialiased"] = torch.tensor(1.0 if multiscale else 0.0, dtype=torch.float64)
+    if multiscale:  # the whole pattern finer or coarser by one factor (the slow gradient ramp stays)
+        for name in ("noise_frequency", "stripe_frequency", "detail_frequency"):
+            material[name] = material[name] * scale
+        material["checker_size"] = material["checker_size"] / scale
 
 
 def _floor_position(g: torch.Generator, size: Tensor, radius: float, wall_bias: float) -> tuple[float, float]:
@@ -409,7 +482,11 @@ def make_scene(seed: int, config: SceneConfig = SceneConfig(), device: torch.dev
         target_weights.append(0.5)
 
     num_surfaces = 6 + len(centers) + len(sphere_centers)
-    per_surface = [_random_material(g, config) for _ in range(num_surfaces)]
+    drawn = [_random_material(g, config) for _ in range(num_surfaces)]
+    finish = torch.Generator().manual_seed((int(seed) * 7_919 + 104_729) % (2**63 - 1))
+    for material, low_texture in drawn:
+        _surface_finish(finish, config, material, low_texture)
+    per_surface = [material for material, _ in drawn]
     materials = Materials(**{k: torch.stack([m[k] for m in per_surface]).float() for k in per_surface[0]})
 
     sun = torch.tensor([_scalar(g, -1.0, 1.0), _scalar(g, -1.0, 1.0), _scalar(g, 0.4, 1.5)], dtype=torch.float64)
@@ -629,13 +706,32 @@ def _value_noise(point: Tensor, permutation: Tensor, values: Tensor) -> Tensor:
     return lerp(lerp(x00, x10, wy), lerp(x01, x11, wy), wz)
 
 
-def _fbm(point: Tensor, permutation: Tensor, values: Tensor, octaves: int) -> Tensor:
-    """Fractal sum of value noise (frequency x2, amplitude x0.5 per octave), stretched to roughly [0, 1]."""
+def _antialiased(pattern: Tensor, cycles_per_pixel: Tensor | None) -> Tensor:
+    """A pattern [R] in [0, 1] faded to its mean 0.5 where a pixel covers more than 1/4 of its period (gone at 1/2).
+
+    Why: point sampled beyond the Nyquist limit, fine texture aliases into noise that differs between views,
+    where a camera averages it to a flat tone. None (no footprint known) leaves the pattern as it is.
+    """
+    if cycles_per_pixel is None:
+        return pattern
+    keep = ((1.0 / cycles_per_pixel.clamp_min(1e-12) - 2.0) / 2.0).clamp(0.0, 1.0)
+    return torch.where(keep < 1.0, 0.5 + (pattern - 0.5) * keep, pattern)
+
+
+def _fbm(point: Tensor, permutation: Tensor, values: Tensor, octaves: int,
+         cycles_per_pixel: Tensor | None = None) -> Tensor:
+    """Fractal sum of value noise (frequency x2, amplitude x0.5 per octave), stretched to roughly [0, 1].
+
+    ``cycles_per_pixel`` [R] of the first octave (None: no antialiasing) fades each octave as `_antialiased`.
+    """
     total = torch.zeros(point.shape[0], device=point.device, dtype=point.dtype)
     norm = 0.0
     for k in range(octaves):
         amplitude = 0.5**k
-        total = total + amplitude * _value_noise(point * (2.0**k) + 17.31 * k, permutation, values)
+        octave = _value_noise(point * (2.0**k) + 17.31 * k, permutation, values)
+        if cycles_per_pixel is not None:
+            octave = _antialiased(octave, cycles_per_pixel * (2.0**k))
+        total = total + amplitude * octave
         norm += amplitude
     return (0.5 + 3.0 * (total / norm - 0.5)).clamp(0.0, 1.0)
 
@@ -643,7 +739,8 @@ def _fbm(point: Tensor, permutation: Tensor, values: Tensor, octaves: int) -> Te
 _MATERIAL_LAYOUT: tuple[tuple[str, int], ...] = (
     ("color_a", 3), ("color_b", 3), ("pattern_weights", 4), ("noise_frequency", 1), ("offset", 3),
     ("stripe_direction", 3), ("stripe_frequency", 1), ("checker_size", 1), ("gradient_direction", 3),
-    ("gradient_frequency", 1), ("phase", 1), ("detail_amplitude", 1), ("detail_frequency", 1),
+    ("gradient_frequency", 1), ("phase", 1), ("detail_amplitude", 1), ("detail_frequency", 1), ("specular", 1),
+    ("shininess", 1), ("grain_amplitude", 1), ("grain_frequency", 1), ("antialiased", 1),
 )
 
 
@@ -664,14 +761,25 @@ def _dot(a: Tensor, b: Tensor) -> Tensor:
     return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
-def _albedo(scene: Scene, texture_point: Tensor, surface: Tensor) -> Tensor:
-    """Procedural albedo [R,3] of hit points; a pure function of the texture point, hence view independent."""
+def _albedo(scene: Scene, texture_point: Tensor, surface: Tensor, footprint: Tensor | None = None) -> Tensor:
+    """Procedural albedo [R,3] of hit points; a pure function of the texture point, hence view independent.
+
+    ``footprint`` [R] (metres a pixel covers on the surface), given for scenes with multi-scale surfaces, fades
+    their patterns as `_antialiased` and adds their grain; on the other surfaces it is ignored.
+    """
     m = _material_rows(scene.materials, surface)
     p = texture_point + m["offset"]
     two_pi = 2.0 * math.pi
-    noise = _fbm(p * m["noise_frequency"][:, None], scene.permutation, scene.lattice_values, 3)
+    if footprint is not None:
+        footprint = footprint * m["antialiased"]  # 0 = point sampled as without the option
+
+    def cycles(frequency: Tensor) -> Tensor | None:
+        return None if footprint is None else frequency * footprint
+
+    noise = _fbm(p * m["noise_frequency"][:, None], scene.permutation, scene.lattice_values, 3,
+                 cycles(m["noise_frequency"]))
     stripe_arg = two_pi * m["stripe_frequency"] * _dot(p, m["stripe_direction"]) + m["phase"]
-    stripes = 0.5 + 0.5 * torch.tanh(3.0 * torch.sin(stripe_arg))
+    stripes = _antialiased(0.5 + 0.5 * torch.tanh(3.0 * torch.sin(stripe_arg)), cycles(m["stripe_frequency"]))
     # Offset coordinates: room faces lie exactly on z = 0 etc., where a cell boundary would flicker.
     cells = torch.floor(p / m["checker_size"][:, None]).long()
     checkers = ((cells[:, 0] + cells[:, 1] + cells[:, 2]) & 1).to(p.dtype)
@@ -682,7 +790,13 @@ def _albedo(scene: Scene, texture_point: Tensor, surface: Tensor) -> Tensor:
     ).clamp_min(1e-6)
     color = m["color_a"] + (m["color_b"] - m["color_a"]) * mix[:, None]
     detail = _value_noise(p * m["detail_frequency"][:, None], scene.permutation, scene.lattice_values)
-    return color * (1.0 + m["detail_amplitude"][:, None] * (2.0 * detail[:, None] - 1.0))
+    detail = _antialiased(detail, cycles(m["detail_frequency"]))
+    color = color * (1.0 + m["detail_amplitude"][:, None] * (2.0 * detail[:, None] - 1.0))
+    if footprint is not None:  # the fine grain of multi-scale surfaces (amplitude 0 elsewhere)
+        grain = _value_noise(p * m["grain_frequency"][:, None] + 71.3, scene.permutation, scene.lattice_values)
+        grain = _antialiased(grain, cycles(m["grain_frequency"]))
+        color = color * (1.0 + m["grain_amplitude"][:, None] * (2.0 * grain[:, None] - 1.0))
+    return color
 
 
 def _shading(scene: Scene, point: Tensor, normal: Tensor) -> Tensor:
@@ -693,13 +807,53 @@ def _shading(scene: Scene, point: Tensor, normal: Tensor) -> Tensor:
     distance = to_lamp.norm(dim=-1).clamp_min(1e-3)
     lamp = (_dot(normal, to_lamp) / distance).clamp_min(0.0) / (1.0 + (distance / light.lamp_falloff_m) ** 2)
     level = light.ambient + light.sun_intensity * sun + light.lamp_intensity * lamp
-    return level * (light.exposure / (light.ambient + light.sun_intensity + 0.5 * light.lamp_intensity))
+    return level * _light_normaliser(light)
+
+
+def _light_normaliser(light: Lighting) -> float:
+    """Gain that makes a fully lit white surface ~exposure: exposure over the summed light levels."""
+    return light.exposure / (light.ambient + light.sun_intensity + 0.5 * light.lamp_intensity)
+
+
+def _specular(scene: Scene, point: Tensor, normal: Tensor, direction: Tensor, surface: Tensor) -> Tensor:
+    """Blinn-Phong highlight [R] of the sun and the lamp, ks·(n·h)^shininess per light, h the half vector of
+    the light and view directions: the only view-dependent light, 0 on Lambertian surfaces."""
+    light = scene.lighting
+    strength = scene.materials.specular.index_select(0, surface)
+    exponent = scene.materials.shininess.index_select(0, surface)
+    view = -direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    faces_camera = _dot(normal, view) > 0
+
+    def highlight(to_light: Tensor) -> Tensor:  # to_light [R,3] or [3], unit
+        half = to_light + view
+        half = half / half.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        lit = (_dot(normal, to_light.expand_as(normal)) > 0) & faces_camera
+        return torch.where(lit, _dot(normal, half).clamp_min(0.0) ** exponent, torch.zeros_like(exponent))
+
+    to_lamp = light.lamp_position - point
+    distance = to_lamp.norm(dim=-1).clamp_min(1e-3)
+    lamp = highlight(to_lamp / distance[:, None]) / (1.0 + (distance / light.lamp_falloff_m) ** 2)
+    level = light.sun_intensity * highlight(light.sun_direction) + light.lamp_intensity * lamp
+    return strength * level * _light_normaliser(light)
+
+
+def _pixel_footprint(t: Tensor, direction: Tensor, normal: Tensor, pixel_size: Tensor) -> Tensor:
+    """Approximate metres one pixel covers on the surface [R]: z-depth x pixel_size (1/focal length) over the
+    cosine of incidence, which stretches it on surfaces seen at a grazing angle (capped at 5x)."""
+    incidence = _dot(normal, direction).abs() / direction.norm(dim=-1).clamp_min(1e-12)
+    stretch = (direction.norm(dim=-1) * incidence).clamp_min(0.2)  # = 1 on a fronto-parallel plane
+    return t.clamp(max=1e6) * pixel_size / stretch
 
 
 def _colour_hits(
-    scene: Scene, origin: Tensor, direction: Tensor, t_box: Tensor, box: Tensor, t_sphere: Tensor, sphere: Tensor
+    scene: Scene, origin: Tensor, direction: Tensor, t_box: Tensor, box: Tensor, t_sphere: Tensor, sphere: Tensor,
+    pixel_size: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Combine room, box and sphere hits of rays [R,3] into (t [R], rgb [R,3]): nearest wins, then texture + light."""
+    """Combine room, box and sphere hits of rays [R,3] into (t [R], rgb [R,3]): nearest wins, then texture + light.
+
+    ``pixel_size`` [R] (1/focal length of each ray's camera) lets multi-scale surfaces antialias their texture;
+    without it they are point sampled.
+    """
     t_room, n_room, face = _intersect_room(origin, direction, scene.room_min, scene.room_max)
     t, kind = torch.stack([t_room, t_box, t_sphere], dim=-1).min(dim=-1)
     point = origin + t.clamp(max=1e6)[:, None] * direction
@@ -712,21 +866,29 @@ def _colour_hits(
     normal = torch.where(kind == 0, n_room, torch.where(kind == 1, n_box, n_sphere))
     surface = torch.where(kind[:, 0] == 0, face, torch.where(kind[:, 0] == 1, 6 + box, 6 + scene.num_boxes + sphere))
     texture_point = torch.where(kind == 1, local, point)  # boxes are textured in their own frame
-    rgb = (_albedo(scene, texture_point, surface) * _shading(scene, point, normal)[:, None]).clamp(0.0, 1.0)
+    footprint = None
+    if pixel_size is not None and scene.materials.multiscale:
+        footprint = _pixel_footprint(t, direction, normal, pixel_size)
+    rgb = _albedo(scene, texture_point, surface, footprint) * _shading(scene, point, normal)[:, None]
+    if scene.materials.glossy:  # a white highlight: dielectric gloss reflects the light's colour
+        rgb = rgb + _specular(scene, point, normal, direction, surface)[:, None]
+    rgb = rgb.clamp(0.0, 1.0)
     rgb = torch.where(torch.isfinite(t)[:, None], rgb, torch.zeros_like(rgb))
     return t, rgb
 
 
-def cast_rays(scene: Scene, origin: Tensor, direction: Tensor, chunk: int = 1 << 16) -> tuple[Tensor, Tensor]:
+def cast_rays(scene: Scene, origin: Tensor, direction: Tensor, chunk: int = 1 << 16,
+              pixel_size: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Nearest hit along arbitrary rays o + t·d [R,3]. Returns (t [R], rgb [R,3]); t = inf where nothing is hit.
 
     With d = R_wc K⁻¹ (x, y, 1) the camera-frame z of d is 1, so t is the z-depth of the hit. Rays go in chunks
-    so the [rays, primitives, 3] temporaries stay at tens of MB.
+    so the [rays, primitives, 3] temporaries stay at tens of MB. ``pixel_size`` [R]: see `_colour_hits`.
     """
     ts, rgbs = [], []
     for start in range(0, origin.shape[0], chunk):
         o, d = origin[start : start + chunk], direction[start : start + chunk]
-        t, rgb = _colour_hits(scene, o, d, *_nearest_boxes(o, d, scene), *_nearest_spheres(o, d, scene))
+        size = None if pixel_size is None else pixel_size[start : start + chunk]
+        t, rgb = _colour_hits(scene, o, d, *_nearest_boxes(o, d, scene), *_nearest_spheres(o, d, scene), size)
         ts.append(t)
         rgbs.append(rgb)
     return torch.cat(ts), torch.cat(rgbs)
@@ -763,18 +925,20 @@ def render(
     n = cam_to_world.shape[0]
     K = K.to(device=scene.device, dtype=torch.float32).expand(n, 3, 3)
     origins, directions = pixel_rays(cam_to_world, K, height, width)
+    # Radians per pixel of each view (the geometric mean of the two focal lengths), per ray.
+    pixel_size = (K[:, 0, 0] * K[:, 1, 1]).rsqrt()[:, None].expand(n, height * width)
     if culled is None:
         culled = scene.device.type == "cpu"
     if culled:
         ts, rgbs = [], []
         for view in range(n):
             hits = _nearest_in_view(scene, cam_to_world[view], K[view], directions[view].view(height, width, 3))
-            t, rgb = _colour_hits(scene, origins[view], directions[view], *hits)
+            t, rgb = _colour_hits(scene, origins[view], directions[view], *hits, pixel_size[view])
             ts.append(t)
             rgbs.append(rgb)
         t, rgb = torch.stack(ts), torch.stack(rgbs)
     else:
-        t, rgb = cast_rays(scene, origins.reshape(-1, 3), directions.reshape(-1, 3))
+        t, rgb = cast_rays(scene, origins.reshape(-1, 3), directions.reshape(-1, 3), pixel_size=pixel_size.reshape(-1))
     depth = torch.where(torch.isfinite(t), t, torch.zeros_like(t)).reshape(n, 1, height, width)
     image = rgb.reshape(n, height, width, 3).permute(0, 3, 1, 2).contiguous()
     return dict(image=image, depth=depth)

@@ -37,7 +37,7 @@ import torch
 from torch import Tensor
 
 from riav_core import keyframes
-from riav_core.data import synthetic
+from riav_core.data import realism, synthetic
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsAccumulator, MetricsConfig
 from riav_core.evaluation.plane_sweep import plane_sweep_depth
 
@@ -203,13 +203,17 @@ class SyntheticBenchmark:
                     depth=seq.depths[row[reference]][None].clone())
 
 
-def _render_sequence(config: BenchmarkConfig, seed: int, predictions: Selection) -> RenderedSequence:
+def render_sequence(config: BenchmarkConfig, seed: int, predictions: Selection,
+                    camera: realism.RealismConfig = realism.RealismConfig(),
+                    scene: synthetic.SceneConfig = synthetic.SceneConfig()) -> RenderedSequence:
+    """The frames of sequence `seed` that `predictions` use; `camera` and `scene` (defaults: the benchmark's
+    ideal frames) render the same predictions with camera effects or other surfaces, to measure what they cost."""
     frames = sorted({f for ref, meas in predictions for f in (ref, *meas)})
     noise = synthetic.NoiseConfig(pose_rotation_deg=config.pose_rotation_deg,
                                   pose_translation_m=config.pose_translation_m, image_std=config.image_noise_std)
     if frames:
-        seq = synthetic.make_sequence(seed, config.num_frames, config.height, config.width, config.fps,
-                                      noise=noise, frame_indices=frames)
+        seq = realism.render_realistic(seed, config.num_frames, config.height, config.width, config.fps, camera,
+                                       frame_indices=frames, noise=noise, scene_config=scene)
         images = (seq.images.clamp(0, 1) * 255.0).round().to(torch.uint8)
         depths, given, true, K = seq.depths.float(), seq.cam_to_world_noisy, seq.cam_to_world, seq.K
     else:  # no prediction in this sequence (e.g. after a cap): store nothing
@@ -227,6 +231,21 @@ def _selection_baseline(cam_to_world: np.ndarray, reference: int, measurements: 
                default=0.0)
 
 
+def benchmark_selections(config: BenchmarkConfig) -> list[Selection]:
+    """The predictions of each of `config.seeds`: keyframe choices on the true poses, the baseline band, the cap."""
+    selections = []
+    for seed in config.seeds:
+        _, poses = synthetic.sequence_poses(seed, config.num_frames, config.fps)
+        poses_np = poses.double().cpu().numpy()
+        selection = select_predictions(poses_np, config.n_measurement_frames)
+        if config.baseline_band_m is not None:
+            lo, hi = config.baseline_band_m
+            selection = [(ref, meas) for ref, meas in selection
+                         if lo <= _selection_baseline(poses_np, ref, meas) < hi]
+        selections.append(selection)
+    return cap_round_robin(selections, config.max_predictions)
+
+
 def build_benchmark(config: BenchmarkConfig = BenchmarkConfig(),
                     cache_dir: str | Path | None = None) -> SyntheticBenchmark:
     """Select and render the benchmark; with `cache_dir`, reuse (or write) `benchmark_<hash>.pt` there."""
@@ -238,18 +257,8 @@ def build_benchmark(config: BenchmarkConfig = BenchmarkConfig(),
                 return SyntheticBenchmark(config, [_sequence_from_dict(d) for d in stored["sequences"]])
         except Exception as exc:  # unreadable or foreign file: render again and overwrite
             log.warning("ignoring benchmark cache %s: %s", path, exc)
-    selections = []
-    for seed in config.seeds:
-        _, poses = synthetic.sequence_poses(seed, config.num_frames, config.fps)
-        poses_np = poses.double().cpu().numpy()
-        selection = select_predictions(poses_np, config.n_measurement_frames)
-        if config.baseline_band_m is not None:
-            lo, hi = config.baseline_band_m
-            selection = [(ref, meas) for ref, meas in selection
-                         if lo <= _selection_baseline(poses_np, ref, meas) < hi]
-        selections.append(selection)
-    selections = cap_round_robin(selections, config.max_predictions)
-    sequences = [_render_sequence(config, seed, preds) for seed, preds in zip(config.seeds, selections)]
+    selections = benchmark_selections(config)
+    sequences = [render_sequence(config, seed, preds) for seed, preds in zip(config.seeds, selections)]
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".tmp{os.getpid()}")
@@ -376,7 +385,7 @@ def relative_improvement(model_value: float, baseline_value: float) -> float:
 
 
 __all__ = ["TRAINING_SEED_LIMIT", "BenchmarkConfig", "EvalSample", "EvalSet", "SyntheticBenchmark",
-           "RenderedSequence", "build_benchmark", "select_predictions", "cap_round_robin", "model_method",
+           "RenderedSequence", "build_benchmark", "benchmark_selections", "render_sequence", "select_predictions", "cap_round_robin", "model_method",
            "plane_sweep_method", "evaluate_method", "latency_stats", "BASELINE_BANDS_M", "largest_baseline",
            "metrics_by_baseline", "relative_improvement", "METRIC_NAMES",
            "DEFAULT_CACHE_DIR", "renderer_fingerprint", "selection_fingerprint"]

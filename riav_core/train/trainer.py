@@ -30,6 +30,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from ..checkpoint import build_model, load_model, save_checkpoint
 from ..model import RIAVMVS
+from ..text import clip_repr
 from .augment import color_augment, scale_augment
 from .averaging import WeightAverage
 from .batchnorm import recalibrate_batchnorm, set_batchnorm_momentum
@@ -83,6 +84,9 @@ class TrainConfig:
     keyframe_sample_share: float = 0.0
     #: RealismConfig fields for the synthetic images, e.g. {read_noise_std: 0.01, jpeg_quality: 85} (realism.py).
     realism: dict[str, Any] = field(default_factory=dict)
+    #: SceneConfig fields of the synthetic rooms, e.g. {glossy_prob: 0.3, multiscale_texture_prob: 0.5,
+    #: low_texture_prob: 0.15} (synthetic.py); empty = the renderer's defaults.
+    scene: dict[str, Any] = field(default_factory=dict)
     pose_noise_rotation_deg: float = 0.0   #: noise on the *given* poses (what the pose net learns to fix)
     pose_noise_translation_m: float = 0.0
     gt_pose_input_prob: float = 0.4        #: warp the pose-net input with ground truth this often (else pass 1)
@@ -158,10 +162,11 @@ def build_dataset(config: TrainConfig) -> Dataset:
     if config.data == "synthetic":
         noise = synthetic.NoiseConfig(pose_rotation_deg=config.pose_noise_rotation_deg,
                                       pose_translation_m=config.pose_noise_translation_m)
-        camera = realism.RealismConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                          for k, v in config.realism.items()})
+        camera = _options(realism.RealismConfig, config.realism, "realism")
+        scene = _options(synthetic.SceneConfig, config.scene, "scene")
         data_config = datasets.SyntheticDatasetConfig(num_frames=config.synthetic_frames, sample=sample, noise=noise,
-                                                      keyframe_share=config.keyframe_sample_share, realism=camera)
+                                                      keyframe_share=config.keyframe_sample_share, realism=camera,
+                                                      scene=scene)
         samples = config.steps * config.batch_size * config.grad_accumulation
         sequences = max(1, samples // data_config.samples_per_sequence + 1)
         if config.synthetic_seed_offset < 0 or config.synthetic_seed_offset + sequences > TRAINING_SEED_LIMIT:
@@ -176,6 +181,14 @@ def build_dataset(config: TrainConfig) -> Dataset:
     if not roots:
         raise FileNotFoundError(f"no scene folders with poses.txt under {config.data}")
     return datasets.SceneDataset(roots, sample)
+
+
+def _options(cls: type, values: dict[str, Any], what: str) -> Any:
+    """`cls(**values)` for a mapping from YAML (lists become tuples); unknown keys are one error naming them."""
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ValueError(f"unknown {what} options: {clip_repr(unknown)}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
 def _device(config: TrainConfig) -> torch.device:
