@@ -30,6 +30,9 @@ from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.metrics import MetricsConfig  # noqa: E402
 from riav_core.train.finetune import FinetuneConfig, PosedSequence, build_samples, prepare  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stamp import measurement_stamp  # noqa: E402
+
 FINETUNE_FIRST_SEED = bm.TRAINING_SEED_LIMIT + 5000
 
 
@@ -128,10 +131,12 @@ def main(argv: list[str] | None = None) -> int:
         methods[f"{mode} fine-tuned{args.tag}"] = bm.model_method(load_model(run_dir / "best.pt"), args.eval_iters)
     table = {split: {name: score(method, samples) for name, method in methods.items()}
              for split, samples in splits.items()}
-    report = {"args": vars(args), "runs": runs, "table": table, "torch": torch.__version__,
+    stamp = measurement_stamp(args.threads)
+    report = {"stamp": stamp, "args": vars(args), "runs": runs, "table": table, "torch": torch.__version__,
               "train_predictions": len(train_rows), "held_out_predictions": len(val_rows),
               "total_s": time.monotonic() - started}
     (out_dir / f"report{args.tag}.json").write_text(json.dumps(report, indent=2, default=float))
+    print(stamp)
     for split, rows in table.items():
         print(f"\n{split} ({len(splits[split])} predictions, {args.eval_iters} GRU iterations)")
         print("| method | abs-rel | abs (m) | rmse (m) | δ<1.25 |\n|---|---|---|---|---|")
