@@ -117,7 +117,8 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("short_baseline_weight_on_long_baselines", "keyframes", "riav_core/keyframes.py",
            "    if t_diff < 0.0:", "    if t_diff > 0.0:", ("test/test_keyframes.py",)),
     Mutant("keyframe_threshold_strict", "keyframes", "riav_core/keyframes.py",
-           "if not combined >= cfg.keyframe_pose_distance:", "if not combined > cfg.keyframe_pose_distance:",
+           "elif not _measures(pose, self._entries[-1].cam_to_world)[0] >= cfg.keyframe_pose_distance:",
+           "elif not _measures(pose, self._entries[-1].cam_to_world)[0] > cfg.keyframe_pose_distance:",
            ("test/test_keyframes.py",)),
     Mutant("tracking_lost_timeout_0_not_off", "node parameters", "riav_ros/pipeline.py",
            "tracking_lost_timeout_s=params.tracking_lost_timeout or None",
@@ -136,9 +137,10 @@ MUTANTS: tuple[Mutant, ...] = (
            "if pub.get_subscription_count() > 0)", "if pub.get_subscription_count() >= 0)",
            (PROMISES, "-k", "subscribed")),
     Mutant("preprocess_error_keeps_the_buffer", "pipeline", "riav_ros/pipeline.py",
-           "                self.keyframes.reset()  # the unprepared payload",
-           "                pass  # the unprepared payload",
-           ("test/test_faults.py", "-k", "preprocess")),
+           "                    continue\n            self.keyframes.commit(proposal, keyframe)",
+           "                    self.keyframes.reset()\n                    continue\n"
+           "            self.keyframes.commit(proposal, keyframe)",
+           ("test/test_faults.py", "-k", "preprocess or cannot_be_prepared")),
     # -- bags ------------------------------------------------------------------------------------------------
     Mutant("writer_publish_time_as_log_time", "bag writer", "riav_ros/bag/writer.py",
            "publish_time=log_time if publish_time_ns is None else int(publish_time_ns)",
