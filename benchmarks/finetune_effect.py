@@ -49,6 +49,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "step budget gives the same result on a loaded and an idle machine")
     p.add_argument("--modes", default="self_supervised,supervised")
     p.add_argument("--lr", type=float, default=2e-5)
+    p.add_argument("--lr-milestones", default="", help="comma-separated fractions of --steps where the learning "
+                   "rate halves (default: constant)")
     p.add_argument("--train-iters", type=int, default=4)
     p.add_argument("--eval-iters", type=int, default=12, help="GRU iterations at evaluation (the node's default)")
     p.add_argument("--trainable", default="all")
@@ -56,6 +58,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out-dir", default="runs/finetune_effect")
     p.add_argument("--tag", default="", help="suffix of the run folders (compare settings side by side)")
+    p.add_argument("--resume", action="store_true", help="continue the run folders of an interrupted run "
+                   "(same arguments; finished modes are only scored)")
     p.add_argument("--no-baselines", action="store_true", help="score only the fine-tuned weights")
     return p.parse_args(argv)
 
@@ -100,7 +104,11 @@ def main(argv: list[str] | None = None) -> int:
                  for k in range(args.sequences)]
     print(f"rendered {args.sequences} x {args.frames} frames at {width}x{height} in "
           f"{time.monotonic() - started:.0f} s", flush=True)
+    milestones = tuple(float(m) for m in args.lr_milestones.split(",") if m)
+    if milestones and not args.steps:
+        raise SystemExit("--lr-milestones are fractions of --steps: give --steps")
     base = FinetuneConfig(height=height, width=width, val_fraction=args.val_fraction, lr=args.lr,
+                          lr_milestones=milestones,
                           iters=args.train_iters, val_iters=args.train_iters, trainable=args.trainable,
                           steps=args.steps or 10**9, max_minutes=args.minutes if not args.steps else 0.0, num_threads=args.threads, log_every=10)
     train_rows, val_rows = build_samples(sequences, base)
@@ -117,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     for mode in [m for m in args.modes.split(",") if m]:
         run_dir = out_dir / f"{mode}{args.tag}"
         config = dataclasses.replace(base, out_dir=str(run_dir), output=str(run_dir / "best.pt"), supervision=mode,
-                                     resume=False)
+                                     resume=args.resume)
         # Self-supervised fine-tuning must not see depth: hand it the sequences without.
         given = sequences if mode == "supervised" else [
             PosedSequence(s.images, s.K, s.cam_to_world, name=s.name) for s in sequences]
