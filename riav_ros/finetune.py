@@ -3,15 +3,16 @@
     riav-finetune BAG [BAG ...] -o OUT.pt [--checkpoint START] [--gt-depth T] [--image T] [--camera-info T]
                   [--pose T] [--params-file F] [-p name:=value ...] [--steps N | --minutes M] [--size WxH]
                   [--threads N] [--device D] [--val-fraction F] [--lr LR] [--iters N] [--trainable WHICH]
-                  [--crawler-samples] [--work-dir DIR] [--overwrite] [--quiet]
+                  [--crawler-samples] [--keep auto|best|latest] [--work-dir DIR] [--overwrite] [--quiet]
 
 Every bag goes through the live node's own DepthPipeline (sync, undistortion, resizing to --size, DVMVS
 keyframe buffer; node parameters from --params-file / -p, as riav-replay), and each keyframe job the node
 would predict becomes a training sample: the same reference and measurement frames. With --gt-depth
 (32FC1 m or 16UC1 mm, matched to the reference image by stamp) the authors' supervised objective is used,
 otherwise the self-supervised photometric one (riav_core.train.self_supervised). The last --val-fraction of
-each bag's predictions is held out; OUT.pt is always the best-validating checkpoint so far (the start's if
-training never beats it) and is what the node (``checkpoint:=OUT.pt``), riav-replay and riav-eval load.
+each bag's predictions is held out; OUT.pt never validates worse than the start checkpoint: with --gt-depth
+it is the best abs-rel so far, without it the newest weights whose photometric error is no worse than the
+start's (--keep). It is what the node (``checkpoint:=OUT.pt``), riav-replay and riav-eval load.
 
 The run's state lives in --work-dir (default OUT.run/): last.pt, model.pt (latest weights), log.csv. Running
 the same command again resumes from last.pt; Ctrl-C or SIGTERM stops after the current step (or validation)
@@ -37,7 +38,7 @@ import yaml
 
 from riav_core.checkpoint import CheckpointError, load_model
 from riav_core.keyframes import KeyframeConfig
-from riav_core.train.finetune import TRAINABLE, FinetuneConfig, FinetuneResult, PosedSequence, prepare
+from riav_core.train.finetune import OUTPUT_CHOICES, TRAINABLE, FinetuneConfig, FinetuneResult, PosedSequence, prepare
 from riav_core.train.stopping import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_core.train.trainer import TRAIN_STATE_FORMAT
 from riav_ros.bag import BagError, BagReader
@@ -230,6 +231,7 @@ class FinetuneRequest:
     seed: int = 0
     color_augment: bool = True
     crawler_samples: bool = False
+    keep: str = "auto"
 
     @property
     def run_dir(self) -> Path:
@@ -281,7 +283,7 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None,
         val_fraction=request.val_fraction, lr=request.lr, iters=request.iters, val_iters=params.gru_iters,
         trainable=request.trainable, n_measurement_frames=params.n_measurement_frames,
         keyframe_config=keyframe_config, seed=request.seed, color_augment=request.color_augment,
-        crawler_samples=request.crawler_samples,
+        crawler_samples=request.crawler_samples, output_choice=request.keep,
         supervision="supervised" if request.topics.gt_depth else "self_supervised")
     result = prepare(sequences, config, overwrite=request.overwrite)
     trainer = result.trainer
@@ -316,7 +318,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="riav-finetune", description="Fine-tune a RIAV-MVS checkpoint on recorded "
                                  "bags: supervised with a ground-truth depth topic, self-supervised without.")
     ap.add_argument("bags", nargs="+", help="input bags (directories or .mcap files)")
-    ap.add_argument("-o", "--output", required=True, help="the fine-tuned checkpoint to write (best on validation)")
+    ap.add_argument("-o", "--output", required=True, help="the fine-tuned checkpoint to write (see --keep)")
     ap.add_argument("--checkpoint", default="", help="start from these weights (default: the packaged weights)")
     ap.add_argument("--gt-depth", help="ground-truth depth topic (32FC1 m or 16UC1 mm): supervised fine-tuning")
     ap.add_argument("--image", default=defaults.image, help=f"image topic (default {defaults.image})")
@@ -344,6 +346,9 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="parameters that learn: all, no_features (F-Net frozen), refinement (GRU and heads)")
     ap.add_argument("--crawler-samples", action="store_true", help="also train on the DVMVS training crawler's "
                     "triplets over the keyframes (needs n_measurement_frames 2)")
+    ap.add_argument("--keep", choices=OUTPUT_CHOICES, default="auto",
+                    help="what OUTPUT holds: best (lowest validation score), latest (the newest weights that "
+                    "validate no worse than the start), auto (best with --gt-depth, else latest; default)")
     ap.add_argument("--work-dir", help="run state for resuming (default: OUTPUT with suffix .run)")
     ap.add_argument("--gt-tolerance", type=float, default=1e-3,
                     help="largest stamp difference between an image and its ground truth, s (default 0.001)")
@@ -387,7 +392,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             pose_frames=tuple(args.pose_frames) if args.pose_frames else None), params=params,
         steps=args.steps, minutes=args.minutes, val_fraction=args.val_fraction, lr=args.lr, iters=args.iters,
         trainable=args.trainable, work_dir=args.work_dir, overwrite=args.overwrite,
-        gt_tolerance_s=args.gt_tolerance, seed=args.seed, crawler_samples=args.crawler_samples)
+        gt_tolerance_s=args.gt_tolerance, seed=args.seed, crawler_samples=args.crawler_samples, keep=args.keep)
     # SIGINT/SIGTERM: while bags are read, KeyboardInterrupt; while training, stop after the current step and
     # save (riav_core.train.stopping, shared with riav-train).
     stop = StopRequest()
@@ -407,7 +412,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return INTERRUPTED_EXIT_CODE
     best = result.best or {}
-    print(f"riav-finetune: {trainer.step} steps; best validation at step {best.get('step')}: photometric "
+    print(f"riav-finetune: {trainer.step} steps; output = validation at step {best.get('step')} "
+          f"({trainer.output_choice}): photometric "
           f"{best.get('photometric', math.nan):.4f}"
           + (f", abs-rel {best['abs_rel']:.4f}, delta<1.25 {best['a1']:.4f}" if best.get("scored") else "")
           + f"; wrote {request.output}")

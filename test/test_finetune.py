@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import riav_core
 from riav_core import keyframes
 from riav_core.data import synthetic
 from riav_core.train.finetune import (FinetuneConfig, FinetuneDataset, PosedSequence, build_samples,
-                                      choose_supervision, prepare, split_tail)
+                                      choose_supervision, prepare, replaces_output, split_tail)
 
 SEED = 10**6 + 5000  # held out: never a training seed
 
@@ -78,7 +79,7 @@ def test_output_of_another_run_is_not_replaced(sequence, tmp_path):
 
 @pytest.mark.slow
 def test_a_destructive_step_leaves_the_output_at_the_start_weights(sequence, tmp_path, single_torch_thread):
-    """The output is the best validation so far: one step at lr 1e-2 wrecks the weights and is not kept."""
+    """The output never validates worse than the start: one step at lr 1e-2 wrecks the weights and is not kept."""
     config = FinetuneConfig(out_dir=str(tmp_path / "run"), output=str(tmp_path / "out.pt"), steps=1, lr=1e-2,
                             iters=1, val_iters=1, val_fraction=0.3, val_max_samples=2, checkpoint_every=1,
                             supervision="self_supervised", color_augment=False, trainable="no_features")
@@ -94,6 +95,35 @@ def test_a_destructive_step_leaves_the_output_at_the_start_weights(sequence, tmp
     assert changed and not any(k.startswith("depth.feature_extractor.") for k in changed)   # F-Net frozen
     for key in changed:
         assert torch.allclose(kept[key], start[key].half().float(), atol=1e-3)             # the start's (fp16)
+
+
+def test_the_output_holds_the_best_or_the_latest_weights_never_worse_than_the_start():
+    # Validation scores (lower is better) of the start, then of three later checkpoints.
+    scores = [0.100, 0.090, 0.095, 0.120]
+    for choice, expected_kept in (("best", [0.100, 0.090, 0.090, 0.090]), ("latest", [0.100, 0.090, 0.095, 0.095])):
+        kept, start, history = None, None, []
+        for score in scores:
+            if replaces_output(choice, score, kept, start):
+                kept = score
+            start = scores[0] if start is None else start
+            history.append(kept)
+        assert history == expected_kept, choice
+    assert not replaces_output("latest", math.nan, 0.09, 0.10) and not replaces_output("best", math.inf, 0.09, 0.1)
+    assert replaces_output("latest", 0.10, 0.09, 0.10)               # equal to the start still counts as no worse
+    with pytest.raises(ValueError, match="output_choice"):
+        FinetuneConfig(output_choice="newest")
+
+
+def test_auto_keeps_the_best_depth_and_the_latest_photometric(sequence, tmp_path):
+    common = dict(out_dir=str(tmp_path / "run"), output=str(tmp_path / "out.pt"), steps=1, val_fraction=0.3)
+    supervised = prepare([sequence], FinetuneConfig(**common, supervision="supervised"))
+    assert (supervised.trainer.criterion, supervised.trainer.output_choice) == ("abs_rel", "best")
+    bare = dataclasses.replace(sequence, depth=None)
+    photometric = prepare([bare], FinetuneConfig(**common, supervision="self_supervised"), overwrite=True)
+    assert (photometric.trainer.criterion, photometric.trainer.output_choice) == ("photometric", "latest")
+    chosen = prepare([sequence], FinetuneConfig(**common, supervision="supervised", output_choice="latest"),
+                     overwrite=True)
+    assert chosen.trainer.output_choice == "latest"
 
 
 def test_crawler_triplets_are_added_before_the_tail_only(sequence):

@@ -12,7 +12,9 @@ pipeline's jobs). With depth on every training reference the authors' supervised
 
 The held-out tail of every sequence (the last `val_fraction` of its keyframe predictions) validates: mean
 minimum reprojection error, plus abs-rel/δ when it has ground truth. The start checkpoint is validated first,
-and `output` always holds the best-validating weights so far (the start's, if training never beat them).
+and `output` holds validated weights that never score worse than the start's (`output_choice`): with ground
+truth the best abs-rel so far; without, the newest weights whose photometric error is no worse than the
+start's, because the photometric error flattens long before depth stops improving.
 Everything else is riav-train's Trainer: resumable from out_dir/last.pt, SIGTERM-safe, log.csv.
 """
 from __future__ import annotations
@@ -39,6 +41,10 @@ from .self_supervised import SelfSupervisedConfig, self_supervised_loss, validat
 from .trainer import TrainConfig, Trainer
 
 SUPERVISION = ("auto", "supervised", "self_supervised")
+#: What `output` holds: "best" = the lowest validation score so far; "latest" = the newest validated weights
+#: that score no worse than the start; "auto" = best when depth is validated (abs-rel), latest when only the
+#: photometric error is.
+OUTPUT_CHOICES = ("auto", "best", "latest")
 TRAINABLE = ("all", "no_features", "refinement")
 #: Modules trained by each `trainable` choice (prefixes of parameter names; "all" trains everything).
 _TRAINED_PREFIXES = {"refinement": ("depth.update_block.", "depth.prob_net.", "depth.context_zqr_convs.")}
@@ -96,7 +102,7 @@ class FinetuneConfig(TrainConfig):
     preview_every: int = 0
     #: The pose net's input is warped with the model's own depth, as at run time (real ground truth has holes).
     gt_pose_input_prob: float = 0.0
-    output: str = "finetuned.pt"          #: the best-validating checkpoint (project format, load_model reads it)
+    output: str = "finetuned.pt"          #: the kept checkpoint (output_choice; project format, load_model reads it)
     #: "auto": supervised when every training reference has ground truth, else self-supervised.
     supervision: str = "auto"
     val_fraction: float = 0.2              #: held-out tail of each sequence's keyframe predictions
@@ -108,11 +114,14 @@ class FinetuneConfig(TrainConfig):
     #: Which parameters learn: "all", "no_features" (F-Net frozen), "refinement" (GRU and heads only).
     trainable: str = "all"
     smoothness_weight: float = 1e-3        #: self-supervised edge-aware smoothness weight
+    output_choice: str = "auto"            #: which validated weights `output` holds (OUTPUT_CHOICES)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.supervision not in SUPERVISION:
             raise ValueError(f"supervision must be one of {SUPERVISION}, got {self.supervision!r}")
+        if self.output_choice not in OUTPUT_CHOICES:
+            raise ValueError(f"output_choice must be one of {OUTPUT_CHOICES}, got {self.output_choice!r}")
         if self.trainable not in TRAINABLE:
             raise ValueError(f"trainable must be one of {TRAINABLE}, got {self.trainable!r}")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -212,6 +221,20 @@ class FinetuneDataset(Dataset):
 
 # ------------------------------------------------------------------------------------------ trainer
 
+def replaces_output(choice: str, score: float, kept: float | None, start: float | None) -> bool:
+    """Whether weights validating at `score` (lower is better) replace those in the output, which validated
+    at `kept`; `start` is the start checkpoint's score. None: nothing validated yet (the start writes first)."""
+    if kept is None or start is None:
+        return True
+    if not math.isfinite(score):
+        return False
+    if choice == "best":
+        return score < kept
+    if choice == "latest":
+        return score <= start
+    raise ValueError(f"choice must be 'best' or 'latest', got {choice!r}")
+
+
 class FinetuneTrainer(Trainer):
     """Trainer with the self-supervised objective, frozen parts, and validation that keeps the best weights."""
 
@@ -226,6 +249,8 @@ class FinetuneTrainer(Trainer):
         self._freeze()
         self.criterion = "abs_rel" if any(
             has_ground_truth(val_set.sequences[s], ref) for s, ref, *_ in val_set.rows) else "photometric"
+        self.output_choice = config.output_choice if config.output_choice != "auto" else (
+            "best" if self.criterion == "abs_rel" else "latest")
 
     # -- which parameters learn ----------------------------------------------------------------------
     def _is_trained(self, name: str) -> bool:
@@ -297,17 +322,19 @@ class FinetuneTrainer(Trainer):
                 "scored": len(accumulator)}
 
     def validate_and_keep_best(self) -> dict[str, float]:
+        """Validate, and write the weights to the output when `output_choice` says they replace what it holds;
+        `best` is always the validation of the weights in the output."""
         row = self.validate()
         self.validations.append(row)
-        score = row[self.criterion]
-        improved = math.isfinite(score) and not score >= self.best[self.criterion] if self.best else True
-        if improved or not len(self.val_set):  # nothing held out: the output follows the latest weights
-            self.best = row
+        kept = self.best[self.criterion] if self.best else None
+        start = self.validations[0][self.criterion] if self.best else None
+        if replaces_output(self.output_choice, row[self.criterion], kept, start) or not len(self.val_set):
+            self.best = row  # nothing held out: the output follows the latest weights
             self._write_best()
         if self.rank == 0:
             print(f"riav-finetune: validation at step {self.step}: photometric {row['photometric']:.4f}"
                   + (f", abs-rel {row['abs_rel']:.4f}, delta<1.25 {row['a1']:.4f}" if row["scored"] else "")
-                  + f" (best: step {self.best['step']})", flush=True)
+                  + f" (output: step {self.best['step']}, {self.output_choice})", flush=True)
         return row
 
     def _write_best(self) -> None:
