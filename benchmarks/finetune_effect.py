@@ -51,6 +51,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=2e-5)
     p.add_argument("--lr-milestones", default="", help="comma-separated fractions of --steps where the learning "
                    "rate halves (default: constant)")
+    p.add_argument("--keep", default="auto", choices=("auto", "best", "latest"),
+                   help="which validated weights each run's best.pt holds (riav-finetune --keep)")
     p.add_argument("--train-iters", type=int, default=4)
     p.add_argument("--eval-iters", type=int, default=12, help="GRU iterations at evaluation (the node's default)")
     p.add_argument("--trainable", default="all")
@@ -108,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     if milestones and not args.steps:
         raise SystemExit("--lr-milestones are fractions of --steps: give --steps")
     base = FinetuneConfig(height=height, width=width, val_fraction=args.val_fraction, lr=args.lr,
-                          lr_milestones=milestones,
+                          lr_milestones=milestones, output_choice=args.keep,
                           iters=args.train_iters, val_iters=args.train_iters, trainable=args.trainable,
                           steps=args.steps or 10**9, max_minutes=args.minutes if not args.steps else 0.0, num_threads=args.threads, log_every=10)
     train_rows, val_rows = build_samples(sequences, base)
