@@ -165,6 +165,10 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("replay_outputs_logged_at_zero", "replay", "riav_ros/replay.py",
            "self.writer.write(topic, msg, self.log_time_ns)", "self.writer.write(topic, msg, 0)",
            ("test/test_replay.py", "-k", "stamped_like")),
+    # -- fine-tuning ---------------------------------------------------------------------------------------
+    Mutant("finetune_latest_ignores_the_start", "fine-tuning", "riav_core/train/finetune.py",
+           "        return score <= start\n", "        return True\n",
+           ("test/test_finetune.py", "-k", "best_or_the_latest or destructive_step")),
 )
 
 
