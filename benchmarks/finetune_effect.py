@@ -28,7 +28,8 @@ from riav_core import load_model  # noqa: E402
 from riav_core.data import realism, synthetic  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.metrics import MetricsConfig  # noqa: E402
-from riav_core.train.finetune import FinetuneConfig, PosedSequence, build_samples, prepare  # noqa: E402
+from riav_core.train.finetune import (OUTPUT_CHOICES, FinetuneConfig, PosedSequence, build_samples,  # noqa: E402
+                                      prepare)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from stamp import measurement_stamp  # noqa: E402
@@ -51,7 +52,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=2e-5)
     p.add_argument("--lr-milestones", default="", help="comma-separated fractions of --steps where the learning "
                    "rate halves (default: constant)")
-    p.add_argument("--keep", default="auto", choices=("auto", "best", "latest"),
+    p.add_argument("--keep", default="auto", choices=OUTPUT_CHOICES,
                    help="which validated weights each run's best.pt holds (riav-finetune --keep)")
     p.add_argument("--train-iters", type=int, default=4)
     p.add_argument("--eval-iters", type=int, default=12, help="GRU iterations at evaluation (the node's default)")
@@ -112,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     base = FinetuneConfig(height=height, width=width, val_fraction=args.val_fraction, lr=args.lr,
                           lr_milestones=milestones, output_choice=args.keep,
                           iters=args.train_iters, val_iters=args.train_iters, trainable=args.trainable,
-                          steps=args.steps or 10**9, max_minutes=args.minutes if not args.steps else 0.0, num_threads=args.threads, log_every=10)
+                          steps=args.steps or 10**9, max_minutes=args.minutes if not args.steps else 0.0,
+                          num_threads=args.threads, log_every=10)
     train_rows, val_rows = build_samples(sequences, base)
     splits = {"held-out tail": eval_samples(sequences, val_rows),
               "training part": eval_samples(sequences, train_rows)}

@@ -38,7 +38,8 @@ import yaml
 
 from riav_core.checkpoint import CheckpointError, load_model
 from riav_core.keyframes import KeyframeConfig
-from riav_core.train.finetune import OUTPUT_CHOICES, TRAINABLE, FinetuneConfig, FinetuneResult, PosedSequence, prepare
+from riav_core.train.finetune import (OUTPUT_CHOICES, TRAINABLE, FinetuneConfig, FinetuneResult, PosedSequence,
+                                      prepare)
 from riav_core.train.stopping import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_core.train.trainer import TRAIN_STATE_FORMAT
 from riav_ros.bag import BagError, BagReader

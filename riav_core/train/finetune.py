@@ -328,8 +328,9 @@ class FinetuneTrainer(Trainer):
         self.validations.append(row)
         kept = self.best[self.criterion] if self.best else None
         start = self.validations[0][self.criterion] if self.best else None
+        # With nothing held out the output follows the latest weights.
         if replaces_output(self.output_choice, row[self.criterion], kept, start) or not len(self.val_set):
-            self.best = row  # nothing held out: the output follows the latest weights
+            self.best = row
             self._write_best()
         if self.rank == 0:
             print(f"riav-finetune: validation at step {self.step}: photometric {row['photometric']:.4f}"
