@@ -58,7 +58,10 @@ def node_entry_point(argv: list[str] | None = None) -> int:
         from riav_ros.node import main
 
         return main(argv, stop=stop)  # handles every signal from its first statement on
-    except KeyboardInterrupt:  # during the imports, or before main's first statement
+    except (KeyboardInterrupt, ImportError) as err:  # during the imports, or before main's first statement
+        # A C extension whose initialisation the signal interrupted reports it as an ImportError.
+        if isinstance(err, ImportError) and stop.received is None:
+            raise
         stop.disarm()
         print(f"riav-depth-node: interrupted during start-up ({stop.name}); exiting", file=sys.stderr)
         return INTERRUPTED_EXIT_CODE
