@@ -151,14 +151,15 @@ def single_torch_thread():
     torch.set_num_threads(previous)
 
 
-def stop_process_group(proc, grace_s: float = 5.0) -> None:
-    """SIGINT a test's subprocess, then SIGKILL its whole group if it does not exit within `grace_s`."""
+def stop_process_group(proc, grace_s: float = 5.0, sig: int | None = None) -> None:
+    """Signal a test's subprocess (SIGINT by default), then SIGKILL its whole group if it does not exit within
+    `grace_s`."""
     import signal
     import subprocess
 
     if proc.poll() is not None:
         return
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGINT if sig is None else sig)
     try:
         proc.wait(grace_s)
     except subprocess.TimeoutExpired:

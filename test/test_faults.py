@@ -8,10 +8,7 @@ raised inside the worker or the executor.
 from __future__ import annotations
 
 import itertools
-import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -22,8 +19,8 @@ import rclpy.logging
 from riav_ros.params import NodeParams
 from riav_ros.pipeline import DepthPipeline
 
-REPO = Path(__file__).resolve().parents[1]
-CONSOLE_SCRIPT = Path(sys.executable).parent / "riav-depth-node"
+from node_process import NodeProcess
+
 _logger_names = (f"riav_faults_{n}" for n in itertools.count())  # a fresh rclpy logger (call-site table) per test
 
 
@@ -174,52 +171,10 @@ def test_executor_survives_a_preprocess_error_after_a_warning(tiny_checkpoint, t
 NAMESPACE = "/riav_faults"
 
 
-class NodeProcess:
-    """riav-depth-node (tiny checkpoint, 96x64, 2 GRU iterations) in its own process group; output read by a thread."""
-
-    def __init__(self, checkpoint: Path, name: str, *extra: str) -> None:
-        cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
-               "-p", f"checkpoint:={checkpoint}", "-p", "inference_width:=96", "-p", "inference_height:=64",
-               "-p", "gru_iters:=2", "-p", "n_measurement_frames:=1", "-p", "diagnostics_period:=0.05",
-               "-r", f"__ns:={NAMESPACE}", "-r", f"__node:={name}", *extra]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     start_new_session=True, env=os.environ.copy(), cwd=REPO)
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-
-    @property
-    def output(self) -> str:
-        return "\n".join(self.lines[-80:])
-
-    def wait_for(self, predicate, timeout: float = 90.0) -> bool:
-        deadline = time.monotonic() + timeout
-        while not predicate() and self.proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.01)
-        return bool(predicate())
-
-    def handles_sigterm(self) -> bool:
-        """True once the process has installed a SIGTERM handler (SigCgt in /proc/<pid>/status)."""
-        try:
-            status = Path(f"/proc/{self.proc.pid}/status").read_text()
-        except OSError:
-            return False
-        caught = int(next(line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:")), 16)
-        return bool(caught & (1 << (signal.SIGTERM - 1)))
-
-    def signal_and_wait(self, sig: int, timeout: float = 30.0) -> int:
-        self.proc.send_signal(sig)
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)  # only this test's process group
-            self.proc.wait(5)
-        self._reader.join(5)
-        return self.proc.returncode
+def _node(checkpoint: Path, name: str, *extra: str) -> NodeProcess:
+    """A node in the stream's namespace, publishing diagnostics every 0.05 s (more timers to interrupt)."""
+    return NodeProcess(checkpoint, "-p", "diagnostics_period:=0.05", "-r", f"__node:={name}", *extra,
+                       namespace=NAMESPACE)
 
 
 class PosedStream:
@@ -280,13 +235,13 @@ def _stop_cycles(checkpoint: Path, lane: int, cycles: range, failures: list[str]
     """Start a node, let it run a moment that differs per cycle (0 to 0.8 s), stop it; record bad exits."""
     for cycle in cycles:
         sig = (signal.SIGINT, signal.SIGTERM)[cycle % 2]
-        node = NodeProcess(checkpoint, f"lane{lane}_cycle{cycle}")
+        node = _node(checkpoint, f"lane{lane}_cycle{cycle}")
         if not node.wait_for(lambda: _ready(node)):
             failures.append(f"cycle {cycle}: never ready\n{node.output}")
-            node.signal_and_wait(signal.SIGKILL)
+            node.stop(signal.SIGKILL)
             continue
         time.sleep(0.2 * (cycle // 2 % 5))
-        code = node.signal_and_wait(sig)
+        code = node.stop(sig, timeout=30.0)
         if code != 0 or "Traceback" in node.output or "clean exit" not in node.output:
             failures.append(f"cycle {cycle}, {signal.Signals(sig).name}: exit {code}\n{node.output}")
 
@@ -317,7 +272,7 @@ def test_a_signal_during_start_up_exits_0_or_130_with_a_message(tiny_checkpoint)
     outcomes = []
     for run, fraction in enumerate((None, 0.1, 0.3, 0.5, 0.7, 0.9)):
         sig = (signal.SIGINT, signal.SIGTERM)[run % 2]
-        node = NodeProcess(tiny_checkpoint, "start_up")
+        node = _node(tiny_checkpoint, "start_up")
         assert node.wait_for(node.handles_sigterm, 30.0), node.output
         handlers_installed = time.monotonic()
         if fraction is None:
@@ -325,7 +280,7 @@ def test_a_signal_during_start_up_exits_0_or_130_with_a_message(tiny_checkpoint)
             start_up_s = time.monotonic() - handlers_installed
         else:
             time.sleep(fraction * start_up_s)
-        code = node.signal_and_wait(sig)
+        code = node.stop(sig, timeout=30.0)
         expected_text = "clean exit" if code == 0 else "interrupted during start-up"
         assert code in (0, 130) and expected_text in node.output and "Traceback" not in node.output, \
             f"{signal.Signals(sig).name} after {fraction} of {start_up_s:.1f} s: exit {code}\n{node.output}"
@@ -338,12 +293,12 @@ def test_a_signal_during_start_up_exits_0_or_130_with_a_message(tiny_checkpoint)
 @pytest.mark.timeout(180)
 def test_sigint_during_a_long_prediction_exits_0_promptly(tiny_checkpoint, posed_stream):
     """640x480 and 64 GRU iterations: each prediction takes many seconds, so the signal lands inside one."""
-    node = NodeProcess(tiny_checkpoint, "long_prediction", "-p", "inference_width:=640",
-                       "-p", "inference_height:=480", "-p", "gru_iters:=64")
+    node = _node(tiny_checkpoint, "long_prediction", "-p", "inference_width:=640",
+                 "-p", "inference_height:=480", "-p", "gru_iters:=64")
     assert node.wait_for(lambda: _ready(node)), node.output
     time.sleep(3.0)  # the stream has reached the node and the worker is inside the first prediction
     signalled = time.monotonic()
-    code = node.signal_and_wait(signal.SIGINT, timeout=60.0)
+    code = node.stop(signal.SIGINT, timeout=60.0)
     assert code == 0 and "clean exit" in node.output and "terminate" not in node.output, \
         f"exit {code} after {time.monotonic() - signalled:.1f} s\n{node.output}"
     assert "a prediction was still running" in node.output, node.output

@@ -7,11 +7,7 @@ iterations and 1 measurement frame, the smallest settings that still exercise ev
 from __future__ import annotations
 
 import itertools
-import os
 import signal
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
@@ -32,51 +28,20 @@ from riav_ros import conversions as cv
 from riav_ros.params import OUTPUT_TOPICS
 
 from conftest import unique_namespace
+from node_process import NodeProcess
 
 pytestmark = pytest.mark.ros
 
-REPO = Path(__file__).resolve().parents[1]
-CONSOLE_SCRIPT = Path(sys.executable).parent / "riav-depth-node"
 NAMESPACE = unique_namespace("riav_test")  # the module's shared node; no other run sharing the domain uses it
 NODE = "depth_under_test"
 _stream_bases = itertools.count(1000.0, 100.0)  # every test jumps the clock: the node starts it afresh
 
 
-class NodeProcess:
-    """The console script in its own process group; output is collected by a thread so the pipe never fills."""
-
-    def __init__(self, checkpoint: Path, *extra: str, namespace: str = NAMESPACE,
-                 env: dict[str, str] | None = None) -> None:
-        self.namespace = namespace
-        cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
-               "-p", f"checkpoint:={checkpoint}", "-p", "inference_width:=96", "-p", "inference_height:=64",
-               "-p", "gru_iters:=2", "-p", "n_measurement_frames:=1", "-p", "diagnostics_period:=0.2",
-               "-p", "stale_input_timeout:=1.0",
-               "-r", f"__ns:={namespace}", "-r", f"__node:={NODE}", "-r", "image:=camera/image_raw", *extra]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     start_new_session=True, env=env or os.environ.copy(), cwd=REPO)
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-
-    @property
-    def output(self) -> str:
-        return "\n".join(self.lines[-60:])
-
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)  # only this test's process group
-                self.proc.wait(5)
-        self._reader.join(5)
-        return self.proc.returncode
+def dds_node(checkpoint: Path, *extra: str, namespace: str = NAMESPACE,
+             env: dict[str, str] | None = None) -> NodeProcess:
+    """The node under test: diagnostics every 0.2 s, inputs stale after 1 s, the image on camera/image_raw."""
+    return NodeProcess(checkpoint, "-p", "diagnostics_period:=0.2", "-p", "stale_input_timeout:=1.0",
+                       "-r", f"__node:={NODE}", "-r", "image:=camera/image_raw", *extra, namespace=namespace, env=env)
 
 
 class Tester:
@@ -184,7 +149,7 @@ class Tester:
 
 @pytest.fixture(scope="module")
 def node_process(tiny_checkpoint):
-    proc = NodeProcess(tiny_checkpoint)
+    proc = dds_node(tiny_checkpoint)
     yield proc
     proc.stop()
 
@@ -217,7 +182,7 @@ def tester(make_tester):
 def fresh_node(tiny_checkpoint, make_tester):
     """A node process of the test's own, in a namespace of its own, and a tester bound to it."""
     namespace = unique_namespace("riav_fresh")
-    proc = NodeProcess(tiny_checkpoint, namespace=namespace)
+    proc = dds_node(tiny_checkpoint, namespace=namespace)
     try:
         yield proc, make_tester(namespace)
     finally:
@@ -315,7 +280,7 @@ def test_sigint_exits_with_code_0(fresh_node):
     (("-p", "checkpoint:=/nonexistent/model.pt"), "checkpoint not found"),
 ])
 def test_invalid_start_up_parameters_exit_2_with_a_reason(tiny_checkpoint, args, message):
-    proc = NodeProcess(tiny_checkpoint, *args, namespace=unique_namespace("riav_bad_start"))
+    proc = dds_node(tiny_checkpoint, *args, namespace=unique_namespace("riav_bad_start"))
     try:
         code = proc.proc.wait(45)
     finally:

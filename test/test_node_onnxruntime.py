@@ -13,7 +13,7 @@ from rclpy.context import Context
 
 from riav_ros import conversions as cv
 from conftest import unique_namespace
-from test_node_dds import NodeProcess, Tester
+from test_node_dds import Tester, dds_node
 
 pytest.importorskip("onnxruntime")
 pytestmark = pytest.mark.ros
@@ -39,8 +39,8 @@ def test_onnxruntime_backend_exports_on_first_use_and_follows_gru_iters(tiny_che
                                                                          tmp_path):
     stream = synthetic_stream(t0=next(_stream_bases))
     env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path)}
-    proc = NodeProcess(tiny_checkpoint, "-p", "backend:=onnxruntime", "-p", "onnx_providers:=CPUExecutionProvider",
-                       namespace=NAMESPACE, env=env)
+    proc = dds_node(tiny_checkpoint, "-p", "backend:=onnxruntime", "-p", "onnx_providers:=CPUExecutionProvider",
+                    namespace=NAMESPACE, env=env)
     cache = tmp_path / "riav_ros" / "onnx"
     try:
         tester.wait_connected(proc)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 
 import cv2
 import numpy as np
@@ -15,9 +14,8 @@ from sensor_msgs.msg import CompressedImage
 
 from riav_ros import conversions as cv
 
-from test_node_dds import NAMESPACE, NodeProcess, make_tester, stream, tester  # noqa: F401 - fixtures
-
-CONSOLE_SCRIPT = os.path.join(os.path.dirname(sys.executable), "riav-depth-node")
+from node_process import CONSOLE_SCRIPT
+from test_node_dds import NAMESPACE, dds_node, make_tester, stream, tester  # noqa: F401 - fixtures
 
 
 def _compressed(image) -> CompressedImage:
@@ -33,10 +31,10 @@ def _compressed(image) -> CompressedImage:
 @pytest.mark.timeout(240)
 def test_compressed_rectified_stream_over_dds(tiny_checkpoint, tester, stream):  # noqa: F811
     image = f"{NAMESPACE}/camera/image_raw/compressed"
-    proc = NodeProcess(tiny_checkpoint, "-p", "image_transport:=compressed", "-p", "input_rectified:=true",
-                       "-p", "torch_threads:=1",
-                       "-p", f"qos_overrides.{image}.subscription.reliability:=reliable",
-                       "-p", f"qos_overrides.{NAMESPACE}/depth/image.publisher.durability:=transient_local")
+    proc = dds_node(tiny_checkpoint, "-p", "image_transport:=compressed", "-p", "input_rectified:=true",
+                    "-p", "torch_threads:=1",
+                    "-p", f"qos_overrides.{image}.subscription.reliability:=reliable",
+                    "-p", f"qos_overrides.{NAMESPACE}/depth/image.publisher.durability:=transient_local")
     try:
         tester.pub_image = tester.node.create_publisher(CompressedImage, image, 10)
         tester.wait_connected(proc)

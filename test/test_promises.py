@@ -10,7 +10,6 @@ import json
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -26,10 +25,10 @@ from riav_ros.pipeline import DepthPipeline
 from riav_ros.replay import main as replay_main, make_params, replay
 
 from conftest import stop_process_group, unique_namespace
+from node_process import TINY_NODE, NodeProcess
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-TINY = {"inference_width": 96, "inference_height": 64, "gru_iters": 2, "n_measurement_frames": 1}
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
@@ -43,7 +42,7 @@ def small_bag(tmp_path_factory) -> Path:
 
 
 def _tiny_args(checkpoint: Path) -> list[str]:
-    return ["-p", f"checkpoint:={checkpoint}", *[a for k, v in TINY.items() for a in ("-p", f"{k}:={v}")], "-q"]
+    return ["-p", f"checkpoint:={checkpoint}", *[a for k, v in TINY_NODE.items() for a in ("-p", f"{k}:={v}")], "-q"]
 
 
 @pytest.mark.parametrize("args, message", [
@@ -129,7 +128,7 @@ def test_any_other_error_still_finishes_the_output_and_the_metrics(small_bag, tm
 
     monkeypatch.setattr(DepthPipeline, "on_pose", failing_on_pose)
     with pytest.raises(RuntimeError, match="disk on fire"):
-        replay(small_bag, out, topics=DEMO_TOPICS, params=make_params(overrides=TINY), model=tiny_model,
+        replay(small_bag, out, topics=DEMO_TOPICS, params=make_params(overrides=TINY_NODE), model=tiny_model,
                on_output=lambda key, msg: seen.append(key))
     with AnyReader([out]) as reader:  # an independent reader opens the finished file
         counts: dict[str, int] = {}
@@ -182,7 +181,7 @@ class Feeder:
             return model(images, intrinsics, cam_to_world, **kwargs)
 
         record.variant, record.has_confidence, record.config = model.variant, model.has_confidence, model.config
-        self.pipeline = DepthPipeline(NodeParams.from_dict({**TINY, **params}),
+        self.pipeline = DepthPipeline(NodeParams.from_dict({**TINY_NODE, **params}),
                                       sink or (lambda k, m: self.outputs.append((k, m))), model=record)
 
     def feed(self, indices, info=None) -> None:
@@ -325,7 +324,7 @@ def _in_process_node(ctx, model, namespace: str, **overrides):
 
     from riav_ros.node import DepthNode
 
-    values = {**TINY, "diagnostics_period": 0.2, **overrides}
+    values = {**TINY_NODE, "diagnostics_period": 0.2, **overrides}
     return DepthNode(model=model, context=ctx, namespace=namespace,
                      parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
 
@@ -408,29 +407,6 @@ def test_outputs_are_computed_only_for_subscribed_topics(ros_context, tiny_model
         node.destroy_node()
 
 
-class _NodeProcess:
-    """riav-depth-node in its own process group; output collected by a thread so the pipe never fills."""
-
-    def __init__(self, checkpoint: Path, namespace: str, *extra: str) -> None:
-        cmd = [str(BIN / "riav-depth-node"), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
-               "-p", f"checkpoint:={checkpoint}", *[a for k, v in TINY.items() for a in ("-p", f"{k}:={v}")],
-               "-r", f"__ns:={namespace}", *extra]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     start_new_session=True, cwd=REPO)
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True)
-        self._reader.start()
-
-    @property
-    def output(self) -> str:
-        return "".join(self.lines[-60:])
-
-    def stop(self) -> int:
-        stop_process_group(self.proc, 20)
-        self._reader.join(5)
-        return self.proc.returncode
-
-
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.timeout(180)
@@ -442,7 +418,7 @@ def test_live_node_with_odometry_poses_publishes_depth(ros_context, tiny_checkpo
     from sensor_msgs.msg import CameraInfo, Image
 
     ns = unique_namespace("odom")
-    node = _NodeProcess(tiny_checkpoint, ns, "-p", "pose_msg_type:=Odometry")
+    node = NodeProcess(tiny_checkpoint, "-p", "pose_msg_type:=Odometry", namespace=ns)
     tester = rclpy.create_node("odom_tester", context=ros_context)
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(tester)
@@ -487,7 +463,7 @@ def test_live_node_with_odometry_poses_publishes_depth(ros_context, tiny_checkpo
 def test_corrupt_checkpoint_at_start_up_exits_2_with_a_reason(tiny_checkpoint, tmp_path):
     corrupt = tmp_path / "truncated.pt"
     corrupt.write_bytes(tiny_checkpoint.read_bytes()[:4096])
-    node = _NodeProcess(corrupt, unique_namespace("corrupt"))
+    node = NodeProcess(corrupt, namespace=unique_namespace("corrupt"))
     try:
         code = node.proc.wait(60)
     finally:
