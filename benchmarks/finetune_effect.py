@@ -54,6 +54,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "rate halves (default: constant)")
     p.add_argument("--keep", default="auto", choices=OUTPUT_CHOICES,
                    help="which validated weights each run's best.pt holds (riav-finetune --keep)")
+    p.add_argument("--average-start", type=float, default=None,
+                   help="also score the weight average (SWA) of the checkpoints from this fraction of --steps on")
     p.add_argument("--train-iters", type=int, default=4)
     p.add_argument("--eval-iters", type=int, default=12, help="GRU iterations at evaluation (the node's default)")
     p.add_argument("--trainable", default="all")
@@ -111,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     if milestones and not args.steps:
         raise SystemExit("--lr-milestones are fractions of --steps: give --steps")
     base = FinetuneConfig(height=height, width=width, val_fraction=args.val_fraction, lr=args.lr,
-                          lr_milestones=milestones, output_choice=args.keep,
+                          lr_milestones=milestones, output_choice=args.keep, average_start=args.average_start,
                           iters=args.train_iters, val_iters=args.train_iters, trainable=args.trainable,
                           steps=args.steps or 10**9, max_minutes=args.minutes if not args.steps else 0.0,
                           num_threads=args.threads, log_every=10)
@@ -141,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{mode}: {result.trainer.step} steps in {time.monotonic() - tick:.0f} s, best {result.best}",
               flush=True)
         methods[f"{mode} fine-tuned{args.tag}"] = bm.model_method(load_model(run_dir / "best.pt"), args.eval_iters)
+        if args.average_start is not None:
+            methods[f"{mode} weight average{args.tag}"] = bm.model_method(
+                load_model(run_dir / "model_averaged.pt"), args.eval_iters)
     table = {split: {name: score(method, samples) for name, method in methods.items()}
              for split, samples in splits.items()}
     stamp = measurement_stamp(args.threads)

@@ -3,7 +3,7 @@
     riav-finetune BAG [BAG ...] -o OUT.pt [--checkpoint START] [--gt-depth T] [--image T] [--camera-info T]
                   [--pose T] [--params-file F] [-p name:=value ...] [--steps N | --minutes M] [--size WxH]
                   [--threads N] [--device D] [--val-fraction F] [--lr LR] [--iters N] [--trainable WHICH]
-                  [--crawler-samples] [--keep auto|best|latest] [--work-dir DIR] [--overwrite] [--quiet]
+                  [--crawler-samples] [--keep auto|best|latest|average] [--work-dir DIR] [--overwrite] [--quiet]
 
 Every bag goes through the live node's own DepthPipeline (sync, undistortion, resizing to --size, DVMVS
 keyframe buffer; node parameters from --params-file / -p, as riav-replay), and each keyframe job the node
@@ -349,7 +349,9 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     "triplets over the keyframes (needs n_measurement_frames 2)")
     ap.add_argument("--keep", choices=OUTPUT_CHOICES, default="auto",
                     help="what OUTPUT holds: best (lowest validation score), latest (the newest weights that "
-                    "validate no worse than the start), auto (best with --gt-depth, else latest; default)")
+                    "validate no worse than the start), average (as latest, but from half-way through the run the "
+                    "mean of the weights validated since; needs --steps), auto (best with --gt-depth, else "
+                    "latest; default)")
     ap.add_argument("--work-dir", help="run state for resuming (default: OUTPUT with suffix .run)")
     ap.add_argument("--gt-tolerance", type=float, default=1e-3,
                     help="largest stamp difference between an image and its ground truth, s (default 0.001)")
@@ -361,6 +363,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         ap.error("give --steps N or --minutes M (or both)")
     if (args.steps is not None and args.steps < 1) or (args.minutes is not None and args.minutes <= 0):
         ap.error("--steps must be >= 1 and --minutes > 0")
+    if args.keep == "average" and args.steps is None:
+        ap.error("--keep average starts half-way through the run: give --steps")
     if not 0 <= args.val_fraction < 1:
         ap.error("--val-fraction must be in [0, 1)")
     if args.threads is not None and args.threads < 1:

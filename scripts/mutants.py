@@ -169,6 +169,9 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("finetune_latest_ignores_the_start", "fine-tuning", "riav_core/train/finetune.py",
            "        return score <= start\n", "        return True\n",
            ("test/test_finetune.py", "-k", "best_or_the_latest or destructive_step")),
+    Mutant("finetune_average_writes_the_last_weights", "fine-tuning", "riav_core/train/finetune.py",
+           "            self._write_best(weights)\n", "            self._write_best(self.model)\n",
+           ("test/test_finetune.py", "-k", "average_output")),
 )
 
 

@@ -100,7 +100,8 @@ def test_a_destructive_step_leaves_the_output_at_the_start_weights(sequence, tmp
 def test_the_output_holds_the_best_or_the_latest_weights_never_worse_than_the_start():
     # Validation scores (lower is better) of the start, then of three later checkpoints.
     scores = [0.100, 0.090, 0.095, 0.120]
-    for choice, expected_kept in (("best", [0.100, 0.090, 0.090, 0.090]), ("latest", [0.100, 0.090, 0.095, 0.095])):
+    for choice, expected_kept in (("best", [0.100, 0.090, 0.090, 0.090]), ("latest", [0.100, 0.090, 0.095, 0.095]),
+                                  ("average", [0.100, 0.090, 0.095, 0.095])):  # scores of the averages
         kept, start, history = None, None, []
         for score in scores:
             if replaces_output(choice, score, kept, start):
@@ -112,6 +113,49 @@ def test_the_output_holds_the_best_or_the_latest_weights_never_worse_than_the_st
     assert replaces_output("latest", 0.10, 0.09, 0.10)               # equal to the start still counts as no worse
     with pytest.raises(ValueError, match="output_choice"):
         FinetuneConfig(output_choice="newest")
+
+
+@pytest.mark.slow
+def test_average_output_is_the_mean_of_the_weights_validated_since_average_start(sequence, tmp_path,
+                                                                                single_torch_thread):
+    """--keep average: from step 2 of 4 on, each validation also scores the running mean of the weights of the
+    validations so far; the output holds the newest mean that scores no worse than the start."""
+    config = FinetuneConfig(out_dir=str(tmp_path / "run"), output=str(tmp_path / "out.pt"), steps=4, lr=1e-3,
+                            iters=1, val_iters=1, val_fraction=0.3, val_max_samples=2, checkpoint_every=1,
+                            supervision="self_supervised", color_augment=False, trainable="no_features",
+                            output_choice="average")
+    assert config.average_start == 0.5
+    result = prepare([dataclasses.replace(sequence, depth=None)], config)   # chosen by the photometric error
+    trainer = result.trainer
+    start = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    weights_at = {}
+    trainer.on_step = lambda row: weights_at.update({trainer.step: {k: v.detach().clone().float() for k, v in
+                                                                    trainer.model.state_dict().items()}})
+    trainer.run()
+    rows = trainer.validations
+    assert [r["step"] for r in rows] == [0, 1, 2, 3, 4]
+    assert ["average" in r for r in rows] == [False, False, True, True, True]
+    assert [r["average"]["averaged_checkpoints"] for r in rows[2:]] == [1, 2, 3]
+    # The rule, applied here to the recorded scores: before step 2 as "latest", then the averages.
+    candidates = [rows[0], rows[1]] + [r["average"] for r in rows[2:]]
+    kept_step = max(c["step"] for c in candidates if c["photometric"] <= rows[0]["photometric"])
+    assert result.best["step"] == kept_step
+    kept = riav_core.load_model(tmp_path / "out.pt").state_dict()
+    if kept_step >= 2:
+        expected = {k: torch.stack([weights_at[s][k] for s in range(2, kept_step + 1)]).mean(0) for k in start}
+    else:
+        expected = {k: (start if kept_step == 0 else weights_at[1])[k].float() for k in start}
+    for key, value in expected.items():
+        if value.is_floating_point():
+            assert torch.allclose(kept[key].float(), value, atol=1e-5, rtol=1e-3), key  # float16 file
+    averaged_file = riav_core.load_model(tmp_path / "run" / "model_averaged.pt").state_dict()
+    mean_all = {k: torch.stack([weights_at[s][k] for s in (2, 3, 4)]).mean(0) for k in start}
+    floats = [k for k in start if start[k].is_floating_point()]
+    assert all(torch.allclose(averaged_file[k].float(), mean_all[k], atol=1e-5, rtol=1e-3) for k in floats)
+    # The mean is told apart from the last weights at this tolerance (so the checks above can fail).
+    assert not all(torch.allclose(weights_at[4][k], mean_all[k], atol=1e-5, rtol=1e-3) for k in floats)
+    with pytest.raises(ValueError, match="step budget"):
+        FinetuneConfig(output_choice="average", steps=10**9, max_minutes=5.0)
 
 
 def test_auto_keeps_the_best_depth_and_the_latest_photometric(sequence, tmp_path):

@@ -14,11 +14,14 @@ The held-out tail of every sequence (the last `val_fraction` of its keyframe pre
 minimum reprojection error, plus abs-rel/δ when it has ground truth. The start checkpoint is validated first,
 and `output` holds validated weights that never score worse than the start's (`output_choice`): with ground
 truth the best abs-rel so far; without, the newest weights whose photometric error is no worse than the
-start's, because the photometric error flattens long before depth stops improving.
+start's, because the photometric error flattens long before depth stops improving; or, on request, the weight
+average (SWA) of the validated weights from half-way through the run on, which smooths out the step-to-step
+wander of a constant learning rate.
 Everything else is riav-train's Trainer: resumable from out_dir/last.pt, SIGTERM-safe, log.csv.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -42,9 +45,12 @@ from .trainer import TrainConfig, Trainer
 
 SUPERVISION = ("auto", "supervised", "self_supervised")
 #: What `output` holds: "best" = the lowest validation score so far; "latest" = the newest validated weights
-#: that score no worse than the start; "auto" = best when depth is validated (abs-rel), latest when only the
-#: photometric error is.
-OUTPUT_CHOICES = ("auto", "best", "latest")
+#: that score no worse than the start; "average" = as latest, but from `average_start` of the run on the weight
+#: average (SWA) of the weights at every validation since then; "auto" = best when depth is validated
+#: (abs-rel), latest when only the photometric error is.
+OUTPUT_CHOICES = ("auto", "best", "latest", "average")
+#: Where the average begins when output_choice is "average" and `average_start` is not given.
+DEFAULT_AVERAGE_START = 0.5
 TRAINABLE = ("all", "no_features", "refinement")
 #: Modules trained by each `trainable` choice (prefixes of parameter names; "all" trains everything).
 _TRAINED_PREFIXES = {"refinement": ("depth.update_block.", "depth.prob_net.", "depth.context_zqr_convs.")}
@@ -122,6 +128,11 @@ class FinetuneConfig(TrainConfig):
             raise ValueError(f"supervision must be one of {SUPERVISION}, got {self.supervision!r}")
         if self.output_choice not in OUTPUT_CHOICES:
             raise ValueError(f"output_choice must be one of {OUTPUT_CHOICES}, got {self.output_choice!r}")
+        if self.output_choice == "average":
+            if self.average_start is None:
+                self.average_start = DEFAULT_AVERAGE_START
+            if self.steps >= 10**9:
+                raise ValueError("output_choice 'average' starts at a fraction of the run: it needs a step budget")
         if self.trainable not in TRAINABLE:
             raise ValueError(f"trainable must be one of {TRAINABLE}, got {self.trainable!r}")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -230,9 +241,9 @@ def replaces_output(choice: str, score: float, kept: float | None, start: float 
         return False
     if choice == "best":
         return score < kept
-    if choice == "latest":
+    if choice in ("latest", "average"):
         return score <= start
-    raise ValueError(f"choice must be 'best' or 'latest', got {choice!r}")
+    raise ValueError(f"choice must be 'best', 'latest' or 'average', got {choice!r}")
 
 
 class FinetuneTrainer(Trainer):
@@ -299,18 +310,20 @@ class FinetuneTrainer(Trainer):
         keep = min(n, max(1, self.config.val_max_samples))
         return sorted({int(round(i * (n - 1) / max(keep - 1, 1))) for i in range(keep)}) if n else []
 
-    def validate(self) -> dict[str, float]:
-        """Photometric error (and depth metrics where there is ground truth) on the held-out tails."""
+    def validate(self, model: torch.nn.Module | None = None) -> dict[str, float]:
+        """Photometric error (and depth metrics where there is ground truth) of `model` (default: the weights
+        being trained) on the held-out tails."""
         cfg = self.config
+        model = self.model if model is None else model
         accumulator = MetricsAccumulator(MetricsConfig(min_depth=cfg.min_depth, max_depth=cfg.max_depth))
         photometric = []
-        self.model.eval()
+        model.eval()
         try:
             with torch.no_grad():
                 for index in self.validation_rows():
                     sample = {k: v[None].to(self.device) for k, v in self.val_set[index].items()}
-                    out = self.model(sample["images"], sample["intrinsics"], sample["cam_to_world"],
-                                     iters=cfg.val_iters or cfg.iters, depth_range=(cfg.min_depth, cfg.max_depth))
+                    out = model(sample["images"], sample["intrinsics"], sample["cam_to_world"],
+                                iters=cfg.val_iters or cfg.iters, depth_range=(cfg.min_depth, cfg.max_depth))
                     photometric.append(validation_photometric_error(out, sample))
                     if bool((sample["depth"] > 0).any()):
                         accumulator.update(out["depth"][0].cpu(), sample["depth"][0].cpu())
@@ -326,22 +339,29 @@ class FinetuneTrainer(Trainer):
         `best` is always the validation of the weights in the output."""
         row = self.validate()
         self.validations.append(row)
+        candidate, weights = row, self.model
+        if self.output_choice == "average" and self._add_to_average():
+            weights = self.average.to_model(copy.deepcopy(self.model))
+            candidate = row["average"] = {**self.validate(weights), "averaged_checkpoints": self.average.count}
         kept = self.best[self.criterion] if self.best else None
         start = self.validations[0][self.criterion] if self.best else None
         # With nothing held out the output follows the latest weights.
-        if replaces_output(self.output_choice, row[self.criterion], kept, start) or not len(self.val_set):
-            self.best = row
-            self._write_best()
+        if replaces_output(self.output_choice, candidate[self.criterion], kept, start) or not len(self.val_set):
+            self.best = candidate
+            self._write_best(weights)
         if self.rank == 0:
             print(f"riav-finetune: validation at step {self.step}: photometric {row['photometric']:.4f}"
                   + (f", abs-rel {row['abs_rel']:.4f}, delta<1.25 {row['a1']:.4f}" if row["scored"] else "")
+                  + (f"; average of {candidate['averaged_checkpoints']}: photometric {candidate['photometric']:.4f}"
+                     + (f", abs-rel {candidate['abs_rel']:.4f}" if candidate["scored"] else "")
+                     if candidate is not row else "")
                   + f" (output: step {self.best['step']}, {self.output_choice})", flush=True)
         return row
 
-    def _write_best(self) -> None:
+    def _write_best(self, weights: torch.nn.Module) -> None:
         output = Path(self.config.output)
         tmp = output.with_name(output.name + ".tmp")
-        save_checkpoint(self.model, tmp, metadata={
+        save_checkpoint(weights, tmp, metadata={
             "steps": self.step, "finetuned_from": self.config.init_checkpoint or str(DEFAULT_WEIGHTS),
             "supervision": "supervised" if self.supervised else "self_supervised", "validation": self.best,
             "train_config": dataclasses.asdict(self.config)})

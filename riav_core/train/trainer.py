@@ -320,7 +320,8 @@ class Trainer:
     def save(self) -> None:
         if self.rank != 0:
             return
-        averaging = self._add_to_average()
+        self._add_to_average()
+        averaging = self.average is not None and self._averaged_step == self.step  # also when added by a subclass
         state = {"format": TRAIN_STATE_FORMAT, "model": self.model.state_dict(),
                  "optimizer": self.optimizer.state_dict(), "step": self.step,
                  "train_config": dataclasses.asdict(self.config), "torch_rng": torch.get_rng_state(),
@@ -340,8 +341,8 @@ class Trainer:
                                       "train_config": dataclasses.asdict(self.config)})
 
     def _add_to_average(self) -> bool:
-        """Add the current weights to the running average when the run is past `average_start`; True if the
-        average changed (so model_averaged.pt is rewritten)."""
+        """Add the current weights to the running average when the run is past `average_start`; True if they
+        were added now (once per step, whoever asks first)."""
         start = self.config.average_start
         if self.average is None or self.step < start * self.config.steps or self.step == self._averaged_step:
             return False
