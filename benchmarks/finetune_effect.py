@@ -28,8 +28,8 @@ from riav_core import load_model  # noqa: E402
 from riav_core.data import realism, synthetic  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.metrics import MetricsConfig  # noqa: E402
-from riav_core.train.finetune import (OUTPUT_CHOICES, FinetuneConfig, PosedSequence, build_samples,  # noqa: E402
-                                      prepare)
+from riav_core.train.finetune import (OUTPUT_CHOICES, UNBOUNDED_STEPS, FinetuneConfig, PosedSequence,  # noqa: E402
+                                      build_samples, prepare)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from stamp import measurement_stamp  # noqa: E402
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     base = FinetuneConfig(height=height, width=width, val_fraction=args.val_fraction, lr=args.lr,
                           lr_milestones=milestones, output_choice=args.keep, average_start=args.average_start,
                           iters=args.train_iters, val_iters=args.train_iters, trainable=args.trainable,
-                          steps=args.steps or 10**9, max_minutes=args.minutes if not args.steps else 0.0,
+                          steps=args.steps or UNBOUNDED_STEPS, max_minutes=args.minutes if not args.steps else 0.0,
                           num_threads=args.threads, log_every=10)
     train_rows, val_rows = build_samples(sequences, base)
     splits = {"held-out tail": eval_samples(sequences, val_rows),

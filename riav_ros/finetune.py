@@ -38,8 +38,8 @@ import yaml
 
 from riav_core.checkpoint import CheckpointError, load_model
 from riav_core.keyframes import KeyframeConfig
-from riav_core.train.finetune import (OUTPUT_CHOICES, TRAINABLE, FinetuneConfig, FinetuneResult, PosedSequence,
-                                      prepare)
+from riav_core.train.finetune import (OUTPUT_CHOICES, TRAINABLE, UNBOUNDED_STEPS, FinetuneConfig, FinetuneResult,
+                                      PosedSequence, prepare)
 from riav_core.train.stopping import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_core.train.trainer import TRAIN_STATE_FORMAT
 from riav_ros.bag import BagError, BagReader
@@ -280,7 +280,7 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None,
     config = FinetuneConfig(
         init_checkpoint=request.checkpoint, output=request.output, out_dir=str(run_dir),
         height=params.inference_height, width=params.inference_width, device=params.device,
-        steps=request.steps if request.steps else 10**9, max_minutes=request.minutes or 0.0,
+        steps=request.steps if request.steps else UNBOUNDED_STEPS, max_minutes=request.minutes or 0.0,
         val_fraction=request.val_fraction, lr=request.lr, iters=request.iters, val_iters=params.gru_iters,
         trainable=request.trainable, n_measurement_frames=params.n_measurement_frames,
         keyframe_config=keyframe_config, seed=request.seed, color_augment=request.color_augment,

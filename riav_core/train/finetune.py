@@ -51,6 +51,8 @@ SUPERVISION = ("auto", "supervised", "self_supervised")
 OUTPUT_CHOICES = ("auto", "best", "latest", "average")
 #: Where the average begins when output_choice is "average" and `average_start` is not given.
 DEFAULT_AVERAGE_START = 0.5
+#: `steps` of a run limited only by time (max_minutes): a budget no run reaches.
+UNBOUNDED_STEPS = 10**9
 TRAINABLE = ("all", "no_features", "refinement")
 #: Modules trained by each `trainable` choice (prefixes of parameter names; "all" trains everything).
 _TRAINED_PREFIXES = {"refinement": ("depth.update_block.", "depth.prob_net.", "depth.context_zqr_convs.")}
@@ -131,7 +133,7 @@ class FinetuneConfig(TrainConfig):
         if self.output_choice == "average":
             if self.average_start is None:
                 self.average_start = DEFAULT_AVERAGE_START
-            if self.steps >= 10**9:
+            if self.steps >= UNBOUNDED_STEPS:
                 raise ValueError("output_choice 'average' starts at a fraction of the run: it needs a step budget")
         if self.trainable not in TRAINABLE:
             raise ValueError(f"trainable must be one of {TRAINABLE}, got {self.trainable!r}")
