@@ -59,6 +59,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--train-iters", type=int, default=4)
     p.add_argument("--eval-iters", type=int, default=12, help="GRU iterations at evaluation (the node's default)")
     p.add_argument("--trainable", default="all")
+    p.add_argument("--no-scale-augment", action="store_true", help="supervised runs: keep the recordings' metric "
+                   "scale (no scale augmentation)")
     p.add_argument("--val-fraction", type=float, default=0.25)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out-dir", default="runs/finetune_effect")
@@ -66,6 +68,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--resume", action="store_true", help="continue the run folders of an interrupted run "
                    "(same arguments; finished modes are only scored)")
     p.add_argument("--no-baselines", action="store_true", help="score only the fine-tuned weights")
+    p.add_argument("--no-sweep", action="store_true", help="leave out the plane sweep (the slowest method to "
+                   "score; the packaged weights are still scored)")
     return p.parse_args(argv)
 
 
@@ -116,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                           lr_milestones=milestones, output_choice=args.keep, average_start=args.average_start,
                           iters=args.train_iters, val_iters=args.train_iters, trainable=args.trainable,
                           steps=args.steps or UNBOUNDED_STEPS, max_minutes=args.minutes if not args.steps else 0.0,
-                          num_threads=args.threads, log_every=10)
+                          scale_augment=not args.no_scale_augment, num_threads=args.threads, log_every=10)
     train_rows, val_rows = build_samples(sequences, base)
     splits = {"held-out tail": eval_samples(sequences, val_rows),
               "training part": eval_samples(sequences, train_rows)}
@@ -125,8 +129,11 @@ def main(argv: list[str] | None = None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     start_model = load_model()
     depth_range = (start_model.config.min_depth, start_model.config.max_depth)
-    methods = {} if args.no_baselines else {"plane sweep": bm.plane_sweep_method(depth_range, 64),
-                                            "packaged weights": bm.model_method(start_model, args.eval_iters)}
+    methods = {}
+    if not (args.no_baselines or args.no_sweep):
+        methods["plane sweep"] = bm.plane_sweep_method(depth_range, 64)
+    if not args.no_baselines:
+        methods["packaged weights"] = bm.model_method(start_model, args.eval_iters)
     runs = {}
     for mode in [m for m in args.modes.split(",") if m]:
         run_dir = out_dir / f"{mode}{args.tag}"

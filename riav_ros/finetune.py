@@ -224,6 +224,7 @@ class FinetuneRequest:
     minutes: float | None = None
     val_fraction: float = 0.2
     lr: float = 2e-5
+    lr_milestones: tuple[float, ...] = ()
     iters: int = 4
     trainable: str = "all"
     work_dir: str | None = None
@@ -281,7 +282,8 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None,
         init_checkpoint=request.checkpoint, output=request.output, out_dir=str(run_dir),
         height=params.inference_height, width=params.inference_width, device=params.device,
         steps=request.steps if request.steps else UNBOUNDED_STEPS, max_minutes=request.minutes or 0.0,
-        val_fraction=request.val_fraction, lr=request.lr, iters=request.iters, val_iters=params.gru_iters,
+        val_fraction=request.val_fraction, lr=request.lr, lr_milestones=request.lr_milestones,
+        iters=request.iters, val_iters=params.gru_iters,
         trainable=request.trainable, n_measurement_frames=params.n_measurement_frames,
         keyframe_config=keyframe_config, seed=request.seed, color_augment=request.color_augment,
         crawler_samples=request.crawler_samples, output_choice=request.keep,
@@ -314,6 +316,17 @@ def _size(text: str) -> tuple[int, int]:
     return int(width), int(height)
 
 
+def _fractions(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        values = ()
+    if not values or not all(0.0 < v < 1.0 for v in values):
+        raise argparse.ArgumentTypeError(f"expects comma-separated fractions in (0, 1), e.g. 0.5,0.8, "
+                                         f"got {text[:40]!r}")
+    return tuple(sorted(values))
+
+
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     defaults = ReplayTopics()
     ap = argparse.ArgumentParser(prog="riav-finetune", description="Fine-tune a RIAV-MVS checkpoint on recorded "
@@ -341,6 +354,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--val-fraction", type=float, default=0.2,
                     help="held-out tail of each bag's predictions used for validation (default 0.2)")
     ap.add_argument("--lr", type=float, default=2e-5, help="learning rate (default 2e-5)")
+    ap.add_argument("--lr-milestones", type=_fractions, default=(), metavar="F,F",
+                    help="fractions of --steps at which the learning rate halves, e.g. 0.5,0.8 (default: constant)")
     ap.add_argument("--iters", type=int, default=4, help="GRU iterations in training (default 4); validation "
                     "uses the node's gru_iters")
     ap.add_argument("--trainable", choices=TRAINABLE, default="all",
@@ -363,6 +378,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         ap.error("give --steps N or --minutes M (or both)")
     if (args.steps is not None and args.steps < 1) or (args.minutes is not None and args.minutes <= 0):
         ap.error("--steps must be >= 1 and --minutes > 0")
+    if args.lr_milestones and args.steps is None:
+        ap.error("--lr-milestones are fractions of the run: give --steps")
     if args.keep == "average" and args.steps is None:
         ap.error("--keep average starts half-way through the run: give --steps")
     if not 0 <= args.val_fraction < 1:
@@ -395,7 +412,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         bags=tuple(args.bags), output=args.output, checkpoint=args.checkpoint,
         topics=ReplayTopics(args.image, args.camera_info, args.pose, args.gt_depth,
                             pose_frames=tuple(args.pose_frames) if args.pose_frames else None), params=params,
-        steps=args.steps, minutes=args.minutes, val_fraction=args.val_fraction, lr=args.lr, iters=args.iters,
+        steps=args.steps, minutes=args.minutes, val_fraction=args.val_fraction, lr=args.lr,
+        lr_milestones=args.lr_milestones, iters=args.iters,
         trainable=args.trainable, work_dir=args.work_dir, overwrite=args.overwrite,
         gt_tolerance_s=args.gt_tolerance, seed=args.seed, crawler_samples=args.crawler_samples, keep=args.keep)
     # SIGINT/SIGTERM: while bags are read, KeyboardInterrupt; while training, stop after the current step and

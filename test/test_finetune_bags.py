@@ -149,3 +149,23 @@ def test_progress_line_shows_loss_and_eta():
     timed = cli.TrainingProgress(io.StringIO(), first_step=0, steps=None, minutes=1.0,
                                  clock=iter([130.0, 145.0]).__next__)
     assert timed.eta_s(3) == pytest.approx(45.0)        # 15 s of a 1-minute budget used
+
+
+@pytest.mark.slow
+def test_lr_milestones_halve_the_rate_at_their_fraction_of_the_steps(bag, tmp_path, single_torch_thread):
+    output = tmp_path / "decayed.pt"
+    assert _run_cli(bag, output, "--steps", "4", "--lr", "1e-4", "--lr-milestones", "0.5") == 0
+    state = _state(tmp_path / "decayed.run")
+    assert state["step"] == 4
+    # Step 4 of 4 is past the milestone at 2: 1e-4 halved once.
+    rates = [group["lr"] for group in state["optimizer"]["param_groups"]]
+    assert rates == pytest.approx([5e-5] * len(rates))
+
+
+@pytest.mark.parametrize("extra", [["--steps", "4", "--lr-milestones", "1.5"], ["--steps", "4", "--lr-milestones",
+                                   "half"], ["--minutes", "1", "--lr-milestones", "0.5"]],
+                         ids=["beyond_the_run", "not_a_number", "without_steps"])
+def test_lr_milestones_are_fractions_of_a_step_budget(extra, capsys):
+    with pytest.raises(SystemExit) as stopped:
+        cli._parse_args(["bag.mcap", "-o", "out.pt", *extra])
+    assert stopped.value.code == 2 and "--lr-milestones" in capsys.readouterr().err
