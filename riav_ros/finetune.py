@@ -2,8 +2,8 @@
 
     riav-finetune BAG [BAG ...] -o OUT.pt [--checkpoint START] [--gt-depth T] [--image T] [--camera-info T]
                   [--pose T] [--params-file F] [-p name:=value ...] [--steps N | --minutes M] [--size WxH]
-                  [--threads N] [--device D] [--val-fraction F] [--lr LR] [--iters N] [--trainable WHICH]
-                  [--crawler-samples] [--keep auto|best|latest|average] [--work-dir DIR] [--overwrite] [--quiet]
+                  [--threads N] [--device D] [--val-fraction F] [--lr LR] [--lr-milestones F,F] [--iters N]
+                  [--trainable WHICH] [--crawler-samples] [--keep auto|best|latest|average] [--work-dir DIR] [--overwrite] [--quiet]
 
 Every bag goes through the live node's own DepthPipeline (sync, undistortion, resizing to --size, DVMVS
 keyframe buffer; node parameters from --params-file / -p, as riav-replay), and each keyframe job the node
