@@ -59,8 +59,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--train-iters", type=int, default=4)
     p.add_argument("--eval-iters", type=int, default=12, help="GRU iterations at evaluation (the node's default)")
     p.add_argument("--trainable", default="all")
-    p.add_argument("--no-scale-augment", action="store_true", help="supervised runs: keep the recordings' metric "
-                   "scale (no scale augmentation)")
+    p.add_argument("--scale-augment", action="store_true", help="supervised runs: also scale the recordings "
+                   "(×0.67–1.5, as pre-training; riav-finetune --scale-augment)")
     p.add_argument("--val-fraction", type=float, default=0.25)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out-dir", default="runs/finetune_effect")
@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                           lr_milestones=milestones, output_choice=args.keep, average_start=args.average_start,
                           iters=args.train_iters, val_iters=args.train_iters, trainable=args.trainable,
                           steps=args.steps or UNBOUNDED_STEPS, max_minutes=args.minutes if not args.steps else 0.0,
-                          scale_augment=not args.no_scale_augment, num_threads=args.threads, log_every=10)
+                          scale_augment=args.scale_augment, num_threads=args.threads, log_every=10)
     train_rows, val_rows = build_samples(sequences, base)
     splits = {"held-out tail": eval_samples(sequences, val_rows),
               "training part": eval_samples(sequences, train_rows)}

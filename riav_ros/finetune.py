@@ -3,7 +3,8 @@
     riav-finetune BAG [BAG ...] -o OUT.pt [--checkpoint START] [--gt-depth T] [--image T] [--camera-info T]
                   [--pose T] [--params-file F] [-p name:=value ...] [--steps N | --minutes M] [--size WxH]
                   [--threads N] [--device D] [--val-fraction F] [--lr LR] [--lr-milestones F,F] [--iters N]
-                  [--trainable WHICH] [--crawler-samples] [--keep auto|best|latest|average] [--work-dir DIR] [--overwrite] [--quiet]
+                  [--trainable WHICH] [--scale-augment] [--crawler-samples] [--keep auto|best|latest|average]
+                  [--work-dir DIR] [--overwrite] [--quiet]
 
 Every bag goes through the live node's own DepthPipeline (sync, undistortion, resizing to --size, DVMVS
 keyframe buffer; node parameters from --params-file / -p, as riav-replay), and each keyframe job the node
@@ -232,6 +233,7 @@ class FinetuneRequest:
     gt_tolerance_s: float = 1e-3
     seed: int = 0
     color_augment: bool = True
+    scale_augment: bool = False
     crawler_samples: bool = False
     keep: str = "auto"
 
@@ -286,6 +288,7 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None,
         iters=request.iters, val_iters=params.gru_iters,
         trainable=request.trainable, n_measurement_frames=params.n_measurement_frames,
         keyframe_config=keyframe_config, seed=request.seed, color_augment=request.color_augment,
+        scale_augment=request.scale_augment,
         crawler_samples=request.crawler_samples, output_choice=request.keep,
         supervision="supervised" if request.topics.gt_depth else "self_supervised")
     result = prepare(sequences, config, overwrite=request.overwrite)
@@ -360,6 +363,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     "uses the node's gru_iters")
     ap.add_argument("--trainable", choices=TRAINABLE, default="all",
                     help="parameters that learn: all, no_features (F-Net frozen), refinement (GRU and heads)")
+    ap.add_argument("--scale-augment", action="store_true", help="with --gt-depth: also train on the recordings "
+                    "scaled by 0.67-1.5, as pre-training does (default: their own metric scale)")
     ap.add_argument("--crawler-samples", action="store_true", help="also train on the DVMVS training crawler's "
                     "triplets over the keyframes (needs n_measurement_frames 2)")
     ap.add_argument("--keep", choices=OUTPUT_CHOICES, default="auto",
@@ -415,7 +420,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         steps=args.steps, minutes=args.minutes, val_fraction=args.val_fraction, lr=args.lr,
         lr_milestones=args.lr_milestones, iters=args.iters,
         trainable=args.trainable, work_dir=args.work_dir, overwrite=args.overwrite,
-        gt_tolerance_s=args.gt_tolerance, seed=args.seed, crawler_samples=args.crawler_samples, keep=args.keep)
+        gt_tolerance_s=args.gt_tolerance, seed=args.seed, crawler_samples=args.crawler_samples, keep=args.keep,
+        scale_augment=args.scale_augment)
     # SIGINT/SIGTERM: while bags are read, KeyboardInterrupt; while training, stop after the current step and
     # save (riav_core.train.stopping, shared with riav-train).
     stop = StopRequest()

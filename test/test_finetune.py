@@ -179,3 +179,28 @@ def test_crawler_triplets_are_added_before_the_tail_only(sequence):
     first_held = min(row[1] for row in val)
     crawler = [row for row in training_triplets(sequence.cam_to_world) if max(row) < first_held]
     assert crawler and both == plain + [(0, *row) for row in crawler]
+
+
+@pytest.mark.parametrize("scale_augment", [None, True], ids=["default", "scale_augment"])
+def test_supervised_fine_tuning_keeps_the_recorded_metric_scale_unless_asked(sequence, tmp_path, scale_augment,
+                                                                           single_torch_thread):
+    asked = {} if scale_augment is None else {"scale_augment": scale_augment}
+    config = FinetuneConfig(out_dir=str(tmp_path / "run"), output=str(tmp_path / "out.pt"), height=32, width=64,
+                            steps=1, iters=1, val_iters=1, supervision="supervised", color_augment=False, **asked)
+    trainer = prepare([sequence], config).trainer
+    sample = trainer.dataset[0]
+    with torch.no_grad():
+        trainer._loss({k: v[None] for k, v in sample.items()})
+    seen, _ = trainer._last
+    valid = sample["depth"][None] > 0
+    ratio = seen["depth"][valid] / sample["depth"][None][valid]
+    translation = sample["cam_to_world"][None, :, :3, 3]
+    if not scale_augment:
+        assert torch.equal(seen["depth"], sample["depth"][None])
+        assert torch.equal(seen["cam_to_world"], sample["cam_to_world"][None])
+    else:                       # the whole world × one factor s: depths and camera positions alike
+        s = float(ratio[0])
+        assert s != pytest.approx(1.0, abs=1e-3) and 0.66 <= s <= 1.5
+        assert ratio.tolist() == pytest.approx([s] * ratio.numel(), rel=1e-5)
+        assert seen["cam_to_world"][..., :3, 3].flatten().tolist() == pytest.approx(
+            (translation * s).flatten().tolist(), rel=1e-5, abs=1e-6)

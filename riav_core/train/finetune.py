@@ -122,6 +122,9 @@ class FinetuneConfig(TrainConfig):
     #: Which parameters learn: "all", "no_features" (F-Net frozen), "refinement" (GRU and heads only).
     trainable: str = "all"
     smoothness_weight: float = 1e-3        #: self-supervised edge-aware smoothness weight
+    #: Supervised: keep the recordings' metric scale. Pre-training scales the world (×0.67–1.5) so that one
+    #: network serves every scene; a robot's own recordings have one scale, and fitting it pays (docs/finetune.md).
+    scale_augment: bool = False
     output_choice: str = "auto"            #: which validated weights `output` holds (OUTPUT_CHOICES)
 
     def __post_init__(self) -> None:
