@@ -172,6 +172,9 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("finetune_average_writes_the_last_weights", "fine-tuning", "riav_core/train/finetune.py",
            "            self._write_best(weights)\n", "            self._write_best(self.model)\n",
            ("test/test_finetune.py", "-k", "average_output")),
+    Mutant("finetune_scale_augmented_by_default", "fine-tuning", "riav_core/train/finetune.py",
+           "    scale_augment: bool = False\n", "    scale_augment: bool = True\n",
+           ("test/test_finetune.py", "-k", "recorded_metric_scale")),
 )
 
 
