@@ -49,7 +49,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=0, help="optimiser steps per mode (0 = until --minutes); a "
                    "step budget gives the same result on a loaded and an idle machine")
     p.add_argument("--modes", default="self_supervised,supervised")
-    p.add_argument("--lr", type=float, default=2e-5)
+    p.add_argument("--lr", type=float, default=FinetuneConfig.lr)
     p.add_argument("--lr-milestones", default="", help="comma-separated fractions of --steps where the learning "
                    "rate halves (default: constant)")
     p.add_argument("--keep", default="auto", choices=OUTPUT_CHOICES,
@@ -58,7 +58,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="also score the weight average (SWA) of the checkpoints from this fraction of --steps on")
     p.add_argument("--train-iters", type=int, default=4)
     p.add_argument("--eval-iters", type=int, default=12, help="GRU iterations at evaluation (the node's default)")
-    p.add_argument("--trainable", default="all")
+    p.add_argument("--trainable", default=FinetuneConfig.trainable)
     p.add_argument("--scale-augment", action="store_true", help="supervised runs: also scale the recordings "
                    "(×0.67–1.5, as pre-training; riav-finetune --scale-augment)")
     p.add_argument("--val-fraction", type=float, default=0.25)

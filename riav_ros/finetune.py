@@ -223,19 +223,19 @@ class FinetuneRequest:
     params: NodeParams = NodeParams()
     steps: int | None = None
     minutes: float | None = None
-    val_fraction: float = 0.2
-    lr: float = 2e-5
+    val_fraction: float = FinetuneConfig.val_fraction
+    lr: float = FinetuneConfig.lr
     lr_milestones: tuple[float, ...] = ()
-    iters: int = 4
-    trainable: str = "all"
+    iters: int = FinetuneConfig.iters
+    trainable: str = FinetuneConfig.trainable
     work_dir: str | None = None
     overwrite: bool = False
     gt_tolerance_s: float = 1e-3
     seed: int = 0
-    color_augment: bool = True
-    scale_augment: bool = False
+    color_augment: bool = FinetuneConfig.color_augment
+    scale_augment: bool = FinetuneConfig.scale_augment
     crawler_samples: bool = False
-    keep: str = "auto"
+    keep: str = FinetuneConfig.output_choice
 
     @property
     def run_dir(self) -> Path:
@@ -354,20 +354,23 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     "inference_width x inference_height)")
     ap.add_argument("--threads", type=int, help="torch CPU threads (1 is fastest on a shared machine)")
     ap.add_argument("--device", help="torch device (default: the node's device parameter, cpu)")
-    ap.add_argument("--val-fraction", type=float, default=0.2,
-                    help="held-out tail of each bag's predictions used for validation (default 0.2)")
-    ap.add_argument("--lr", type=float, default=2e-5, help="learning rate (default 2e-5)")
+    ap.add_argument("--val-fraction", type=float, default=FinetuneRequest.val_fraction,
+                    help=f"held-out tail of each bag's predictions used for validation (default "
+                    f"{FinetuneRequest.val_fraction})")
+    ap.add_argument("--lr", type=float, default=FinetuneRequest.lr,
+                    help=f"learning rate (default {FinetuneRequest.lr:g})")
     ap.add_argument("--lr-milestones", type=_fractions, default=(), metavar="F,F",
                     help="fractions of --steps at which the learning rate halves, e.g. 0.5,0.8 (default: constant)")
-    ap.add_argument("--iters", type=int, default=4, help="GRU iterations in training (default 4); validation "
-                    "uses the node's gru_iters")
-    ap.add_argument("--trainable", choices=TRAINABLE, default="all",
-                    help="parameters that learn: all, no_features (F-Net frozen), refinement (GRU and heads)")
+    ap.add_argument("--iters", type=int, default=FinetuneRequest.iters, help=f"GRU iterations in training "
+                    f"(default {FinetuneRequest.iters}); validation uses the node's gru_iters")
+    ap.add_argument("--trainable", choices=TRAINABLE, default=FinetuneRequest.trainable,
+                    help=f"parameters that learn: all, no_features (F-Net frozen), refinement (GRU and heads); "
+                    f"default {FinetuneRequest.trainable}")
     ap.add_argument("--scale-augment", action="store_true", help="with --gt-depth: also train on the recordings "
                     "scaled by 0.67-1.5, as pre-training does (default: their own metric scale)")
     ap.add_argument("--crawler-samples", action="store_true", help="also train on the DVMVS training crawler's "
                     "triplets over the keyframes (needs n_measurement_frames 2)")
-    ap.add_argument("--keep", choices=OUTPUT_CHOICES, default="auto",
+    ap.add_argument("--keep", choices=OUTPUT_CHOICES, default=FinetuneRequest.keep,
                     help="what OUTPUT holds: best (lowest validation score), latest (the newest weights that "
                     "validate no worse than the start), average (as latest, but from half-way through the run the "
                     "mean of the weights validated since; needs --steps), auto (best with --gt-depth, else "
@@ -375,7 +378,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--work-dir", help="run state for resuming (default: OUTPUT with suffix .run)")
     ap.add_argument("--gt-tolerance", type=float, default=1e-3,
                     help="largest stamp difference between an image and its ground truth, s (default 0.001)")
-    ap.add_argument("--seed", type=int, default=0, help="random seed (sample order, augmentation)")
+    ap.add_argument("--seed", type=int, default=FinetuneRequest.seed, help="random seed (sample order, augmentation)")
     ap.add_argument("--overwrite", action="store_true", help="replace OUTPUT / a foreign --work-dir")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     args = ap.parse_args(argv)

@@ -103,7 +103,8 @@ class PosedSequence:
 class FinetuneConfig(TrainConfig):
     """TrainConfig with fine-tuning defaults, plus how samples are chosen, validated and supervised."""
 
-    lr: float = 2e-5                       #: a fifth of the authors' from-scratch rate: the start is trained
+    #: The authors' rate: with F-Net frozen it beat lower rates within a few hundred steps (docs/finetune.md).
+    lr: float = 1e-4
     lr_milestones: tuple[float, ...] = ()  #: constant learning rate
     checkpoint_every: int = 25             #: also how often the held-out tail is validated
     log_every: int = 5
@@ -120,7 +121,8 @@ class FinetuneConfig(TrainConfig):
     keyframe_config: keyframes.KeyframeConfig = field(default_factory=keyframes.KeyframeConfig)
     crawler_samples: bool = False          #: also train on the DVMVS crawler's triplets (2 measurement frames)
     #: Which parameters learn: "all", "no_features" (F-Net frozen), "refinement" (GRU and heads only).
-    trainable: str = "all"
+    #: F-Net frozen is the measured best on a few minutes of recordings: fewer weights to fit to their noise.
+    trainable: str = "no_features"
     smoothness_weight: float = 1e-3        #: self-supervised edge-aware smoothness weight
     #: Supervised: keep the recordings' metric scale. Pre-training scales the world (×0.67–1.5) so that one
     #: network serves every scene; a robot's own recordings have one scale, and fitting it pays (docs/finetune.md).
