@@ -61,6 +61,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--trainable", default=FinetuneConfig.trainable)
     p.add_argument("--scale-augment", action="store_true", help="supervised runs: also scale the recordings "
                    "(×0.67–1.5, as pre-training; riav-finetune --scale-augment)")
+    p.add_argument("--seed", type=int, default=FinetuneConfig.seed, help="training seed (sample order, "
+                   "augmentation): repeat a setting with another seed to see the run-to-run spread")
     p.add_argument("--val-fraction", type=float, default=0.25)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out-dir", default="runs/finetune_effect")
@@ -120,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
                           lr_milestones=milestones, output_choice=args.keep, average_start=args.average_start,
                           iters=args.train_iters, val_iters=args.train_iters, trainable=args.trainable,
                           steps=args.steps or UNBOUNDED_STEPS, max_minutes=args.minutes if not args.steps else 0.0,
-                          scale_augment=args.scale_augment, num_threads=args.threads, log_every=10)
+                          scale_augment=args.scale_augment, seed=args.seed, num_threads=args.threads,
+                          log_every=10)
     train_rows, val_rows = build_samples(sequences, base)
     splits = {"held-out tail": eval_samples(sequences, val_rows),
               "training part": eval_samples(sequences, train_rows)}
