@@ -225,16 +225,16 @@ class FinetuneRequest:
     minutes: float | None = None
     val_fraction: float = FinetuneConfig.val_fraction
     lr: float = FinetuneConfig.lr
-    lr_milestones: tuple[float, ...] = ()
+    lr_milestones: tuple[float, ...] = FinetuneConfig.lr_milestones
     iters: int = FinetuneConfig.iters
     trainable: str = FinetuneConfig.trainable
     work_dir: str | None = None
     overwrite: bool = False
     gt_tolerance_s: float = 1e-3
-    seed: int = 0
+    seed: int = FinetuneConfig.seed
     color_augment: bool = FinetuneConfig.color_augment
     scale_augment: bool = FinetuneConfig.scale_augment
-    crawler_samples: bool = False
+    crawler_samples: bool = FinetuneConfig.crawler_samples
     keep: str = FinetuneConfig.output_choice
 
     @property
@@ -378,7 +378,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--work-dir", help="run state for resuming (default: OUTPUT with suffix .run)")
     ap.add_argument("--gt-tolerance", type=float, default=1e-3,
                     help="largest stamp difference between an image and its ground truth, s (default 0.001)")
-    ap.add_argument("--seed", type=int, default=FinetuneRequest.seed, help="random seed (sample order, augmentation)")
+    ap.add_argument("--seed", type=int, default=FinetuneRequest.seed,
+                    help="random seed (sample order, augmentation)")
     ap.add_argument("--overwrite", action="store_true", help="replace OUTPUT / a foreign --work-dir")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     args = ap.parse_args(argv)

@@ -103,7 +103,7 @@ class PosedSequence:
 class FinetuneConfig(TrainConfig):
     """TrainConfig with fine-tuning defaults, plus how samples are chosen, validated and supervised."""
 
-    #: The authors' rate: with F-Net frozen it beat lower rates within a few hundred steps (docs/finetune.md).
+    #: The authors' training rate; the rate of every fine-tuning run measured in docs/finetune.md.
     lr: float = 1e-4
     lr_milestones: tuple[float, ...] = ()  #: constant learning rate
     checkpoint_every: int = 25             #: also how often the held-out tail is validated
