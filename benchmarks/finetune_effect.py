@@ -116,8 +116,6 @@ def main(argv: list[str] | None = None) -> int:
     print(f"rendered {args.sequences} x {args.frames} frames at {width}x{height} in "
           f"{time.monotonic() - started:.0f} s", flush=True)
     milestones = tuple(float(m) for m in args.lr_milestones.split(",") if m)
-    if milestones and not args.steps:
-        raise SystemExit("--lr-milestones are fractions of --steps: give --steps")
     base = FinetuneConfig(height=height, width=width, val_fraction=args.val_fraction, lr=args.lr,
                           lr_milestones=milestones, output_choice=args.keep, average_start=args.average_start,
                           iters=args.train_iters, val_iters=args.train_iters, trainable=args.trainable,

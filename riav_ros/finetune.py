@@ -359,7 +359,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     f"{FinetuneRequest.val_fraction})")
     ap.add_argument("--lr", type=float, default=FinetuneRequest.lr,
                     help=f"learning rate (default {FinetuneRequest.lr:g})")
-    ap.add_argument("--lr-milestones", type=_fractions, default=(), metavar="F,F",
+    ap.add_argument("--lr-milestones", type=_fractions, default=FinetuneRequest.lr_milestones, metavar="F,F",
                     help="fractions of --steps at which the learning rate halves, e.g. 0.5,0.8 (default: constant)")
     ap.add_argument("--iters", type=int, default=FinetuneRequest.iters, help=f"GRU iterations in training "
                     f"(default {FinetuneRequest.iters}); validation uses the node's gru_iters")

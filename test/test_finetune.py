@@ -204,3 +204,9 @@ def test_supervised_fine_tuning_keeps_the_recorded_metric_scale_unless_asked(seq
         assert ratio.tolist() == pytest.approx([s] * ratio.numel(), rel=1e-5)
         assert seen["cam_to_world"][..., :3, 3].flatten().tolist() == pytest.approx(
             (translation * s).flatten().tolist(), rel=1e-5, abs=1e-6)
+
+
+def test_lr_milestones_of_a_time_limited_run_are_refused():
+    with pytest.raises(ValueError, match="step budget"):
+        FinetuneConfig(lr_milestones=(0.5,), steps=10**9, max_minutes=5.0)
+    assert FinetuneConfig(lr_milestones=(0.5,), steps=400).lr_milestones == (0.5,)

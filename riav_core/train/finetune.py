@@ -135,6 +135,8 @@ class FinetuneConfig(TrainConfig):
             raise ValueError(f"supervision must be one of {SUPERVISION}, got {self.supervision!r}")
         if self.output_choice not in OUTPUT_CHOICES:
             raise ValueError(f"output_choice must be one of {OUTPUT_CHOICES}, got {self.output_choice!r}")
+        if self.lr_milestones and self.steps >= UNBOUNDED_STEPS:
+            raise ValueError("lr_milestones are fractions of the run: they need a step budget")
         if self.output_choice == "average":
             if self.average_start is None:
                 self.average_start = DEFAULT_AVERAGE_START
