@@ -20,9 +20,9 @@ from .cost_volume import plane_sweep_correlation
 from .depth_net import DepthNet, DepthPass, UPSAMPLE
 from .geometry import inverse_depth_bins, pyramid_intrinsics, relative_poses, warp_with_depth
 from .pose_net import PoseDecoder, PoseEncoder, residual_pose
+from .precision import autocast_dtype
 
 SIZE_MULTIPLE = 32
-PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 class RIAVMVS(nn.Module):
@@ -87,11 +87,10 @@ class RIAVMVS(nn.Module):
         `depth_iters`, the initial depth plus the depth after every iteration of the returned pass (this is
         also what training uses). pose_input_depth: warp the pose-net input with this depth [B,1,H,W]
         instead of the pass-1 prediction (the authors' training does so with ground truth 40% of the time).
-        precision: "fp32" (default; what parity is defined for), or "bf16"/"fp16" autocast for speed on GPUs.
+        precision: "fp32" (default; what parity is defined for), or "bf16"/"fp16" autocast where the device runs
+        them natively (riav_core.precision; elsewhere a ValueError, never a silently emulated slow path).
         """
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
-        dtype = PRECISIONS[precision]
+        dtype = autocast_dtype(precision, images.device)
         iters = self.config.default_iters if iters is None else int(iters)
         validate_iters(iters)
         planes = self._validated_planes(images, intrinsics, cam_to_world, depth_range)

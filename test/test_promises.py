@@ -289,7 +289,11 @@ def packaged_run():
 
 @pytest.mark.slow  # torch's CPU autocast runs these convolutions through its slow reference kernel
 @pytest.mark.parametrize("precision", ["bf16", "fp16"])
-def test_reduced_precision_runs_on_the_cpu_and_stays_close_to_fp32(packaged_run, precision):
+def test_reduced_precision_stays_close_to_fp32(packaged_run, precision, monkeypatch):
+    """The autocast numerics, on any CPU: the native-support probe is told yes, so the emulated path runs."""
+    import riav_core.precision
+
+    monkeypatch.setattr(riav_core.precision, "cpu_has_native", lambda name: True)
     model, inputs, reference = packaged_run
     with torch.inference_mode():
         reduced = model(*inputs, iters=1, precision=precision)

@@ -1,0 +1,49 @@
+"""Reduced precision only where the device runs it natively: a clear refusal instead of an emulated slow path."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import riav_core
+import riav_core.precision as precision_module
+from riav_core.precision import PrecisionUnsupported, autocast_dtype, unsupported_reason
+
+
+def _tiny_inputs():
+    images = torch.rand(1, 2, 3, 32, 64)
+    K = torch.tensor([[50.0, 0, 32], [0, 50.0, 16], [0, 0, 1]]).expand(1, 2, 3, 3)
+    cam_to_world = torch.eye(4).repeat(1, 2, 1, 1)
+    cam_to_world[0, 1, 0, 3] = 0.1
+    return images, K, cam_to_world
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp16"])
+def test_a_cpu_without_native_support_refuses_reduced_precision(monkeypatch, precision):
+    monkeypatch.setattr(precision_module, "cpu_has_native", lambda name: False)
+    with pytest.raises(PrecisionUnsupported, match=f"precision {precision} needs .* use fp32"):
+        autocast_dtype(precision, "cpu")
+    model = riav_core.build_model("base").eval()
+    with pytest.raises(ValueError, match="emulated"), torch.inference_mode():
+        model(*_tiny_inputs(), iters=1, precision=precision)
+
+
+def test_a_cpu_with_native_support_gets_the_autocast_dtype(monkeypatch):
+    monkeypatch.setattr(precision_module, "cpu_has_native", lambda name: True)
+    assert autocast_dtype("bf16", "cpu") is torch.bfloat16
+    assert autocast_dtype("fp16", "cpu") is torch.float16
+
+
+def test_fp32_is_always_supported_and_unknown_names_are_refused(monkeypatch):
+    monkeypatch.setattr(precision_module, "cpu_has_native", lambda name: False)
+    assert autocast_dtype("fp32", "cpu") is None
+    assert unsupported_reason("fp32", "cpu") is None
+    assert "one of fp32, bf16, fp16" in unsupported_reason("int4", "cpu")
+    assert "one of" in unsupported_reason(["bf16"], "cpu")  # not a string: refused, not a TypeError
+    assert len(unsupported_reason("x" * 10_000, "cpu")) < 200
+
+
+def test_the_probe_reads_this_cpus_features():
+    """bf16 is native exactly where torch reports AVX512-BF16 or AMX tiles (this AVX2 machine: not)."""
+    expected = bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    assert precision_module.cpu_has_native("bf16") is expected
+    assert precision_module.cpu_has_native("fp16") is bool(torch.cpu._is_amx_fp16_supported())
