@@ -84,6 +84,8 @@ class DepthNode(Node):
 
     def __init__(self, *, model: Any | None = None, node_name: str = NODE_NAME, **node_kwargs: Any) -> None:
         super().__init__(node_name, **node_kwargs)
+        # rclpy keeps every -p / params-file value for this node here, declared or not (no public accessor).
+        NodeParams.refuse_unknown(self._parameter_overrides)
         for spec in NodeParams.specs():
             self.declare_parameter(spec.name, spec.default, _descriptor(spec))
         params = NodeParams.from_dict({name: self.get_parameter(name).value for name in NodeParams.names()})
@@ -210,6 +212,7 @@ def main(argv: list[str] | None = None, stop: StopSignals | None = None) -> int:
             rclpy.init(args=sys.argv if argv is None else argv, context=context)
             initialised = True
             node = DepthNode()
+            log = node.get_logger()  # the namespaced name ('robot1.riav_depth_node') for the lines below
             executor = SingleThreadedExecutor()
             executor.add_node(node)
             ready = True

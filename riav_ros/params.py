@@ -8,10 +8,11 @@ the tests build the same object directly. ``config/riav_node.yaml`` mirrors the 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterable
 
 from riav_core.text import clip_repr
 
@@ -62,6 +63,10 @@ def _p(default: Any, description: str, *, runtime: bool = False, min: float | No
         return field(default_factory=lambda: tuple(default), metadata=meta)
     return field(default=default, metadata=meta)
 
+
+# Parameters every rclpy node has or reads (rclpy's own, and the QoS overrides of QOS_OVERRIDES in node.py).
+ROS_OWNED_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
+ROS_OWNED_PREFIXES = ("qos_overrides.",)
 
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
 _PROVIDER = re.compile(r"^[A-Za-z]\w*ExecutionProvider$")
@@ -165,6 +170,21 @@ class NodeParams:
     @classmethod
     def names(cls) -> list[str]:
         return [f.name for f in dataclasses.fields(cls)]
+
+    @classmethod
+    def refuse_unknown(cls, given: Iterable[str]) -> None:
+        """ParamError naming the first given parameter that is neither a NodeParams field nor one rclpy owns.
+
+        Why: a misspelt ``-p gru_iter:=4`` or params-file key is otherwise silently ignored, and the node runs
+        with a default the user believes they changed.
+        """
+        known = cls.names()
+        for name in sorted(given):
+            if name in known or name in ROS_OWNED_PARAMETERS or name.startswith(ROS_OWNED_PREFIXES):
+                continue
+            close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+            hint = f"; did you mean {close[0]}?" if close else "; riav-depth-node --help lists every parameter"
+            raise ParamError(f"unknown parameter {clip_repr(name)}{hint}")
 
     def as_dict(self) -> dict[str, Any]:
         """Plain values (tuples as lists), as they appear in a parameters file."""

@@ -27,6 +27,7 @@ class NodeProcess:
         cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
                "-p", f"checkpoint:={checkpoint}", *[a for k, v in TINY_NODE.items() for a in ("-p", f"{k}:={v}")],
                "-r", f"__ns:={namespace}", *extra]
+        self.namespace = namespace
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      start_new_session=True, env=env or os.environ.copy(), cwd=REPO)
         self.lines: list[str] = []

@@ -272,12 +272,15 @@ def test_sigint_exits_with_code_0(fresh_node):
     tester.wait_connected(proc)
     code = proc.stop(signal.SIGINT)
     assert code == 0 and "clean exit" in proc.output, proc.output
+    namespaced_logger = proc.namespace.strip("/").replace("/", ".") + f".{NODE}"
+    assert f"[{namespaced_logger}]: clean exit" in proc.output, proc.output
 
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("args, message", [
     (("-p", "inference_width:=100"), "inference_width"),
     (("-p", "checkpoint:=/nonexistent/model.pt"), "checkpoint not found"),
+    (("-p", "gru_iter:=4"), "unknown parameter 'gru_iter'; did you mean gru_iters?"),
 ])
 def test_invalid_start_up_parameters_exit_2_with_a_reason(tiny_checkpoint, args, message):
     proc = dds_node(tiny_checkpoint, *args, namespace=unique_namespace("riav_bad_start"))
@@ -286,6 +289,19 @@ def test_invalid_start_up_parameters_exit_2_with_a_reason(tiny_checkpoint, args,
     finally:
         proc.stop()
     assert code == 2 and message in proc.output and "cannot start" in proc.output, proc.output
+
+
+@pytest.mark.timeout(60)
+def test_a_misspelt_key_in_a_params_file_exits_2_naming_it(tiny_checkpoint, tmp_path):
+    params_file = tmp_path / "robot.yaml"
+    params_file.write_text("/**:\n  ros__parameters:\n    gru_iters: 4\n    keyframe_pose_distanse: 0.2\n")
+    proc = dds_node(tiny_checkpoint, "--params-file", str(params_file), namespace=unique_namespace("riav_typo"))
+    try:
+        code = proc.proc.wait(45)
+    finally:
+        proc.stop()
+    assert code == 2 and "unknown parameter 'keyframe_pose_distanse'; did you mean keyframe_pose_distance?" \
+        in proc.output, proc.output
 
 
 @pytest.mark.timeout(240)

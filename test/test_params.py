@@ -146,3 +146,16 @@ def test_backend_and_provider_parameters():
                           ({"backend": "onnxruntime", "device": "mps"}, "not mps")):
         with pytest.raises(ParamError, match=match):
             NodeParams.from_dict(values)
+
+
+def test_unknown_parameters_are_refused_naming_the_closest_known_one():
+    with pytest.raises(ParamError, match=r"unknown parameter 'gru_iter'; did you mean gru_iters\?"):
+        NodeParams.refuse_unknown(["checkpoint", "gru_iter"])
+    with pytest.raises(ParamError, match="unknown parameter 'zzz'; riav-depth-node --help lists"):
+        NodeParams.refuse_unknown(["zzz"])
+    # rclpy's own parameters and QoS overrides belong to every node
+    NodeParams.refuse_unknown(["use_sim_time", "start_type_description_service",
+                               "qos_overrides./camera/image_raw.subscription.depth", "gru_iters"])
+    with pytest.raises(ParamError) as err:
+        NodeParams.refuse_unknown(["y" * 100_000])
+    assert len(str(err.value)) < 200
