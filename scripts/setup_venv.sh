@@ -16,9 +16,11 @@ pip=("$venv/bin/python" -m pip --disable-pip-version-check -q)
 "${pip[@]}" install torch==2.13.0
 "${pip[@]}" install -e "$repo[$extras]"
 
-# DDS loopback guard: processed before ros_wheels_bootstrapper.pth (alphabetical order).
+# DDS loopback guard: processed before ros_wheels_bootstrapper.pth (alphabetical order). It fills in the
+# loopback profile only where the variables are unset, so a profile the user exported stays as it is;
+# RIAV_DDS_GUARD=off turns it off (a robot on a real network with Fast DDS's own defaults).
 site="$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
 cat > "$site/00_riav_localhost_dds.pth" <<PTH
-import os; os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = '$repo/config/fastdds_localhost.xml'; os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SYSTEM_DEFAULT'
+import os; os.environ.get('RIAV_DDS_GUARD') == 'off' or (os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', '$repo/config/fastdds_localhost.xml'), os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'SYSTEM_DEFAULT'))
 PTH
 echo "riav_ros: environment ready in $venv"
