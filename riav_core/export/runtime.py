@@ -3,15 +3,27 @@
     model = OnnxRuntimeModel(riav_core.load_model(path), device="cpu")
     out = model(images, intrinsics, cam_to_world, iters=12, depth_range=(0.25, 20.0))   # out["depth"], ...
 
-One onnxruntime InferenceSession per (iters, width, height, views), created from the cached export (riav_core.export.cache) the first
-time that combination is asked for, so a changed iteration count applies to the very next call. Execution
-providers are tried in the given order (default TensorRT, CUDA, CPU) among those this onnxruntime build has;
-with a CUDA device an InferenceSession that would run on the CPU is an error, never a silent fallback.
+One onnxruntime InferenceSession per (iters, width, height, views), created from the verified cached export
+(riav_core.export.cache) the first time that combination is asked for. Exporting (seconds to minutes) and
+creating a session (a TensorRT engine build takes minutes) run on a background thread, one at a time:
+
+- ``background_exports = False`` (default: tools, replay): the call waits for its graph, so every call runs
+  exactly the iteration count and views it asked for.
+- ``background_exports = True`` (the live node): a call whose graph is not ready starts its preparation and
+  runs the most recently used ready graph of the same size with at most as many views (the first views of the
+  input: the reference and the best measurement frames); ``last_run`` says what ran. Only when no such graph
+  exists does the call wait. A preparation that failed is not retried in this process.
+
+Execution providers are tried in the given order (default TensorRT, CUDA, CPU) among those this onnxruntime
+build has; with a CUDA device an InferenceSession that would run on the CPU is an error, never a silent fallback.
 """
 from __future__ import annotations
 
 import logging
+import threading
 from collections import OrderedDict
+from concurrent.futures import Future, wait
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -19,7 +31,8 @@ import numpy as np
 import torch
 
 from ..model import RIAVMVS, validate_inputs, validate_iters
-from .cache import cached_export, default_cache_dir
+from ..text import clip_repr
+from .cache import CacheEntry, CacheLimits, OnnxCache
 from .graph import INPUT_NAMES, output_names
 from .onnx_file import DEFAULT_OPSET, ExportSpec, weights_sha256
 
@@ -64,24 +77,43 @@ def select_providers(requested: Sequence[str], available: Sequence[str], device:
     return chosen
 
 
+@dataclass(frozen=True)
+class RunInfo:
+    """What the latest call asked for, what it ran, and the graphs still being prepared or failed."""
+
+    requested: ExportSpec
+    used: ExportSpec
+    preparing: tuple[ExportSpec, ...] = ()
+    failed: tuple[ExportSpec, ...] = ()
+
+
 class OnnxRuntimeModel:
     """Callable like RIAVMVS at inference (batch 1, fp32), running per-configuration ONNX exports of `model`."""
 
     def __init__(self, model: RIAVMVS, *, device: str = "cpu", providers: Sequence[str] = DEFAULT_PROVIDERS,
                  cache_dir: str | Path | None = None, threads: int | None = None, max_graphs: int = 4,
-                 opset: int = DEFAULT_OPSET) -> None:
+                 opset: int = DEFAULT_OPSET, cache_limits: CacheLimits = CacheLimits()) -> None:
         self._ort = import_onnxruntime()
         self.model = model
         self.device = device
         self.providers = select_providers(tuple(providers), self._ort.get_available_providers(), device)
-        self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        self.cache = OnnxCache(cache_dir, cache_limits)
+        self.cache_dir = self.cache.directory
         self.threads = threads
         self.max_graphs = max_graphs
         self.opset = opset
+        #: True: a graph that is not ready is prepared in the background meanwhile (see the module docstring)
+        self.background_exports = False
         self._weights_hash = weights_sha256(model)
+        self._lock = threading.Lock()  # guards _graphs and _preparing
+        self._one_export = threading.Lock()  # exports and session builds run one at a time
         self._graphs: OrderedDict[ExportSpec, Any] = OrderedDict()
+        self._preparing: dict[ExportSpec, Future] = {}  # in flight, or failed (done with an exception)
         #: the providers of the most recently created InferenceSession, best first (empty before the first call)
         self.providers_in_use: tuple[str, ...] = ()
+        #: what the latest call ran (None before the first call)
+        self.last_run: RunInfo | None = None
+        self._stand_in_noted: set[ExportSpec] = set()  # requested specs whose stand-in was logged
 
     # The attributes the pipeline and the tools read from a model.
     @property
@@ -97,39 +129,95 @@ class OnnxRuntimeModel:
         return self.model.has_confidence
 
     def graph(self, spec: ExportSpec) -> Any:
-        """The onnxruntime InferenceSession for `spec`, exporting and loading it on first use (least recently used go)."""
-        if spec in self._graphs:
-            self._graphs.move_to_end(spec)
-            return self._graphs[spec]
-        path = cached_export(self.model, spec, self._weights_hash, self.cache_dir)
+        """The onnxruntime InferenceSession for `spec`, waiting for its export and load when it is not ready."""
+        with self._lock:
+            if spec in self._graphs:
+                self._graphs.move_to_end(spec)
+                return self._graphs[spec]
+            future = self._preparing.get(spec)
+            if future is not None and future.done() and future.exception() is not None:
+                del self._preparing[spec]  # a caller that waits asks again
+        return self._prepare_in_background(spec).result()
+
+    def wait_for_exports(self, timeout: float | None = None) -> None:
+        """Block until every preparation in flight has ended (tools and tests; never the inference path)."""
+        with self._lock:
+            futures = list(self._preparing.values())
+        done, not_done = wait(futures, timeout)  # a failure is reported to the calls that need that graph
+        if not_done:
+            raise TimeoutError(f"{len(not_done)} ONNX graph(s) still being prepared after {timeout} s")
+
+    def _prepare_in_background(self, spec: ExportSpec) -> Future:
+        """The preparation of `spec`, started unless one is in flight or has failed."""
+        with self._lock:
+            future = self._preparing.get(spec)
+            if future is None:
+                future = self._preparing[spec] = Future()
+                threading.Thread(target=self._prepare, args=(spec, future), name="riav-onnx-export",
+                                 daemon=True).start()
+            return future
+
+    def _prepare(self, spec: ExportSpec, future: Future) -> None:
+        try:
+            with self._one_export:
+                graph = self._load(spec)
+        except BaseException as err:  # kept in the future: the calls that need this graph report it
+            log.error("ONNX graph for %s could not be prepared: %s: %s", _describe(spec), type(err).__name__,
+                      clip_repr(str(err), 300))
+            future.set_exception(err)
+            return
+        with self._lock:
+            self._graphs[spec] = graph
+            while len(self._graphs) > self.max_graphs:
+                self._graphs.popitem(last=False)
+            del self._preparing[spec]
+        future.set_result(graph)
+
+    def _load(self, spec: ExportSpec) -> Any:
+        entry = self.cache.get(self.model, spec, self._weights_hash)
         options = self._ort.SessionOptions()
         threads = self.threads if self.threads is not None else torch.get_num_threads()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
-        graph = self._ort.InferenceSession(str(path), sess_options=options,
-                                             providers=self._provider_options())
+        graph = self._ort.InferenceSession(str(entry.onnx), sess_options=options,
+                                           providers=self._provider_options(entry))
         active = graph.get_providers()
         if self.device.startswith("cuda") and active[0] not in GPU_PROVIDERS:
             raise RuntimeError(f"device={self.device} but onnxruntime placed the graph on {active[0]} "
                                f"(CUDA libraries missing?); refusing to run on the CPU")
-        log.info("onnxruntime InferenceSession for %s on %s", path.name, ", ".join(active))
+        log.info("onnxruntime InferenceSession for %s on %s", entry.onnx.name, ", ".join(active))
         self.providers_in_use = tuple(active)
-        self._graphs[spec] = graph
-        while len(self._graphs) > self.max_graphs:
-            self._graphs.popitem(last=False)
         return graph
 
-    def _provider_options(self) -> list[Any]:
+    def _provider_options(self, entry: CacheEntry) -> list[Any]:
         out: list[Any] = []
         for name in self.providers:
-            if name == "TensorrtExecutionProvider":  # engine builds take minutes: keep them next to the files
-                out.append((name, {"trt_engine_cache_enable": True,
-                                   "trt_engine_cache_path": str(self.cache_dir / "tensorrt")}))
+            if name == "TensorrtExecutionProvider":  # engines of this graph only, removed with its cache entry
+                out.append((name, {"trt_engine_cache_enable": True, "trt_engine_cache_path": str(entry.engines)}))
             elif name == "CUDAExecutionProvider" and ":" in self.device:
                 out.append((name, {"device_id": int(self.device.split(":")[1])}))
             else:
                 out.append(name)
         return out
+
+    def _session_for(self, spec: ExportSpec) -> tuple[ExportSpec, Any]:
+        """(the spec that runs, its session): `spec`'s own, or in background mode a ready stand-in."""
+        with self._lock:
+            if spec in self._graphs:
+                self._graphs.move_to_end(spec)
+                return spec, self._graphs[spec]
+        if not self.background_exports:
+            return spec, self.graph(spec)
+        future = self._prepare_in_background(spec)
+        with self._lock:
+            stand_ins = [(s.views, order, s) for order, s in enumerate(self._graphs)
+                         if (s.width, s.height, s.opset) == (spec.width, spec.height, spec.opset)
+                         and s.views <= spec.views]
+            if stand_ins:
+                used = max(stand_ins)[2]
+                self._graphs.move_to_end(used)
+                return used, self._graphs[used]
+        return spec, future.result()  # nothing to run meanwhile; raises when the preparation failed
 
     def __call__(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                  iters: int | None = None, depth_range: tuple[float, float] | None = None) -> dict[str, torch.Tensor]:
@@ -141,12 +229,26 @@ class OnnxRuntimeModel:
         if images.shape[0] != 1:
             raise ValueError(f"the ONNX graph takes one sample (batch 1), got a batch of {images.shape[0]}")
         n, _, height, width = images.shape[1:]
-        graph = self.graph(ExportSpec(iters, width, height, n, self.opset))
-        feeds = dict(zip(INPUT_NAMES, (_numpy(images), _numpy(intrinsics), _numpy(cam_to_world),
-                                       np.asarray(depth_range, dtype=np.float32))))
+        requested = ExportSpec(iters, width, height, n, self.opset)
+        used, graph = self._session_for(requested)
+        views = used.views  # a stand-in with fewer views runs the reference and the first (best) sources
+        feeds = dict(zip(INPUT_NAMES, (_numpy(images[:, :views]), _numpy(intrinsics[:, :views]),
+                                       _numpy(cam_to_world[:, :views]), np.asarray(depth_range, dtype=np.float32))))
         results = graph.run(list(output_names(self.model)), feeds)
+        with self._lock:
+            preparing = tuple(s for s, f in self._preparing.items() if not f.done())
+            failed = tuple(s for s, f in self._preparing.items() if f.done() and f.exception() is not None)
+        self.last_run = RunInfo(requested, used, preparing, failed)
+        if used != requested and requested not in self._stand_in_noted:
+            self._stand_in_noted.add(requested)
+            log.info("ONNX graph for %s not ready (%s); running %s until it is", _describe(requested),
+                     "its preparation failed" if requested in failed else "exporting", _describe(used))
         return {name: torch.from_numpy(value).to(images.device)
                 for name, value in zip(output_names(self.model), results)}
+
+
+def _describe(spec: ExportSpec) -> str:
+    return f"T={spec.iters}, {spec.views} views, {spec.width}x{spec.height}"
 
 
 def _numpy(tensor: torch.Tensor) -> np.ndarray:
