@@ -59,6 +59,7 @@ setup(
             "riav-depth-node = riav_ros.node_cli:main",
             "riav-replay = riav_ros.replay:main",
             "riav-bag-play = riav_ros.bag_play:main",
+            "riav-bag-repair = riav_ros.bag.repair:main",
             "riav-make-demo-bag = riav_ros.demo:make_demo_bag_main",
             "riav-demo = riav_ros.demo:main",
             "riav-train = riav_core.train.cli:main",
