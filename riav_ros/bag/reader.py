@@ -266,7 +266,9 @@ class BagReader:
             if str(exc) != "unchunked":
                 kept = (" (schemas and channels from its summary)" if f.schemas or f.channels else
                         " (its definitions kept for channels nothing else defines)" if f.unverified_channels else "")
-                self._problem(None, "no_summary", f"{path}: {exc}; reading it with a linear scan{kept}")
+                hint = "" if str(exc) == "no summary section" else (  # a cut file, or a damaged summary
+                    f" (run riav-bag-repair {path} -o FIXED.mcap to make it readable by strict readers)")
+                self._problem(None, "no_summary", f"{path}: {exc}; reading it with a linear scan{kept}{hint}")
             self._scan_linear(f)
             self._count_unfound_chunks(f, indexed)
         if "rosbag2" in f.metadata and not self.metadata:
