@@ -172,6 +172,9 @@ class ReplaySummary:
         ]
         if self.input_skipped:
             lines.append("  input damage, skipped: " + ", ".join(f"{k} {v}" for k, v in self.input_skipped.items()))
+            if {"truncated_chunk", "truncated_record"} & self.input_skipped.keys():
+                file = self.input if self.input.endswith(".mcap") else "FILE"  # a bag directory: its .mcap
+                lines.append(f"  INPUT was cut short: run riav-bag-repair {file} to make it readable by strict readers")
         if self.evaluation is not None:
             ev = self.evaluation
             lines.append(f"  evaluation: {ev.scored} of {len(ev.frames)} predictions scored "
