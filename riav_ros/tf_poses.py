@@ -11,12 +11,14 @@ that stamp, just before the image.
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped
 
+from riav_core.text import clip_repr
 from riav_ros.bag import BagReader
 from riav_ros.conversions import ConversionError, matrix_to_quaternion, stamp_to_seconds, transform_from_xyz_quat
 from riav_ros.tf_tree import TransformLookupError, TransformTree
@@ -34,19 +36,45 @@ def _matrix(transform: Any) -> np.ndarray:
     return transform_from_xyz_quat((t.x, t.y, t.z, q.x, q.y, q.z, q.w))
 
 
-def load_transform_tree(reader: BagReader, topics: list[str]) -> tuple[TransformTree, int]:
-    """Every transform on ``topics`` (``/tf_static`` ones static); returns the tree and how many were unusable."""
-    tree, bad = TransformTree(), 0
+def _malformed(topic: str, what: str, exc: Exception | None = None) -> TransformLookupError:
+    because = f" ({clip_repr(str(exc))})" if exc is not None else ""
+    return TransformLookupError("bad_tf_message", f"{clip_repr(topic)}: {what}{because}; the bag's schema for "
+                                f"{TF_TYPE} lacks its fields (transforms[].header.frame_id, .stamp, "
+                                "child_frame_id, transform.translation, transform.rotation)")
+
+
+def load_transform_tree(reader: BagReader, topics: list[str],
+                        buffer_duration: float = math.inf) -> tuple[TransformTree, int]:
+    """Every transform on ``topics`` (``/tf_static`` ones static); returns the tree and how many were unusable.
+
+    ``buffer_duration`` is the tree's window; replay reads the whole bag before the first image, so it keeps
+    every transform (inf): a window behind the newest stamp would leave only the bag's last seconds. Transforms
+    that are not rigid, name no frames or are refused by the tree (a loop, too deep) are counted and logged;
+    a message without the fields of a TFMessage is TransformLookupError ``bad_tf_message``.
+    """
+    tree, bad = TransformTree(buffer_duration), 0
     for message in reader.messages(topics=topics):
         static = message.topic.endswith("tf_static")
-        for ts in message.msg.transforms:
+        transforms = getattr(message.msg, "transforms", None)
+        if transforms is None or isinstance(transforms, (str, bytes)) or not hasattr(transforms, "__iter__"):
+            raise _malformed(message.topic, "a message has no list 'transforms'")
+        for ts in transforms:
             try:
-                tree.add(str(ts.header.frame_id).lstrip("/"), str(ts.child_frame_id).lstrip("/"),
-                         _matrix(ts.transform), stamp_to_seconds(ts.header.stamp), static=static)
-            except (ConversionError, ValueError):
+                parent, child = str(ts.header.frame_id).lstrip("/"), str(ts.child_frame_id).lstrip("/")
+                stamp, matrix = stamp_to_seconds(ts.header.stamp), _matrix(ts.transform)
+            except ConversionError:
+                bad += 1
+                continue
+            except (AttributeError, TypeError, ValueError) as exc:
+                raise _malformed(message.topic, "a transform lacks a field or has one of another type", exc) from None
+            try:
+                tree.add(parent, child, matrix, stamp, static=static)
+            except ValueError:  # TransformRefusedError included: counted in tree.refused
                 bad += 1
     if bad:
-        log.warning("%d transforms in %s are not rigid or name no frames; ignored", bad, ", ".join(topics))
+        refused = ", ".join(f"{reason}: {n}" for reason, n in sorted(tree.refused.items()))
+        log.warning("%d transforms in %s are not rigid, name no frames or were refused%s; ignored", bad,
+                    ", ".join(topics), f" ({refused})" if refused else "")
     return tree, bad
 
 

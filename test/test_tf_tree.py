@@ -2,11 +2,14 @@
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 import pytest
 
-from riav_ros.tf_tree import TransformLookupError, TransformTree
+from riav_ros.bag import BagReader, BagWriter
+from riav_ros.tf_poses import load_transform_tree
+from riav_ros.tf_tree import MAX_DEPTH, TransformLookupError, TransformRefusedError, TransformTree
 
 
 def _T(x=0.0, y=0.0, z=0.0, yaw_deg=0.0) -> np.ndarray:
@@ -77,9 +80,164 @@ def test_replacing_transforms():
     tree.add("a", "b", _T(x=1.0), 5.0)
     tree.add("a", "b", _T(x=3.0), 5.0)  # same stamp: replaced
     np.testing.assert_allclose(tree.lookup("a", "b", 5.0), _T(x=3.0))
-    tree.add("c", "b", _T(y=1.0), static=True)  # a new parent replaces the edge
-    with pytest.raises(TransformLookupError, match="no_path"):
-        tree.lookup("a", "b", 5.0)
-    np.testing.assert_allclose(tree.lookup("c", "b", 0.0), _T(y=1.0))
+    tree.add("a", "c", _T(y=1.0), static=True)
+    tree.add("a", "c", _T(y=2.0), static=True)  # a static one again: replaced
+    np.testing.assert_allclose(tree.lookup("a", "c", 0.0), _T(y=2.0))
     with pytest.raises(ValueError):
         tree.add("a", "a", np.eye(4), static=True)
+
+
+# ------------------------------------------------------------------------------ what tf2 refuses or bounds
+
+def test_a_transform_that_closes_a_loop_is_refused_and_counted():
+    tree = TransformTree()
+    tree.add("map", "odom", _T(x=1.0), static=True)
+    tree.add("odom", "cam", _T(x=1.0), 10.0)
+    with pytest.raises(TransformRefusedError) as err:
+        tree.add("cam", "map", _T(x=-104.0), 10.0)  # cam -> map closes map -> odom -> cam
+    assert err.value.reason == "cycle" and "cam -> map" in str(err.value)
+    with pytest.raises(TransformRefusedError, match="cycle"):
+        tree.add("cam", "odom", _T(x=5.0), static=True)  # a loop of two
+    assert tree.refused == {"cycle": 2}
+    np.testing.assert_allclose(tree.lookup("map", "cam", 10.0), _T(x=2.0), atol=1e-12)
+    assert tree.frames == ["cam", "map", "odom"]
+
+
+def test_a_chain_deeper_than_max_depth():
+    """8,000 links of x = 1 m each. Built from the root down, every link that would put a frame more than 1000
+    links below its root is refused (7 of them); built from the leaf up, the tree takes all but a lookup
+    across more than 1000 links is no_path."""
+    assert MAX_DEPTH == 1000
+    down = TransformTree()
+    refused = []
+    for k in range(1, 8001):
+        try:
+            down.add(f"f{k - 1}", f"f{k}", _T(x=1.0), static=True)
+        except TransformRefusedError as err:
+            assert err.reason == "too_deep" and "more than 1000 links below its root" in err.detail
+            refused.append(k)
+    assert refused == [1001, 2002, 3003, 4004, 5005, 6006, 7007] and down.refused == {"too_deep": 7}
+    np.testing.assert_allclose(down.lookup("f0", "f1000", 0.0), _T(x=1000.0), atol=1e-9)
+    assert not down.path_exists("f0", "f1001")
+
+    up = TransformTree()
+    for k in range(8000, 0, -1):
+        up.add(f"g{k - 1}", f"g{k}", _T(x=1.0), 5.0)
+    np.testing.assert_allclose(up.lookup("g7000", "g8000", 5.0), _T(x=1000.0), atol=1e-9)
+    with pytest.raises(TransformLookupError) as err:
+        up.lookup("g0", "g8000", 5.0)
+    assert err.value.reason == "no_path" and "more than 1000 links below its root" in err.value.detail
+    assert not up.path_exists("g0", "g8000") and up.refused == {}
+
+
+def test_out_of_order_stamps_stay_within_the_window():
+    """200,000 stamps 1 ms apart (200 s), each block of 10 added newest first: the tree never holds more than
+    twice the 10 s window (10,001 stamps) plus 64, refuses what is older than the window, and interpolates."""
+    tree = TransformTree(buffer_duration=10.0)
+    most = 0
+    for block in range(20_000):
+        for k in range(9, -1, -1):
+            i = block * 10 + k
+            tree.add("odom", "base", _T(x=i * 1e-3), i * 1e-3)
+        most = max(most, tree.stored)
+    assert most <= 2 * 10_001 + 64
+    newest = 199.999
+    with pytest.raises(TransformRefusedError) as err:
+        tree.add("odom", "base", _T(), newest - 10.5)
+    assert err.value.reason == "old_data" and tree.refused == {"old_data": 1}
+    np.testing.assert_allclose(tree.lookup("odom", "base", 195.0005)[:3, 3], (195.0005, 0.0, 0.0), atol=1e-9)
+    np.testing.assert_allclose(tree.lookup("odom", "base", 190.0)[:3, 3], (190.0, 0.0, 0.0), atol=1e-9)
+    with pytest.raises(TransformLookupError, match="pose_too_old"):
+        tree.lookup("odom", "base", 189.9)
+    assert tree.stored <= 2 * 10_001 + 64
+
+
+def test_the_window_drops_transforms_older_than_10_s_behind_the_newest():
+    tree = TransformTree()  # tf2's default cache_time
+    assert tree.buffer_duration == 10.0
+    tree.add("map", "odom", _T(y=1.0), static=True)
+    for i in range(2001):  # 0 .. 100 s, every 50 ms, x = t
+        tree.add("odom", "base", _T(x=i * 0.05), i * 0.05)
+    assert tree.stored <= 2 * 201 + 64
+    for stamp in (89.99, 50.0, 0.0):
+        with pytest.raises(TransformLookupError) as err:
+            tree.lookup("map", "base", stamp)
+        assert err.value.reason == "pose_too_old" and "90.000 s" in err.value.detail
+    for stamp, x in ((90.0, 90.0), (95.025, 95.025), (99.99, 99.99)):
+        np.testing.assert_allclose(tree.lookup("map", "base", stamp), _T(x=x, y=1.0), atol=1e-9)
+    np.testing.assert_allclose(tree.lookup("map", "odom", 0.0), _T(y=1.0))  # static: no time limit
+
+
+def test_a_static_transform_keeps_the_dynamic_history_of_its_child():
+    tree = TransformTree()
+    tree.add("a", "b", _T(x=1.0), 1.0)
+    tree.add("a", "b", _T(x=2.0), 2.0)
+    tree.add("a", "b", _T(x=9.0), static=True)  # one /tf_static message for a child that moves
+    np.testing.assert_allclose(tree.lookup("a", "b", 1.5, max_gap=1.0), _T(x=1.5), atol=1e-12)
+    np.testing.assert_allclose(tree.lookup("a", "b", 2.0), _T(x=2.0), atol=1e-12)
+    tree.add("a", "b", _T(x=3.0), 3.0)
+    np.testing.assert_allclose(tree.lookup("a", "b", 2.5, max_gap=1.0), _T(x=2.5), atol=1e-12)
+
+
+def test_a_new_parent_applies_from_its_stamp_and_keeps_the_old_history():
+    tree = TransformTree()
+    tree.add("a", "b", _T(x=1.0), 1.0)
+    tree.add("a", "b", _T(x=2.0), 2.0)
+    tree.add("c", "b", _T(y=3.0), 3.0)  # b moves under c from 3 s on
+    tree.add("c", "b", _T(y=4.0), 4.0)
+    np.testing.assert_allclose(tree.lookup("a", "b", 1.5, max_gap=1.0), _T(x=1.5), atol=1e-12)
+    np.testing.assert_allclose(tree.lookup("c", "b", 3.5, max_gap=1.0), _T(y=3.5), atol=1e-12)
+    with pytest.raises(TransformLookupError, match="no_path"):
+        tree.lookup("a", "b", 3.5)
+    with pytest.raises(TransformLookupError) as err:
+        tree.lookup("a", "b", 2.5, max_gap=5.0)  # b is under a until 3 s, bracketed by a transform under c
+    assert err.value.reason == "pose_gap" and "changes parent from a to c" in err.value.detail
+    with pytest.raises(TransformLookupError, match="no_path"):
+        tree.lookup("c", "b", 2.5, max_gap=5.0)
+    assert tree.path_exists("c", "b") and not tree.path_exists("a", "b")
+
+
+def test_a_10_kb_frame_name_is_clipped_in_every_message():
+    name = "x" * 10_000
+    tree = TransformTree()
+    tree.add("map", "odom", _T(), 1.0)
+    tree.add(name, "map", _T(), static=True)
+    errors = []
+    for call in (lambda: tree.lookup("map", "y" * 10_000, 1.0),        # no_path, lists the frames
+                 lambda: tree.lookup(name, "odom", 0.0),                 # pose_too_old names the link
+                 lambda: tree.add("odom", name, _T(), 1.0),              # cycle
+                 lambda: tree.add(name, name, _T(), 1.0)):               # ValueError
+        with pytest.raises((TransformLookupError, ValueError)) as err:
+            call()
+        errors.append(str(err.value))
+    assert all(len(text) < 600 for text in errors), [len(text) for text in errors]
+    assert all("x" * 100 not in text and "y" * 100 not in text for text in errors)
+
+
+# ------------------------------------------------------------------------------ TF from a bag
+
+def _cdr_strings(values: list[str]) -> bytes:
+    """CDR (little endian) of a message whose only field is ``string[]``."""
+    out = bytearray(b"\x00\x01\x00\x00") + struct.pack("<I", len(values))
+    for value in values:
+        out += b"\x00" * (-len(out) % 4)  # the CDR header is not counted in the alignment
+        data = value.encode() + b"\x00"
+        out += struct.pack("<I", len(data)) + data
+    return bytes(out)
+
+
+@pytest.mark.parametrize("definition, data, what", [
+    ("string data", b"\x00\x01\x00\x00" + struct.pack("<I", 3) + b"hi\x00", "no list 'transforms'"),
+    ("string[] transforms", _cdr_strings(["map", "odom"]), "a transform lacks a field"),
+], ids=["no transforms field", "transforms of strings"])
+def test_a_tf_message_without_the_expected_fields_is_a_clear_error(tmp_path, definition, data, what):
+    """A bag whose /tf schema is named tf2_msgs/msg/TFMessage but defines other fields."""
+    path = tmp_path / "odd_tf.mcap"
+    with BagWriter(path) as writer:
+        writer.add_topic("/tf", "tf2_msgs/msg/TFMessage", schema=("ros2msg", definition))
+        writer.write("/tf", data, 1_000_000_000)
+    with BagReader(path) as reader:
+        assert len(list(reader.messages(topics=["/tf"]))) == 1  # the bag decodes, only the fields are wrong
+        with pytest.raises(TransformLookupError) as err:
+            load_transform_tree(reader, ["/tf"])
+    assert err.value.reason == "bad_tf_message" and what in err.value.detail and "'/tf'" in err.value.detail
