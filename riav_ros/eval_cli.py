@@ -44,6 +44,8 @@ def evaluate_bag(args: argparse.Namespace) -> dict[str, dict[str, Any]] | None:
         return None
     if not args.gt_topic:
         raise SystemExit("riav-eval: --bag needs --gt-topic (the ground-truth depth topic)")
+    if args.frame_range is not None:
+        raise SystemExit("riav-eval: --frame-range applies to --data only (riav-replay --max-frames limits a bag)")
     try:
         replay_module = importlib.import_module("riav_ros.replay")  # only now: it needs the ROS wheels
     except ImportError as exc:

@@ -1,1 +1,1 @@
-"""Data: synthetic posed RGB-D sequences and readers for exported real datasets (ScanNet, 7-Scenes)."""
+"""Data: synthetic posed RGB-D sequences, readers for exported real datasets (ScanNet, 7-Scenes) and frame-NNNNNN folders (rgbd_folder)."""

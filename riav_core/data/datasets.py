@@ -15,12 +15,16 @@ Scene folder layout::
     <scene>/depth/*.png          uint16 depth in millimetres, 0 = invalid, same stems as the images
     <scene>/poses.txt            one row-major 4x4 camera-to-world pose per line (metres)
     <scene>/K.txt                3x3 intrinsics of the colour frames as stored (pixels)
+
+Folders in the ``frame-NNNNNN.{color.jpg,depth.png,pose.txt}`` layout (7-Scenes, 3DMatch, the tsdf-fusion
+samples) are read by ``riav_core.data.rgbd_folder`` and served the same way (``read_scenes``).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Sequence
+from functools import partial
+from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -29,7 +33,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from riav_core import keyframes
-from riav_core.data import realism, synthetic
+from riav_core.data import realism, rgbd_folder, synthetic
 from riav_core.geometry import resize_intrinsics
 from riav_core.text import clip_repr
 
@@ -210,6 +214,10 @@ class SceneRecording:
     depth_paths: tuple[Path, ...] | None  # None when the scene has no depth folder
     cam_to_world: np.ndarray = field(repr=False)  # [N,4,4] metres
     K: np.ndarray = field(repr=False)  # [3,3] pixels, for the stored image size
+    #: Applied to each depth map (metres) before resizing, e.g. rgbd_folder.register_depth into the colour camera.
+    depth_transform: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+    frame_numbers: tuple[int, ...] | None = None  # the files' frame numbers when they are not 0..N-1
+    skipped_repeats: tuple[int, ...] = ()  # frame numbers left out as repeats of the frame before
 
     def __len__(self) -> int:
         return len(self.image_paths)
@@ -236,6 +244,51 @@ def read_scene(root: str | Path) -> SceneRecording:
     return SceneRecording(root.name, root, images, depths, poses, K)
 
 
+def recording_from_rgbd(folder: rgbd_folder.RgbdFolder) -> SceneRecording:
+    """The SceneRecording of a frame-NNNNNN folder (its registration, if any, becomes the depth transform)."""
+    transform = None if folder.registration is None else partial(rgbd_folder.register_depth,
+                                                                 registration=folder.registration)
+    return SceneRecording(folder.name, folder.root, folder.color_paths, folder.depth_paths, folder.cam_to_world,
+                          folder.K, depth_transform=transform, frame_numbers=folder.frame_numbers,
+                          skipped_repeats=folder.skipped_repeats)
+
+
+def _slice_scene(scene: SceneRecording, frames: rgbd_folder.FrameRange) -> SceneRecording:
+    """The frames of a DVMVS-layout scene whose position (its frame number) lies in ``frames``."""
+    keep = [i for i in range(len(scene)) if i in frames]
+    if not keep:
+        raise ValueError(f"{scene.root}: no frames in range {frames} (the scene has {len(scene)})")
+    return replace(scene, image_paths=tuple(scene.image_paths[i] for i in keep),
+                   depth_paths=None if scene.depth_paths is None else tuple(scene.depth_paths[i] for i in keep),
+                   cam_to_world=scene.cam_to_world[keep], frame_numbers=tuple(keep))
+
+
+def read_scenes(folder: str | Path, frames: rgbd_folder.FrameRange | None = None) -> list[SceneRecording]:
+    """Every scene at or under ``folder``: DVMVS-layout scenes (poses.txt) and frame-NNNNNN folders, sorted.
+
+    ``frames`` keeps the frames with those numbers (file numbers of frame-NNNNNN folders, positions in a DVMVS
+    scene); repeated frames of frame-NNNNNN folders are skipped (rgbd_folder.RepeatConfig).
+    """
+    folder = Path(folder)
+
+    def read(root: Path) -> SceneRecording:
+        if rgbd_folder.is_rgbd_folder(root):
+            return recording_from_rgbd(rgbd_folder.read_rgbd_folder(root, frames))
+        scene = read_scene(root)
+        return scene if frames is None else _slice_scene(scene, frames)
+
+    def is_scene(path: Path) -> bool:
+        return (path / "poses.txt").is_file() or rgbd_folder.is_rgbd_folder(path)
+
+    if is_scene(folder):
+        return [read(folder)]
+    roots = sorted(p for p in folder.iterdir() if is_scene(p)) if folder.is_dir() else []
+    if not roots:
+        raise FileNotFoundError(f"no scene folders (poses.txt, or camera-intrinsics.txt with frame-NNNNNN.pose.txt) "
+                                f"at or under {folder}")
+    return [read(root) for root in roots]
+
+
 def load_rgb(path: str | Path) -> np.ndarray:
     """Colour image as float32 RGB [H,W,3] in [0,1] (8- or 16-bit files)."""
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -258,6 +311,24 @@ def load_depth_png(path: str | Path, units_per_metre: float = 1000.0) -> np.ndar
 # --------------------------------------------------------------------------------------------------------
 # Datasets
 # --------------------------------------------------------------------------------------------------------
+
+#: ``data:`` of a training config that names frame-NNNNNN folders: ``rgbd_folder:PATH`` or
+#: ``rgbd_folder:PATH@START:END`` (frame numbers; e.g. @0:800 keeps the tail 800: for evaluation).
+RGBD_FOLDER_PREFIX = "rgbd_folder:"
+
+
+def parse_rgbd_folder_spec(text: str) -> tuple[Path, rgbd_folder.FrameRange | None]:
+    """``rgbd_folder:PATH[@START:END]`` -> (PATH, frame range); ValueError for anything else."""
+    if not text.startswith(RGBD_FOLDER_PREFIX):
+        raise ValueError(f"expected {RGBD_FOLDER_PREFIX}PATH[@START:END], got {clip_repr(text)}")
+    body = text[len(RGBD_FOLDER_PREFIX):]
+    path, at, frames = body.rpartition("@")
+    if not at or ":" not in frames:
+        path, frames = body, ""
+    if not path:
+        raise ValueError(f"{clip_repr(text)} names no folder")
+    return Path(path), rgbd_folder.parse_frame_range(frames)
+
 
 
 @dataclass(frozen=True)
@@ -295,12 +366,12 @@ class SceneDataset(Dataset):
 
     def __init__(
         self,
-        scene_roots: Sequence[str | Path],
+        scene_roots: Sequence[str | Path | SceneRecording],
         config: SampleConfig = SampleConfig(),
         samples: Sequence[tuple[int, ...]] | None = None,
     ) -> None:
         self.config = config
-        self.scenes = [read_scene(root) for root in scene_roots]
+        self.scenes = [root if isinstance(root, SceneRecording) else read_scene(root) for root in scene_roots]
         if samples is None:
             samples = [(s, *frames) for s, scene in enumerate(self.scenes) for frames in _select(scene.cam_to_world, config)]
         self.samples = [tuple(int(v) for v in sample) for sample in samples]
@@ -321,7 +392,10 @@ class SceneDataset(Dataset):
         if scene.depth_paths is None:
             depth = np.zeros(out_hw, dtype=np.float32)
         else:
-            depth = resize_depth(load_depth_png(scene.depth_paths[frames[0]], self.config.depth_units_per_metre), out_hw)
+            depth = load_depth_png(scene.depth_paths[frames[0]], self.config.depth_units_per_metre)
+            if scene.depth_transform is not None:
+                depth = scene.depth_transform(depth)
+            depth = resize_depth(depth, out_hw)
         sample = _as_sample(images, depth, intrinsics, scene.cam_to_world[frames], frames)
         sample["scene_index"] = torch.tensor(scene_index)
         return sample

@@ -1,6 +1,6 @@
 """`riav-eval`: score the learned model and the plane-sweep baseline on the same frames, print one table.
 
-    riav-eval [--checkpoint PATH] [--benchmark synthetic | --data FOLDER]
+    riav-eval [--checkpoint PATH] [--benchmark synthetic | --data FOLDER [--frame-range START:END]]
               [--iters 12] [--size 320x256] [--max-predictions N] [--methods model,plane_sweep] [--json out.json]
 
 stdout gets only the markdown table (method x metrics, median seconds per prediction, number of scored
@@ -21,6 +21,7 @@ from typing import Any, Callable
 import torch
 
 from riav_core.checkpoint import DEFAULT_WEIGHTS, load_model
+from riav_core.data.rgbd_folder import FrameRange, parse_frame_range
 from riav_core.evaluation.benchmark import (
     DEFAULT_CACHE_DIR, BenchmarkConfig, EvalSet, build_benchmark, evaluate_method, metrics_by_baseline,
     model_method, plane_sweep_method, relative_improvement, renderer_fingerprint, selection_fingerprint,
@@ -56,6 +57,13 @@ def parse_methods(text: str) -> list[str]:
     return methods
 
 
+def _frame_range(text: str) -> FrameRange | None:
+    try:
+        return parse_frame_range(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def parse_pose_noise(text: str) -> tuple[float, float]:
     """'DEG,METRES' -> (rotation std in degrees, translation std per axis in metres)."""
     try:
@@ -75,7 +83,8 @@ def build_parser(add_sources: SourceHook | None = None) -> argparse.ArgumentPars
     source = p.add_mutually_exclusive_group()
     source.add_argument("--benchmark", choices=["synthetic"], default="synthetic",
                         help="the held-out synthetic benchmark (default)")
-    source.add_argument("--data", type=Path, help="a DeepVideoMVS-layout scene folder, or a folder of them")
+    source.add_argument("--data", type=Path, help="a scene folder (DeepVideoMVS export with poses.txt, or "
+                        "frame-NNNNNN.{color.jpg,depth.png,pose.txt} + camera-intrinsics.txt), or a folder of them")
     if add_sources is not None:
         add_sources(p, source)
     p.add_argument("--iters", type=int, default=12, help="GRU iterations per depth pass (default 12)")
@@ -86,6 +95,9 @@ def build_parser(add_sources: SourceHook | None = None) -> argparse.ArgumentPars
     p.add_argument("--json", type=Path, help="write config, overall numbers, latency and per-prediction rows")
     p.add_argument("--sequences", type=int, default=BenchmarkConfig.num_sequences, help="synthetic sequences")
     p.add_argument("--frames", type=int, default=BenchmarkConfig.num_frames, help="frames per synthetic sequence")
+    p.add_argument("--frame-range", type=_frame_range, metavar="START:END",
+                   help="--data: score only frames START..END-1 (frame numbers; either end may be left out, "
+                        "e.g. 800: for the held-out tail of a sequence trained on 0:800)")
     p.add_argument("--pose-noise", type=parse_pose_noise, default=(0.0, 0.0), metavar="DEG,METRES",
                    help="noise on the given synthetic poses (default 0,0)")
     p.add_argument("--planes", type=int, help="plane-sweep planes (default: the model's coarse bins, else 64)")
@@ -110,8 +122,20 @@ def _eval_set(args: argparse.Namespace) -> tuple[EvalSet, dict[str, Any]]:
     if args.data is not None:
         from riav_core.evaluation.datasets_eval import DatasetEvalConfig, SceneBenchmark
 
-        config = DatasetEvalConfig(height=height, width=width, max_predictions=args.max_predictions)
-        return SceneBenchmark(args.data, config), {"data": str(args.data), **dataclasses.asdict(config)}
+        config = DatasetEvalConfig(height=height, width=width, max_predictions=args.max_predictions,
+                                   frames=args.frame_range)
+        try:
+            scenes = SceneBenchmark(args.data, config)
+        except (OSError, ValueError) as err:  # missing folder or file, unreadable or non-rigid pose, empty range
+            raise SystemExit(f"riav-eval: --data {args.data}: {err}") from None
+        log_progress(args, f"riav-eval: {len(scenes)} predictions from {args.data}"
+                           + "".join(f"; {name}: {n} repeated frames skipped"
+                                     for name, n in scenes.skipped_repeats.items() if n))
+        setup = {"data": str(args.data), **dataclasses.asdict(config), "frames": None if config.frames is None
+                 else str(config.frames), "skipped_repeats": scenes.skipped_repeats}
+        return scenes, setup
+    if args.frame_range is not None:
+        raise SystemExit("riav-eval: --frame-range applies to --data only")
     config = BenchmarkConfig(num_sequences=args.sequences, num_frames=args.frames, height=height, width=width,
                              pose_rotation_deg=args.pose_noise[0], pose_translation_m=args.pose_noise[1],
                              iters=args.iters, max_predictions=args.max_predictions)

@@ -1,9 +1,11 @@
-"""The benchmark's evaluation over exported real scenes (DeepVideoMVS folder layout, e.g. ScanNet, 7-Scenes).
+"""The benchmark's evaluation over real scenes: DeepVideoMVS exports (ScanNet, 7-Scenes) and frame-NNNNNN folders.
 
 Why: real data must be scored with the same keyframe selection and the same loop as the synthetic benchmark,
 so this only turns scene folders into `EvalSample`s: frames from `benchmark.select_predictions` on the
 scene's poses, pixels from `datasets.SceneDataset` (resized with exactly scaled K, depth nearest-resized),
 capped round-robin over the scenes like the synthetic benchmark. Then `benchmark.evaluate_method` applies.
+A frame range (e.g. the held-out tail 800: of a sequence whose first 800 frames were trained on) limits the
+frames before selection; sample rows carry the files' frame numbers.
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from pathlib import Path
 from typing import Iterator
 
 from riav_core.data import datasets
+from riav_core.data.rgbd_folder import FrameRange
 from riav_core.evaluation.benchmark import EvalSample, cap_round_robin, select_predictions
 from riav_core.evaluation.metrics import MetricsConfig
 
@@ -26,17 +29,7 @@ class DatasetEvalConfig:
     n_measurement_frames: int = 2
     max_predictions: int | None = None
     depth_units_per_metre: float = 1000.0  # depth PNG units (DVMVS exports: millimetres)
-
-
-def scene_roots(folder: str | Path) -> list[Path]:
-    """`folder` itself when it is a scene (has poses.txt), else its scene subfolders, sorted."""
-    folder = Path(folder)
-    if (folder / "poses.txt").exists():
-        return [folder]
-    roots = sorted(p for p in folder.iterdir() if (p / "poses.txt").exists()) if folder.is_dir() else []
-    if not roots:
-        raise FileNotFoundError(f"no scene folders (with poses.txt) at or under {folder}")
-    return roots
+    frames: FrameRange | None = None  # frame numbers to score (None = all)
 
 
 class SceneBenchmark:
@@ -47,14 +40,19 @@ class SceneBenchmark:
         self.metrics_config = MetricsConfig(min_depth=config.depth_range[0], max_depth=config.depth_range[1])
         sample_config = datasets.SampleConfig(height=config.height, width=config.width, selection="keyframes",
                                               depth_units_per_metre=config.depth_units_per_metre)
-        self.dataset = datasets.SceneDataset(scene_roots(folder), sample_config, samples=[])
+        self.dataset = datasets.SceneDataset(datasets.read_scenes(folder, config.frames), sample_config, samples=[])
         scenes = self.dataset.scenes
         without_depth = [s.name for s in scenes if s.depth_paths is None]
         if without_depth:
-            raise FileNotFoundError(f"scenes without a depth/ folder cannot be scored: {without_depth}")
+            raise FileNotFoundError(f"scenes without depth maps cannot be scored: {without_depth}")
         selections = cap_round_robin(
             [select_predictions(s.cam_to_world, config.n_measurement_frames) for s in scenes], config.max_predictions)
         self.dataset.samples = [(k, ref, *meas) for k, rows in enumerate(selections) for ref, meas in rows]
+
+    @property
+    def skipped_repeats(self) -> dict[str, int]:
+        """Per scene, how many frames were left out as repeats."""
+        return {s.name: len(s.skipped_repeats) for s in self.dataset.scenes}
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -62,7 +60,9 @@ class SceneBenchmark:
     def __iter__(self) -> Iterator[EvalSample]:
         for index, (scene_index, reference, *measurements) in enumerate(self.dataset.samples):
             item = self.dataset[index]
-            yield EvalSample(sequence=self.dataset.scenes[scene_index].name, reference=reference,
-                             measurements=tuple(measurements), images=item["images"][None],
+            scene = self.dataset.scenes[scene_index]
+            number = (lambda i: i) if scene.frame_numbers is None else scene.frame_numbers.__getitem__
+            yield EvalSample(sequence=scene.name, reference=number(reference),
+                             measurements=tuple(number(m) for m in measurements), images=item["images"][None],
                              intrinsics=item["intrinsics"][None], cam_to_world=item["cam_to_world"][None],
                              depth=item["depth"][None])

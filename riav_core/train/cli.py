@@ -1,5 +1,9 @@
 """`riav-train --config train.yaml [-s key=value ...]`: train on synthetic data or a dataset folder.
 
+``data: rgbd_folder:PATH[@START:END]`` trains on frame-NNNNNN folders (7-Scenes, the tsdf-fusion samples):
+PATH is one such folder or a folder of them, START:END limits the frame numbers (e.g. @0:800, so that
+`riav-eval --data PATH --frame-range 800:` scores frames the run never saw); supervised by their depth.
+
 Runs on CPU, on one GPU, or on several with `torchrun --nproc_per_node=N -m riav_core.train.cli ...`
 (DistributedDataParallel; each process reads WORLD_SIZE/RANK/LOCAL_RANK from torchrun).
 
@@ -14,6 +18,7 @@ from pathlib import Path
 
 import yaml
 
+from ..data import datasets
 from ..text import clip_repr
 from .stopping import INTERRUPTED_EXIT_CODE, StopRequest
 from .trainer import TrainConfig, Trainer
@@ -29,6 +34,20 @@ def parse_overrides(items: list[str]) -> dict:
     return values
 
 
+def folder_dataset(config: TrainConfig) -> datasets.SceneDataset | None:
+    """The dataset of ``data: rgbd_folder:...`` (DVMVS crawler triplets at the training size); None otherwise."""
+    if not config.data.startswith(datasets.RGBD_FOLDER_PREFIX):
+        return None
+    if config.keyframe_sample_share:
+        raise ValueError("keyframe_sample_share applies to synthetic data only; scene folders use the crawler")
+    folder, frames = datasets.parse_rgbd_folder_spec(config.data)
+    dataset = datasets.SceneDataset(datasets.read_scenes(folder, frames),
+                                    datasets.SampleConfig(height=config.height, width=config.width))
+    if len(dataset) == 0:
+        raise ValueError(f"{folder}: the crawler found no training triplets (too few frames or too little motion)")
+    return dataset
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="riav-train", description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, help="YAML file with TrainConfig fields")
@@ -40,12 +59,20 @@ def main(argv: list[str] | None = None) -> int:
         values = yaml.safe_load(args.config.read_text()) or {}
     values.update(parse_overrides(args.set))
     config = TrainConfig.from_dict(values)
+    try:
+        dataset = folder_dataset(config)
+    except (OSError, ValueError) as err:
+        raise SystemExit(f"riav-train: data {clip_repr(config.data)}: {err}") from None
+    if dataset is not None:
+        skipped = sum(len(scene.skipped_repeats) for scene in dataset.scenes)
+        print(f"riav-train: {len(dataset)} triplets from {len(dataset.scenes)} folder(s), "
+              f"{skipped} repeated frames skipped", flush=True)
     # SIGINT and SIGTERM (kill, a scheduler's stop; background jobs ignore SIGINT) end the run after the
     # current optimiser step, through the trainer's save of last.pt and model.pt (riav_core.train.stopping).
     stop = StopRequest()
     try:
         with stop.installed():
-            trainer = Trainer(config)
+            trainer = Trainer(config, dataset=dataset)
             trainer.stop_event = stop.event
             print(f"riav-train: {config.variant} at {config.height}x{config.width}, {config.iters} iterations, "
                   f"steps {trainer.step}->{config.steps}, device {trainer.device}, out {config.out_dir}", flush=True)
