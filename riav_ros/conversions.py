@@ -23,6 +23,7 @@ from riav_core.text import clip_repr
 __all__ = [
     "ConversionError", "ImageError", "CameraInfoError", "PoseError",
     "IMAGE_ENCODINGS", "COLOR_ENCODINGS", "DISTORTION_COEFFICIENTS", "CameraModel",
+    "DEFAULT_MAX_IMAGE_PIXELS", "CAMERA_PIXELS_FACTOR", "image_pixel_limit", "check_image_pixels",
     "stamp_to_seconds", "seconds_to_stamp", "copy_header",
     "image_to_numpy", "image_to_rgb8", "numpy_to_image", "depth_to_image",
     "camera_info_to_camera", "make_camera_info",
@@ -98,6 +99,31 @@ def _fill_bytes(buffer: Any) -> array.array:
 
 # --------------------------------------------------------------------------------------------- images
 
+# Largest image accepted before any camera_info has said how large the camera's images are (an 8K-class
+# frame); once one has, images up to CAMERA_PIXELS_FACTOR times its width x height are accepted. Why a limit
+# at all: a 65 KB PNG can declare 8192 x 8192 pixels (192 MiB as RGB), and OpenCV's own ceiling is 2**30.
+DEFAULT_MAX_IMAGE_PIXELS = 33_000_000
+CAMERA_PIXELS_FACTOR = 4
+
+
+def image_pixel_limit(max_image_pixels: int = 0, largest_camera_pixels: int = 0) -> int:
+    """The most pixels an image may have: ``max_image_pixels`` when set (> 0), else the automatic rule
+    (CAMERA_PIXELS_FACTOR x the largest camera_info width x height seen, or DEFAULT_MAX_IMAGE_PIXELS before any)."""
+    if max_image_pixels > 0:
+        return int(max_image_pixels)
+    if largest_camera_pixels > 0:
+        return CAMERA_PIXELS_FACTOR * int(largest_camera_pixels)
+    return DEFAULT_MAX_IMAGE_PIXELS
+
+
+def check_image_pixels(width: int, height: int, max_pixels: int, what: str) -> None:
+    """ImageError ``image_too_large`` when a width x height (from a header, before decoding) exceeds ``max_pixels``."""
+    pixels = int(width) * int(height)
+    if pixels > max_pixels:
+        raise ImageError("image_too_large", f"{what} is {int(width)}x{int(height)} = {pixels} pixels, more than "
+                         f"the limit of {max_pixels} (max_image_pixels)")
+
+
 def image_to_numpy(msg: Image) -> np.ndarray:
     """Image -> (H, W) or (H, W, C) array in native byte order.
 
@@ -126,14 +152,16 @@ def image_to_numpy(msg: Image) -> np.ndarray:
     return pixels.reshape(shape)
 
 
-def image_to_rgb8(msg: Image) -> np.ndarray:
+def image_to_rgb8(msg: Image, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
     """Any colour encoding in COLOR_ENCODINGS -> contiguous (H, W, 3) uint8 RGB, what the model consumes.
 
     mono16 keeps its top 8 bits (full-scale mapping, the same for every frame, so photometric matching
-    across frames stays consistent; a per-frame normalisation would not).
+    across frames stays consistent; a per-frame normalisation would not). An image of more than
+    ``max_pixels`` is refused before its RGB copy is allocated.
     """
     if msg.encoding not in COLOR_ENCODINGS:
         raise ImageError("unknown_encoding", f"encoding {clip_repr(msg.encoding)} is not a colour/mono image encoding")
+    check_image_pixels(msg.width, msg.height, max_pixels, "image")
     pixels = image_to_numpy(msg)
     enc = msg.encoding
     if enc == "rgb8":

@@ -3,7 +3,7 @@
 Why a module of its own: recorded bags and bandwidth-limited robots carry ``.../image_raw/compressed``
 (JPEG or PNG) far more often than raw images, and the depth model only needs the pixels back. Every
 function is pure and raises the ConversionError subclasses of riav_ros.conversions, so drops are counted
-under the same reasons as raw images (plus ``decode_error``).
+under the same reasons as raw images (plus ``decode_error``; ``image_too_large`` for both).
 
 ``format`` strings, as image_transport writes them:
 
@@ -15,6 +15,12 @@ under the same reasons as raw images (plus ``decode_error``).
   compressedDepth png"`` (metres, stored as quantised inverse depth). The PNG follows a 12-byte header
   (int32 format, float32 depthParam[2]); ROS 1 bags have an 8-byte header without the format field. RVL
   payloads are refused.
+
+Why the payload is checked before OpenCV sees it: ``cv2.imdecode`` picks a decoder by content (TIFF, WebP,
+JPEG 2000, AVIF, HDR, ... would all decode from a topic that promises JPEG) and allocates whatever size the
+header declares. So only the JPEG and PNG signatures reach it (anything else is ``unknown_encoding``), the
+width and height are read from the PNG IHDR chunk or the JPEG frame header (SOF) first and an image above
+the pixel limit is ``image_too_large`` before one pixel is decoded, and every OpenCV error is ``decode_error``.
 """
 from __future__ import annotations
 
@@ -24,14 +30,22 @@ from typing import Any
 import cv2
 import numpy as np
 
-from riav_ros.conversions import ImageError, image_to_rgb8
+from riav_core.text import clip_repr
+from riav_ros.conversions import DEFAULT_MAX_IMAGE_PIXELS, ImageError, check_image_pixels, image_to_rgb8
 
-__all__ = ["COMPRESSED_IMAGE_TYPE", "is_compressed", "compressed_to_rgb8", "any_image_to_rgb8",
-           "is_compressed_depth", "compressed_depth_to_metres"]
+__all__ = ["COMPRESSED_IMAGE_TYPE", "is_compressed", "compressed_dimensions", "compressed_to_rgb8",
+           "any_image_to_rgb8", "is_compressed_depth", "compressed_depth_to_metres"]
 
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOI = b"\xff\xd8"
+# JPEG frame headers SOF0..SOF15; C4 (DHT), C8 (JPG) and CC (DAC) share the range but are not frames.
+_JPEG_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+# Markers without a length field: TEM and the restart markers RST0..RST7.
+_JPEG_STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD8)})
 _FORMAT_SHOWN = 60  # characters of a format string quoted in an error (it is sender-controlled text)
+_OPENCV_REASON_SHOWN = 160  # characters of an OpenCV error quoted in a decode_error
+_PNG_MAX_SIDE = 2**31 - 1  # the PNG specification's limit on width and height
 
 
 def is_compressed(msg: Any) -> bool:
@@ -48,21 +62,90 @@ def _format_of(msg: Any) -> str:
     return repr(str(msg.format)[:_FORMAT_SHOWN])
 
 
-def _decode(data: Any, what: str) -> np.ndarray:
-    buffer = np.frombuffer(bytes(data), dtype=np.uint8)
-    if buffer.size == 0:
+def _png_dimensions(data: bytes) -> tuple[int, int]:
+    """(width, height) from the IHDR chunk, which the PNG specification puts first, right after the signature."""
+    if len(data) < 24:
+        raise ImageError("decode_error", f"PNG of {len(data)} bytes is cut off before its IHDR chunk")
+    length, chunk = struct.unpack_from(">I4s", data, 8)
+    if chunk != b"IHDR" or length != 13:
+        raise ImageError("decode_error", f"PNG does not start with a 13-byte IHDR chunk (found {clip_repr(chunk)})")
+    width, height = struct.unpack_from(">II", data, 16)
+    if not (0 < width <= _PNG_MAX_SIDE and 0 < height <= _PNG_MAX_SIDE):
+        raise ImageError("decode_error", f"PNG IHDR declares {width}x{height} pixels")
+    return width, height
+
+
+def _jpeg_dimensions(data: bytes) -> tuple[int, int]:
+    """(width, height) from the first frame header (SOF), walking the marker segments after SOI."""
+    pos, size = len(_JPEG_SOI), len(data)
+    while True:
+        if pos + 4 > size:
+            raise ImageError("decode_error", f"JPEG of {size} bytes is cut off before its frame header (SOF)")
+        if data[pos] != 0xFF:
+            raise ImageError("decode_error", f"JPEG has no marker at byte {pos} (found 0x{data[pos]:02x})")
+        marker = data[pos + 1]
+        if marker == 0xFF:  # a fill byte before the marker
+            pos += 1
+            continue
+        if marker in _JPEG_STANDALONE_MARKERS:
+            pos += 2
+            continue
+        if marker in (0xD8, 0xD9, 0xDA):  # SOI again, EOI or the start of scan: no frame header came first
+            raise ImageError("decode_error", f"JPEG reaches marker 0x{marker:02x} before a frame header (SOF)")
+        (length,) = struct.unpack_from(">H", data, pos + 2)
+        if length < 2:
+            raise ImageError("decode_error", f"JPEG segment 0x{marker:02x} at byte {pos} has length {length}")
+        if marker in _JPEG_SOF_MARKERS:
+            if length < 8 or pos + 9 > size:
+                raise ImageError("decode_error", f"JPEG frame header at byte {pos} is cut off")
+            height, width = struct.unpack_from(">HH", data, pos + 5)
+            if not width or not height:  # height 0 defers it to a DNL marker, which no decoder here reads
+                raise ImageError("decode_error", f"JPEG frame header declares {width}x{height} pixels")
+            return width, height
+        pos += 2 + length
+
+
+def compressed_dimensions(data: bytes) -> tuple[str, int, int]:
+    """(``"png"`` or ``"jpeg"``, width, height) read from the file header, without decoding anything.
+
+    Anything but a PNG or JPEG signature is ``unknown_encoding``; a cut-off or malformed header is
+    ``decode_error``.
+    """
+    if data.startswith(_PNG_SIGNATURE):
+        return ("png", *_png_dimensions(data))
+    if data.startswith(_JPEG_SOI):
+        return ("jpeg", *_jpeg_dimensions(data))
+    raise ImageError("unknown_encoding", f"payload is neither JPEG nor PNG (it starts with {clip_repr(data[:8])})")
+
+
+def _decode(data: Any, what: str, max_pixels: int, kinds: tuple[str, ...] = ("jpeg", "png")) -> np.ndarray:
+    """Header checks (signature, size limit), then cv2.imdecode, whose errors become ``decode_error``."""
+    payload = bytes(data)
+    if not payload:
         raise ImageError("bad_size", f"{what} has no data")
-    pixels = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
+    kind, width, height = compressed_dimensions(payload)
+    if kind not in kinds:
+        raise ImageError("unknown_encoding", f"{what} is a {kind.upper()}, expected {' or '.join(kinds).upper()}")
+    check_image_pixels(width, height, max_pixels, what)
+    try:
+        pixels = cv2.imdecode(np.frombuffer(payload, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as err:
+        reason = str(err).strip().split("error: ", 1)[-1]  # past OpenCV's version and source path
+        raise ImageError("decode_error", f"{what} ({len(payload)} bytes) refused by OpenCV: "
+                         f"{reason[:_OPENCV_REASON_SHOWN]}") from None
     if pixels is None:
-        raise ImageError("decode_error", f"{what} ({buffer.size} bytes) is not a JPEG or PNG OpenCV can decode")
+        raise ImageError("decode_error", f"{what} ({len(payload)} bytes) is not a {kind.upper()} OpenCV can decode")
+    if pixels.shape[:2] not in ((height, width), (width, height)):
+        raise ImageError("decode_error", f"{what} decodes to {pixels.shape[1]}x{pixels.shape[0]} but its header "
+                         f"declares {width}x{height}")
     return pixels
 
 
-def compressed_to_rgb8(msg: Any) -> np.ndarray:
-    """CompressedImage (JPEG/PNG colour or mono) -> contiguous (H, W, 3) uint8 RGB."""
+def compressed_to_rgb8(msg: Any, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
+    """CompressedImage (JPEG/PNG colour or mono) -> contiguous (H, W, 3) uint8 RGB; at most ``max_pixels``."""
     if is_compressed_depth(msg):
         raise ImageError("unknown_encoding", f"format {_format_of(msg)} is a depth image, not a colour image")
-    pixels = _decode(msg.data, f"compressed image with format {_format_of(msg)}")
+    pixels = _decode(msg.data, f"compressed image with format {_format_of(msg)}", max_pixels)
     if pixels.dtype == np.uint16:
         pixels = (pixels >> 8).astype(np.uint8)
     if pixels.dtype != np.uint8:
@@ -76,13 +159,19 @@ def compressed_to_rgb8(msg: Any) -> np.ndarray:
     raise ImageError("unknown_encoding", f"compressed image has {pixels.shape[2]} channels")
 
 
-def any_image_to_rgb8(msg: Any) -> np.ndarray:
-    """Image or CompressedImage -> (H, W, 3) uint8 RGB: the one entry point the pipeline's inputs use."""
-    return compressed_to_rgb8(msg) if is_compressed(msg) else image_to_rgb8(msg)
+def any_image_to_rgb8(msg: Any, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
+    """Image or CompressedImage -> (H, W, 3) uint8 RGB: the one entry point the pipeline's inputs use.
+
+    An image of more than ``max_pixels`` (riav_ros.conversions.image_pixel_limit) is ``image_too_large``.
+    """
+    return compressed_to_rgb8(msg, max_pixels) if is_compressed(msg) else image_to_rgb8(msg, max_pixels)
 
 
-def compressed_depth_to_metres(msg: Any) -> np.ndarray:
-    """``compressedDepth`` PNG -> float32 metres, invalid pixels NaN (16UC1 mm and 32FC1 inverse depth)."""
+def compressed_depth_to_metres(msg: Any, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
+    """``compressedDepth`` PNG -> float32 metres, invalid pixels NaN (16UC1 mm and 32FC1 inverse depth).
+
+    A PNG of more than ``max_pixels`` is ``image_too_large`` before it is decoded.
+    """
     if not is_compressed_depth(msg):
         raise ImageError("unknown_encoding", f"format {_format_of(msg)} is not compressedDepth")
     data = bytes(msg.data)
@@ -94,7 +183,7 @@ def compressed_depth_to_metres(msg: Any) -> np.ndarray:
         raise ImageError("unknown_encoding", f"compressedDepth payload with format {_format_of(msg)} is not "
                          "PNG (RVL is not supported)")
     encoding = str(msg.format).split(";")[0].strip()
-    pixels = _decode(png, "compressedDepth PNG")
+    pixels = _decode(png, "compressedDepth PNG", max_pixels, kinds=("png",))
     if pixels.dtype != np.uint16 or pixels.ndim != 2:
         raise ImageError("decode_error", f"compressedDepth PNG is {pixels.dtype} with shape {pixels.shape}, "
                          "expected one 16-bit channel")

@@ -20,7 +20,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from riav_ros.conversions import (CameraModel, ConversionError, camera_info_to_camera, check_rigid_transform,
-                                  copy_header, matrix_to_quaternion, pose_msg_to_cam_to_world,
+                                  copy_header, image_pixel_limit, matrix_to_quaternion, pose_msg_to_cam_to_world,
                                   quaternion_to_matrix, stamp_to_seconds)
 from riav_ros.image_codec import any_image_to_rgb8
 
@@ -207,8 +207,9 @@ class FrameSynchronizer:
 
     ``add_image`` and ``add_pose`` return the frames that became complete (in stamp order); incomplete
     images wait in a queue of ``max_pending_images`` (the oldest is dropped as ``pose_timeout`` when it
-    overflows). Drop reasons: the ConversionError reasons of riav_ros.conversions, plus ``pose_too_old``,
-    ``pose_gap``, ``pose_timeout``, ``no_camera_info``, ``intrinsics_mismatch``.
+    overflows). Drop reasons: the ConversionError reasons of riav_ros.conversions and riav_ros.image_codec
+    (``image_too_large`` above ``image_pixel_limit``), plus ``pose_too_old``, ``pose_gap``, ``pose_timeout``,
+    ``no_camera_info``, ``intrinsics_mismatch``.
     """
 
     def __init__(
@@ -220,12 +221,15 @@ class FrameSynchronizer:
         max_pending_images: int = 8,
         pose_from_camera: np.ndarray | None = None,
         rectified_input: bool = False,
+        max_image_pixels: int = 0,
         on_drop: DropCallback | None = None,
         on_reset: ResetCallback | None = None,
     ) -> None:
         self.max_pose_gap = max_pose_gap
         self.pose_from_camera = pose_from_camera
         self.rectified_input = rectified_input  # camera_info intrinsics from P, no distortion
+        self.max_image_pixels = max_image_pixels  # 0: the automatic rule of image_pixel_limit
+        self._largest_camera_pixels = 0  # of every valid camera_info seen, kept across resets
         self.poses = PoseBuffer(pose_buffer_size)
         self.cameras = CameraInfoCache()
         self._pending: deque[_PendingImage] = deque()
@@ -243,6 +247,11 @@ class FrameSynchronizer:
     def max_time_jump(self, seconds: float) -> None:
         self._image_clock.max_forward_jump = seconds
         self._pose_clock.max_forward_jump = seconds
+
+    @property
+    def image_pixel_limit(self) -> int:
+        """The most pixels an image may have now (max_image_pixels, or 4x the largest camera_info seen)."""
+        return image_pixel_limit(self.max_image_pixels, self._largest_camera_pixels)
 
     @property
     def pending_count(self) -> int:
@@ -265,12 +274,13 @@ class FrameSynchronizer:
         except ConversionError as err:
             self._on_drop(err.reason, err.detail)
             return
+        self._largest_camera_pixels = max(self._largest_camera_pixels, camera.width * camera.height)
         self.cameras.add(stamp_to_seconds(msg.header.stamp), camera)
 
     def add_image(self, msg: Image | Any, receipt_time: float = 0.0) -> list[SyncedFrame]:
         """A raw Image or a CompressedImage (decoded here, once)."""
         try:
-            rgb = any_image_to_rgb8(msg)
+            rgb = any_image_to_rgb8(msg, self.image_pixel_limit)
         except ConversionError as err:
             self._on_drop(err.reason, err.detail)
             return []

@@ -77,7 +77,8 @@ def test_the_pipeline_synchroniser_takes_compressed_images():
     assert drops == ["decode_error"]
 
 
-@pytest.mark.parametrize("payload, reason", [(b"", "bad_size"), (b"garbage" * 10, "decode_error")])
+@pytest.mark.parametrize("payload, reason", [(b"", "bad_size"), (b"garbage" * 10, "unknown_encoding"),
+                                             (b"\xff\xd8\xff" + b"garbage" * 10, "decode_error")])
 def test_broken_payloads_are_conversion_errors(payload, reason):
     with pytest.raises(ConversionError) as err:
         ic.compressed_to_rgb8(_msg("rgb8; jpeg compressed bgr8", payload))
