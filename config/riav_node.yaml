@@ -30,9 +30,10 @@
     pose_buffer_size: 400         # read-only
     pose_msg_type: PoseStamped    # read-only: PoseStamped or Odometry
     camera_from_pose_frame: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]   # x y z qx qy qz qw of the optical frame in the pose frame
-    # input streams (read-only)
+    # input streams (read-only unless marked)
     image_transport: raw          # raw (Image on image) or compressed (CompressedImage on image/compressed)
     input_rectified: false        # true for image_rect streams: intrinsics from P, never undistort
+    max_image_pixels: 0           # runtime; larger images are dropped (image_too_large); 0 = 4x camera_info's, 33 MP before any
     # QoS (read-only)
     input_reliability: best_effort   # best_effort (matches every camera driver) or reliable
     input_queue_depth: 5

@@ -128,6 +128,10 @@ class NodeParams:
                               choices=("raw", "compressed"))
     input_rectified: bool = _p(False, "The images are rectified (image_rect): use P[0:3, 0:3] of camera_info as "
                                "the intrinsics and never undistort")
+    max_image_pixels: int = _p(0, "Largest image (width x height) converted or decoded; a larger one is dropped as "
+                               "image_too_large, read from the JPEG/PNG header before any pixel is decoded. 0 = "
+                               "automatic: 4x the largest camera_info width x height seen, 33000000 before any",
+                               runtime=True, min=0, max=2**30, step=1)
     # -- QoS ---------------------------------------------------------------------------------------
     input_reliability: str = _p("best_effort", "Reliability of the input subscriptions",
                                 choices=("best_effort", "reliable"))
