@@ -81,7 +81,7 @@ def main() -> None:
         median, p95 = _timed(fn, args.repeats)
         print(f"| {name} | {size} | {median:.3f} | {p95:.3f} |")
 
-    tree = TransformTree()
+    tree = TransformTree(buffer_duration=math.inf)  # all 60 s of stamps kept, as replay keeps a whole bag
     tree.add("map", "odom", _yaw(2.0, 0.3), static=True)
     tree.add("base_link", "camera_optical", _yaw(0.1, 0.0), static=True)
     for i in range(6000):
