@@ -302,7 +302,8 @@ class DepthPipeline:
         self._sync = FrameSynchronizer(
             max_pose_gap=params.max_pose_gap, max_time_jump=params.max_time_jump,
             pose_buffer_size=params.pose_buffer_size, pose_from_camera=self._pose_from_camera(params),
-            rectified_input=params.input_rectified, on_drop=self._on_sync_drop, on_reset=self._on_sync_reset)
+            rectified_input=params.input_rectified, max_image_pixels=params.max_image_pixels,
+            on_drop=self._on_sync_drop, on_reset=self._on_sync_reset)
         self.keyframes = self._make_keyframe_buffer(params)
         self.auto_range = AutoDepthRange()  # depth_range_mode auto: the planes follow the previous prediction
         self.last_planes = self.depth_range  # the plane range (metres) of the latest prediction
@@ -362,6 +363,7 @@ class DepthPipeline:
         old, self._active = self._params, _Active(params, planes)
         self._sync.max_pose_gap = params.max_pose_gap
         self._sync.max_time_jump = params.max_time_jump
+        self._sync.max_image_pixels = params.max_image_pixels
         self._sync.pose_from_camera = self._pose_from_camera(params)
         keyframe_fields = ("keyframe_pose_distance", "optimal_t_score", "optimal_R_score", "tracking_lost_timeout")
         if any(getattr(old, name) != getattr(params, name) for name in keyframe_fields):

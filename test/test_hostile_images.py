@@ -26,6 +26,8 @@ from riav_ros.bag import BagReader
 from riav_ros.conversions import ConversionError, image_to_rgb8, matrix_to_quaternion, numpy_to_image
 from riav_ros.demo import DEMO_SEED, START_NS
 from riav_ros.evaluate import ground_truth_metres
+from riav_ros.params import NodeParams
+from riav_ros.pipeline import DepthPipeline
 from riav_ros.replay import main as replay_main
 from riav_ros.sync import FrameSynchronizer
 
@@ -65,6 +67,13 @@ def _msg(fmt: str, payload: bytes) -> CompressedImage:
     msg = CompressedImage(format=fmt)
     msg.header.stamp.sec = 7
     msg.data = payload
+    return msg
+
+
+def _compressed(image) -> CompressedImage:
+    msg = CompressedImage(format="rgb8; png compressed bgr8")
+    msg.header = image.header
+    msg.data = _encode(".png", cv2.cvtColor(image_to_rgb8(image), cv2.COLOR_RGB2BGR))
     return msg
 
 
@@ -232,6 +241,25 @@ def test_compressed_depth_beyond_opencv_limit_is_a_decode_error():
     assert err.value.reason == "decode_error"
 
 
+def test_max_image_pixels_reaches_the_pipeline_and_changes_at_runtime(tiny_checkpoint, tiny_model):
+    stream = SyntheticStream()  # 160 x 128 = 20,480 pixels
+    params = NodeParams.from_dict({"checkpoint": str(tiny_checkpoint), "inference_width": 96,
+                                   "inference_height": 64, "max_image_pixels": 160 * 128 - 1})
+    pipeline = DepthPipeline(params, lambda key, msg: None, model=tiny_model)
+    pipeline.on_camera_info(stream.camera_info(0))
+    pipeline.on_image(_compressed(stream.image(0)))
+    assert pipeline.stats.snapshot().drops == {"image_too_large": 1}
+    pipeline.update_params(params.with_changes({"max_image_pixels": 160 * 128}))
+    pipeline.on_image(_compressed(stream.image(0)))
+    pipeline.on_image(stream.image(0))  # the raw image, same limit
+    assert pipeline.stats.snapshot().drops == {"image_too_large": 1}
+    pipeline.update_params(params.with_changes({"max_image_pixels": 0}))  # automatic: 4 x 160 x 128
+    big = numpy_to_image(np.zeros((256, 321), np.uint8), "mono8")  # 82,176 > 81,920 pixels
+    big.header = stream.image(1).header
+    pipeline.on_image(big)
+    assert pipeline.stats.snapshot().drops == {"image_too_large": 2}
+
+
 # ---------------------------------------------------------------------------------------- formats
 
 _OTHER_FORMATS = {".tiff": "II*\x00", ".webp": "RIFF", ".bmp": "BM", ".ppm": "P6", ".pgm": "P5", ".gif": "GIF8",
@@ -253,13 +281,6 @@ def test_formats_other_than_jpeg_and_png_are_refused_before_opencv(ext, monkeypa
 
 
 # ------------------------------------------------------------------------------------ the live node
-
-def _compressed(image) -> CompressedImage:
-    msg = CompressedImage(format="rgb8; png compressed bgr8")
-    msg.header = image.header
-    msg.data = _encode(".png", cv2.cvtColor(image_to_rgb8(image), cv2.COLOR_RGB2BGR))
-    return msg
-
 
 @pytest.mark.ros
 @pytest.mark.slow
