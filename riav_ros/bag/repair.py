@@ -348,8 +348,9 @@ def repair(source: str | os.PathLike, dest: str | os.PathLike, overwrite: bool =
         _verify(tmp, scan.messages)
         if in_place:
             if not scan.lossless:
-                raise RepairError(f"{source} is damaged before its end ({'; '.join(scan.damage[:2]) or _dropped(scan)}); "
-                                  "not replacing it: write the repair with -o and keep the original")
+                found = "; ".join(scan.damage[:2]) or _dropped(scan)
+                raise RepairError(f"{source} is damaged before its end ({found}); not replacing it: write the "
+                                  "repair with -o and keep the original")
             if _fingerprint(os.lstat(source)) != _fingerprint(before):
                 raise RepairError(f"{source} changed while it was repaired (is a recorder still writing it?); "
                                   "not replacing it")
