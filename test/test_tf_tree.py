@@ -241,3 +241,28 @@ def test_a_tf_message_without_the_expected_fields_is_a_clear_error(tmp_path, def
         with pytest.raises(TransformLookupError) as err:
             load_transform_tree(reader, ["/tf"])
     assert err.value.reason == "bad_tf_message" and what in err.value.detail and "'/tf'" in err.value.detail
+
+
+def test_a_bag_of_30_s_keeps_every_transform_and_counts_the_loop(tmp_path):
+    """A real MCAP written by rosbags: map -> odom static, odom -> base every 0.1 s for 30 s (x = t), and one
+    base -> map that would close a loop. Replay reads the bag whole, so the first seconds still answer."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from robot_bags import STORE, _tf, _transform
+
+    path = tmp_path / "tf_30s"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        static = w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=STORE)
+        dynamic = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=STORE)
+        w.write(static, 1, STORE.serialize_cdr(_tf(_transform(0, "map", "odom", _T(y=1.0))), "tf2_msgs/msg/TFMessage"))
+        for i in range(301):
+            t_ns = i * 100_000_000
+            w.write(dynamic, t_ns + 2, STORE.serialize_cdr(_tf(_transform(t_ns, "odom", "base", _T(x=i * 0.1))),
+                                                           "tf2_msgs/msg/TFMessage"))
+        w.write(dynamic, 31_000_000_000, STORE.serialize_cdr(_tf(_transform(30_000_000_000, "base", "map", _T())),
+                                                             "tf2_msgs/msg/TFMessage"))
+    with BagReader(path) as reader:
+        tree, bad = load_transform_tree(reader, ["/tf", "/tf_static"])
+    assert bad == 1 and tree.refused == {"cycle": 1}
+    for stamp in (0.05, 1.25, 29.95):
+        np.testing.assert_allclose(tree.lookup("map", "base", stamp), _T(x=stamp, y=1.0), atol=1e-9)
