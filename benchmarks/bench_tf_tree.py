@@ -4,8 +4,9 @@
 
 A chain of LINKS frames, ``--stamps`` stamped transforms in all shared among its links, 1 ms apart (the window
 keeps all of them), is built once with stamps in order and once with each block of 10 stamps added newest
-first; then interpolated lookups from the leaf to the root (``--lookups``, fewer on deep chains). Prints lookups/s and inserts/s per depth: a
-lookup costs O(depth * log n), an insert O(1) in order and amortised O(log n) out of order.
+first; then interpolated lookups from the leaf to the root (``--lookups``, fewer on deep chains). Prints
+lookups/s and inserts/s per depth: a lookup costs O(depth * log n) (its time is mostly the slerp of each
+link), an insert O(1) in order and amortised O(log n) out of order.
 """
 from __future__ import annotations
 
