@@ -45,7 +45,10 @@ logged as a warning on the ``riav_ros.bag`` logger.
 ``skipped`` keys: ``corrupt_chunk``, ``truncated_chunk`` (salvaged up to the cut), ``lost_messages`` (in
 dropped chunks, when the index can count them), ``garbage_bytes``, ``truncated_record``,
 ``unknown_channel``, ``unknown_schema``, ``unsupported_encoding``, ``unknown_type`` (neither installed nor
-defined by the bag), ``deserialize_error``; sqlite3 bags: ``corrupt_storage`` (the database failed mid-read).
+defined by the bag), ``deserialize_error``, ``decompression_limit`` (a chunk or message over
+``BagLimits.max_decompressed_bytes``), ``object_limit`` (a message whose schema could make more than
+``BagLimits.max_decoded_objects`` objects; riav_ros.bag.limits); sqlite3 bags: ``corrupt_storage`` (the
+database failed mid-read), ``corrupt_message`` (a per-message zstd message that does not decompress).
 
 Open writers are finished at interpreter exit (atexit) and when a ``with`` block ends by an exception,
 KeyboardInterrupt included. A SIGTERM only gets there if the program turns it into an exception (rclpy's
@@ -66,6 +69,7 @@ and a symlink at an output path is replaced, never written through.
 """
 from __future__ import annotations
 
+from .limits import BagLimits
 from .qos import playback_qos, qos_to_dicts
 from .reader import BagMessage, BagReader, RawMessage, TopicInfo
 from .schema import message_class, message_definition, normalize_type_name, type_hash
@@ -75,5 +79,5 @@ from .writer import BagWriteError, BagWriter
 from .reader import BagError  # noqa: F401
 from .writer import LIBRARY, METADATA_VERSION, ROS_DISTRO  # noqa: F401
 
-__all__ = ["BagWriter", "BagWriteError", "BagReader", "BagMessage", "RawMessage", "TopicInfo", "message_definition",
+__all__ = ["BagWriter", "BagWriteError", "BagReader", "BagLimits", "BagMessage", "RawMessage", "TopicInfo", "message_definition",
            "type_hash", "message_class", "normalize_type_name", "qos_to_dicts", "playback_qos"]

@@ -1,13 +1,15 @@
 """MCAP records read with the ``mcap`` library's record classes, bounded so damage raises _Corrupt, not worse.
 
-The layer under BagReader's salvage. The record classes (``mcap.records``), their ``read`` methods and
-the chunk decompression with CRC check (``mcap.stream_reader.get_chunk_data_stream``) are the library's.
-What the library lacks, and damaged files need, is here: reading one record at any offset of a mapped file
-without running past its end, testing whether a chunk header is plausible (to resynchronise after
-garbage), and decompressing a chunk that the end of the file cut short.
+The layer under BagReader's salvage. The record classes (``mcap.records``) and their ``read`` methods are
+the library's. What the library lacks, and damaged or hostile files need, is here: reading one record at any
+offset of a mapped file without running past its end, testing whether a chunk header is plausible (to
+resynchronise after garbage), and decompressing a chunk, also one that the end of the file cut short, with
+a bounded output. Why not the library's ``get_chunk_data_stream``: it allocates whatever size the zstd
+frame states and decompresses lz4 without limit, so an 8 KB chunk could claim gigabytes.
 """
 from __future__ import annotations
 
+import zlib
 from typing import Any, Callable, Container, NamedTuple
 
 import lz4.frame
@@ -17,18 +19,59 @@ from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
 from mcap.reader import FOOTER_SIZE
 from mcap.records import Channel, Chunk, Footer, McapRecord, Message, MessageIndex, Metadata, Schema
-from mcap.stream_reader import get_chunk_data_stream
+
+from .limits import BagLimits
 
 MAGIC = b"\x89MCAP0\r\n"
 DATA_END_HEADER = bytes([Opcode.DATA_END]) + (4).to_bytes(8, "little")  # opcode and length of DataEnd
 CHUNK_HEADER_MAX = 9 + 8 * 3 + 4 + 4 + 8 + 8  # opcode/length, fields, longest compression name
 _CHUNK_COMPRESSIONS = ("", "lz4", "zstd")
+_READ_BLOCK = 4 << 20  # decompressed bytes asked for at once: memory follows the output, not the claim
 __all__ = ["MAGIC", "DATA_END_HEADER", "CHUNK_HEADER_MAX", "FOOTER_SIZE", "ChunkHeader", "Corrupt",
-           "chunk_header", "chunk_records", "is_opcode", "read_record"]
+           "DecompressionLimit", "bounded_decompress", "chunk_header", "chunk_records", "is_opcode", "read_record"]
 
 
 class Corrupt(Exception):
     """A record does not parse within its bounds."""
+
+
+class DecompressionLimit(Exception):
+    """A chunk (or message, or file) would decompress to more than the budget; nothing beyond it was produced."""
+
+    def __init__(self, limit: int, claimed: int | None = None) -> None:
+        what = (f"claims {claimed} bytes uncompressed, over" if claimed is not None else
+                "decompresses to more than")
+        super().__init__(f"{what} the budget of {limit} bytes (max_decompressed_bytes)")
+        self.limit, self.claimed = limit, claimed
+
+
+def bounded_decompress(compression: str, data: bytes, max_out: int) -> tuple[bytes, bool]:
+    """(at most ``max_out`` decompressed bytes, whether more would follow) of a zstd/lz4 stream ('' = stored).
+
+    A stream cut short yields what its complete blocks hold; damage raises the codec's own error."""
+    if compression == "":
+        return data[:max_out], len(data) > max_out
+    if compression == "zstd":
+        reader = zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True)
+        read: Callable[[int], bytes] = reader.read
+    elif compression == "lz4":
+        lz4_stream = lz4.frame.LZ4FrameDecompressor()
+        pending = [data]
+
+        def read(n: int) -> bytes:
+            return b"" if lz4_stream.eof else lz4_stream.decompress(pending.pop() if pending else b"", max_length=n)
+    else:
+        raise Corrupt(f"unsupported compression {compression[:16]!r}")
+    parts: list[bytes] = []
+    total = 0
+    while total <= max_out:
+        block = read(min(_READ_BLOCK, max_out + 1 - total))
+        if not block:
+            break
+        parts.append(block)
+        total += len(block)
+    out = b"".join(parts)
+    return out[:max_out], total > max_out
 
 
 class _Window:
@@ -137,16 +180,22 @@ def chunk_header(data: Any, pos: int, size: int) -> ChunkHeader | None:
     return ChunkHeader(start, end, usize, crc, comp, pos + s.count, rlen)
 
 
-def chunk_records(hdr: ChunkHeader, records: bytes, partial: bool) -> bytes:
-    """The uncompressed records of a chunk: the library's decompression and CRC check for a whole one;
-    for one cut short (``partial``), as much as a streaming decompressor gets out of what is there."""
-    if not partial:
-        stream, n = get_chunk_data_stream(hdr.chunk(records), validate_crc=True)
-        if n != hdr.uncompressed_size:
-            raise Corrupt("size mismatch")
-        return stream.read(n)
-    if hdr.compression == "zstd":
-        return zstandard.ZstdDecompressor().decompressobj().decompress(records)
-    if hdr.compression == "lz4":
-        return lz4.frame.LZ4FrameDecompressor().decompress(records)
-    return records
+def chunk_records(hdr: ChunkHeader, records: bytes, partial: bool, limit: int | None = None) -> bytes:
+    """The uncompressed records of a chunk, never more than its header's ``uncompressed_size``.
+
+    A whole chunk must decompress to exactly that size and match its CRC (Corrupt otherwise); of one cut short
+    (``partial``), as much as the decompressor gets out of what is there. A header claiming more than
+    ``limit`` (default ``BagLimits().max_decompressed_bytes``) raises DecompressionLimit before any work."""
+    limit = BagLimits().max_decompressed_bytes if limit is None else limit
+    if hdr.uncompressed_size > limit:
+        raise DecompressionLimit(limit, claimed=hdr.uncompressed_size)
+    data, more = bounded_decompress(hdr.compression, records, hdr.uncompressed_size)
+    if more:
+        raise Corrupt(f"inflates past the {hdr.uncompressed_size} bytes it claims")
+    if partial:
+        return data
+    if len(data) != hdr.uncompressed_size:
+        raise Corrupt("size mismatch")
+    if hdr.uncompressed_crc and zlib.crc32(data) != hdr.uncompressed_crc:
+        raise Corrupt("CRC mismatch")
+    return data

@@ -21,9 +21,10 @@ from rclpy.serialization import deserialize_message
 
 from riav_core.text import clip_repr
 
-from .mcap_records import (CHUNK_HEADER_MAX, DATA_END_HEADER, FOOTER_SIZE, MAGIC, Corrupt, chunk_header,
-                           chunk_records, is_opcode, read_record)
-from .dynamic_types import SchemaDecoders
+from .mcap_records import (CHUNK_HEADER_MAX, DATA_END_HEADER, FOOTER_SIZE, MAGIC, Corrupt, DecompressionLimit,
+                           chunk_header, chunk_records, is_opcode, read_record)
+from .dynamic_types import DecodeLimit, SchemaDecoders
+from .limits import BagLimits
 from .qos import _parse_qos
 from .schema import message_class
 
@@ -173,7 +174,8 @@ class BagReader:
     """Reads a bag directory (metadata.yaml optional) or a bare .mcap; robust to damage (see module doc).
 
     ``skipped`` holds the counters of the last pass (plus what opening found); ``problems`` the first
-    few descriptions per reason; ``used_index`` says whether the summary/index could be used.
+    few descriptions per reason; ``used_index`` says whether the summary/index could be used. ``limits``
+    bounds the decompressed size of each chunk and the objects decoded per message (riav_ros.bag.limits).
     """
 
     def __new__(cls, path: str | os.PathLike, *args: Any, **kwargs: Any) -> "BagReader":
@@ -184,8 +186,8 @@ class BagReader:
                 return super().__new__(RosbagsReader)
         return super().__new__(cls)
 
-    def __init__(self, path: str | os.PathLike) -> None:
-        self._init_state(path)
+    def __init__(self, path: str | os.PathLike, limits: BagLimits | None = None) -> None:
+        self._init_state(path, limits)
         try:
             for p in self._storage_paths():
                 self._files.append(self._open_file(p))
@@ -194,9 +196,10 @@ class BagReader:
             raise
         self.skipped: Counter[str] = Counter(self._open_skipped)
 
-    def _init_state(self, path: str | os.PathLike) -> None:
+    def _init_state(self, path: str | os.PathLike, limits: BagLimits | None) -> None:
         """What every reader of this interface keeps, whatever its storage."""
         self.path = Path(path)
+        self.limits = limits or BagLimits()
         self.problems: list[str] = []
         self.metadata: dict[str, Any] = {}
         self._open_skipped: Counter[str] = Counter()
@@ -204,7 +207,7 @@ class BagReader:
         self._seen: set[str] = set()
         self._files: list[_File] = []
         self._topics: dict[str, TopicInfo] | None = None
-        self._decoders = SchemaDecoders()
+        self._decoders = SchemaDecoders(self.limits.max_decoded_objects)
 
     # -- opening ---------------------------------------------------------------------------------
 
@@ -230,7 +233,8 @@ class BagReader:
                 info = yaml.safe_load(meta_path.read_text(encoding="utf-8"))["rosbag2_bagfile_information"]
                 files = [p / Path(f).name for f in info["relative_file_paths"]]
             except Exception as exc:  # noqa: BLE001 - a damaged metadata.yaml must not hide the data
-                self._problem(None, "bad_metadata", f"unreadable {meta_path} ({exc}); reading the *.mcap in {p}")
+                self._problem(None, "bad_metadata",
+                              f"unreadable {meta_path} ({clip_repr(exc)}); reading the *.mcap in {p}")
             else:
                 self.metadata = info
                 if info.get("storage_identifier", "mcap") != "mcap":
@@ -422,13 +426,18 @@ class BagReader:
             return
         truncated = hdr.records_pos + hdr.records_len > size
         try:
-            data = chunk_records(hdr, mm[hdr.records_pos:min(size, hdr.records_pos + hdr.records_len)], truncated)
+            data = chunk_records(hdr, mm[hdr.records_pos:min(size, hdr.records_pos + hdr.records_len)], truncated,
+                                 self.limits.max_decompressed_bytes)
+        except DecompressionLimit as exc:
+            self._drop_chunk(f, seg, f"{where} refused: it {exc}", skipped, "decompression_limit")
+            return
         except Exception as exc:  # noqa: BLE001 - zstd/lz4 and the CRC check raise their own error types
             if truncated:
                 self._problem(skipped, "truncated_chunk", f"{where} is cut short by the end of the file and "
-                              f"its readable part does not decompress ({exc})")
+                              f"its readable part does not decompress ({clip_repr(exc)})")
             else:
-                self._drop_chunk(f, seg, f"{where} is corrupt (CRC, size or decompression: {exc})", skipped)
+                self._drop_chunk(f, seg, f"{where} is corrupt (CRC, size or decompression: {clip_repr(exc)})",
+                                 skipped)
             return
         if truncated:
             self._problem(skipped, "truncated_chunk",
@@ -447,12 +456,13 @@ class BagReader:
         if pos < n and not truncated:
             self._problem(skipped, "corrupt_chunk", f"{where} is corrupt (malformed records after byte {pos})")
 
-    def _drop_chunk(self, f: _File, seg: _Segment, detail: str, skipped: Counter[str]) -> None:
+    def _drop_chunk(self, f: _File, seg: _Segment, detail: str, skipped: Counter[str],
+                    reason: str = "corrupt_chunk") -> None:
         lost = 0
         for off in seg.index_offsets:  # the chunk's message index records sit after it, outside it
             index = _message_index(f, off)
             lost += len(index.records) if index is not None else 0
-        self._problem(skipped, "corrupt_chunk", detail + (f"; {lost} messages lost" if lost else "; skipped"))
+        self._problem(skipped, reason, detail + (f"; {lost} messages lost" if lost else "; skipped"))
         if lost:
             skipped["lost_messages"] += lost
 
@@ -460,8 +470,9 @@ class BagReader:
 
     def _adopt_unverified(self, f: _File, cid: int) -> None:
         if f.adopt_unverified(cid):
-            self._problem(None, "unverified_definition", f"{f.path}: channel {cid} ({f.channels[cid].topic}) is "
-                          "defined only by the summary that failed its CRC; using that definition")
+            self._problem(None, "unverified_definition", f"{f.path}: channel {cid} "
+                          f"({clip_repr(f.channels[cid].topic)}) is defined only by the summary that failed its "
+                          "CRC; using that definition")
 
     def _resolve(self, f: _File, cid: int, skipped: Counter[str]) -> tuple[str, str] | None:
         self._adopt_unverified(f, cid)
@@ -471,11 +482,12 @@ class BagReader:
             return None
         schema = f.schemas.get(ch.schema_id)
         if schema is None:
-            self._problem(skipped, "unknown_schema", f"{f.path}: {ch.topic} has no schema; message skipped")
+            self._problem(skipped, "unknown_schema", f"{f.path}: {clip_repr(ch.topic)} has no schema; message skipped")
             return None
         if ch.message_encoding != "cdr":
             self._problem(skipped, "unsupported_encoding",
-                          f"{f.path}: {clip_repr(ch.topic)} is {clip_repr(ch.message_encoding)}, not cdr; message skipped")
+                          f"{f.path}: {clip_repr(ch.topic)} is {clip_repr(ch.message_encoding)}, not cdr; "
+                          "message skipped")
             return None
         return ch.topic, schema.name
 
@@ -539,14 +551,19 @@ class BagReader:
         cls = message_class(raw.type)
         decode = None if cls is not None else self._decoders.get(raw.type, *self.schema_text(raw.type))
         if cls is None and decode is None:
-            self._problem(self.skipped, "unknown_type", f"{self.path}: type {raw.type} ({raw.topic}) is not "
-                          "installed and the bag does not define it; message skipped")
+            self._problem(self.skipped, "unknown_type", f"{self.path}: type {clip_repr(raw.type)} "
+                          f"({clip_repr(raw.topic)}) is not installed and the bag does not define it; message skipped")
             return None
         try:
             msg = deserialize_message(raw.data, cls) if cls is not None else decode(raw.data)
+        except DecodeLimit as exc:
+            self._problem(self.skipped, "object_limit", f"{self.path}: a {clip_repr(raw.type)} message on "
+                          f"{clip_repr(raw.topic)} at {raw.log_time_ns} ns refused: {exc}")
+            return None
         except Exception as exc:  # noqa: BLE001 - rclpy raises RMWError and friends
-            self._problem(self.skipped, "deserialize_error", f"{self.path}: a {raw.type} message on "
-                          f"{raw.topic} at {raw.log_time_ns} ns does not deserialize ({exc}); skipped")
+            self._problem(self.skipped, "deserialize_error", f"{self.path}: a {clip_repr(raw.type)} message on "
+                          f"{clip_repr(raw.topic)} at {raw.log_time_ns} ns does not deserialize ({clip_repr(exc)}); "
+                          "skipped")
             return None
         return BagMessage(raw.topic, raw.type, raw.log_time_ns, msg)
 

@@ -7,6 +7,13 @@ stay with BagReader, whose salvage of damaged files rosbags does not have.
 
 A database that fails while being read ends the pass; it is counted as ``corrupt_storage`` in
 ``skipped``, not raised.
+
+Compressed bags stay within ``BagLimits.max_decompressed_bytes``: per-message zstd is decompressed here, each
+message with a bounded output (one over the budget is counted as ``decompression_limit``, one that does
+not decompress as ``corrupt_message``, and the next is read); a per-file zstd bag is measured by a bounded
+streaming pass before rosbags unpacks it into a temporary directory, and a file over the budget refuses the
+bag (BagError). A path with ``?``, ``#`` or ``%`` is refused: rosbags opens the database through an SQLite
+``file:`` URI, in which these characters start a query, a fragment or an escape and would open another file.
 """
 from __future__ import annotations
 
@@ -15,15 +22,22 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 import yaml
+import zstandard
 from rosbags.interfaces import MessageDefinitionFormat
 from rosbags.rosbag2 import Reader, ReaderError
 
+from riav_core.text import clip_repr
+
+from .limits import BagLimits
+from .mcap_records import DecompressionLimit, bounded_decompress
 from .qos import qos_to_dicts
 from .reader import BagError, BagReader, RawMessage, TopicInfo, log
 
 __all__ = ["RosbagsReader", "is_sqlite3_bag"]
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
+_URI_CHARACTERS = "?#%"  # special in the SQLite file: URI that rosbags builds from the path
+_READ_BLOCK = 4 << 20
 
 
 def _is_sqlite_file(path: Path) -> bool:
@@ -62,11 +76,37 @@ def _qos_dict(qos: Any) -> dict[str, Any]:
             "avoid_ros_namespace_conventions": bool(qos.avoid_ros_namespace_conventions)}
 
 
+def _refuse_uri_characters(paths: list[Path]) -> None:
+    """BagError for a path that rosbags' ``file:{path}?immutable=1`` URI would misread."""
+    for path in paths:
+        bad = sorted({c for c in str(path) if c in _URI_CHARACTERS})
+        if bad:
+            raise BagError(f"cannot open the sqlite3 bag at {clip_repr(str(path), 200)}: its path contains "
+                           f"{' '.join(bad)}, which SQLite's file: URI (used by rosbags) reads as a query, "
+                           "fragment or escape, so another file would be opened; rename it or link it under "
+                           "a name without them")
+
+
+def _check_file_compression(paths: list[Path], limit: int) -> None:
+    """BagError if a per-file zstd storage decompresses to more than ``limit`` bytes (nothing is kept)."""
+    for path in paths:
+        total = 0
+        try:
+            with open(path, "rb") as fh:
+                reader = zstandard.ZstdDecompressor().stream_reader(fh, read_across_frames=True)
+                while total <= limit and (block := reader.read(_READ_BLOCK)):
+                    total += len(block)
+        except (OSError, zstandard.ZstdError) as exc:
+            raise BagError(f"cannot decompress {path}: {clip_repr(exc)}") from None
+        if total > limit:
+            raise BagError(f"{path} (zstd file compression) refused: it {DecompressionLimit(limit)}")
+
+
 class RosbagsReader(BagReader):
     """A sqlite3 bag (directory with metadata.yaml, or one ``.db3`` file); the interface is BagReader's."""
 
-    def __init__(self, path: Any) -> None:
-        self._init_state(path)
+    def __init__(self, path: Any, limits: BagLimits | None = None) -> None:
+        self._init_state(path, limits)
         target = self.path
         if target.is_dir() and not (target / "metadata.yaml").is_file():
             dbs = sorted(target.glob("*.db3"))
@@ -74,17 +114,24 @@ class RosbagsReader(BagReader):
                 raise BagError(f"{target} has {len(dbs)} .db3 files and no metadata.yaml; pass one .db3 file")
             target = dbs[0]
         self._target = target
-        try:
-            self._reader = Reader(target)
-            self._reader.open()
-        except (ReaderError, OSError, KeyError, ValueError) as exc:
-            raise BagError(f"cannot open the sqlite3 bag {self.path}: {exc}") from None
         if target.is_dir():
             try:
                 self.metadata = yaml.safe_load((target / "metadata.yaml").read_text(encoding="utf-8")
                                                )["rosbag2_bagfile_information"]
-            except Exception:  # noqa: BLE001 - rosbags has just read it; this copy is informational
+            except Exception:  # noqa: BLE001 - rosbags reads it too, and reports what is wrong with it
                 self.metadata = {}
+        _refuse_uri_characters([target, *self.files])
+        self._compression = str(self.metadata.get("compression_mode", "") or "").lower()
+        if self._compression == "file":
+            _check_file_compression(self.files, self.limits.max_decompressed_bytes)
+        try:
+            self._reader = Reader(target)
+            self._reader.open()
+        except (ReaderError, OSError, KeyError, ValueError) as exc:
+            raise BagError(f"cannot open the sqlite3 bag {self.path}: {clip_repr(exc, 300)}") from None
+        if self._compression == "message":  # rosbags then yields the stored bytes; _decompress bounds them
+            storage = self._reader.storage
+            storage.metadata = storage.metadata._replace(compression_mode=None)
         self.skipped = Counter()
 
     # -- iteration -------------------------------------------------------------------------------
@@ -99,13 +146,31 @@ class RosbagsReader(BagReader):
             return
         try:
             for conn, t_ns, data in self._reader.messages(connections, start_ns, end_ns):
-                yield RawMessage(conn.topic, conn.msgtype, int(t_ns), int(t_ns), bytes(data))
+                raw = RawMessage(conn.topic, conn.msgtype, int(t_ns), int(t_ns), bytes(data))
+                if self._compression == "message":
+                    raw = self._decompress(raw, skipped)
+                if raw is not None:
+                    yield raw
         except Exception as exc:  # noqa: BLE001 - apsw/zstd raise their own types for a damaged database
-            self._problem(skipped, "corrupt_storage", f"{self.path}: reading stopped ({type(exc).__name__}: "
-                          f"{str(exc)[:200]})")
+            self._problem(skipped, "corrupt_storage", f"{self.path}: reading stopped ({clip_repr(exc, 200)})")
         finally:
             if skipped:
                 log.warning("%s: skipped %s", self.path, dict(skipped))
+
+    def _decompress(self, raw: RawMessage, skipped: Counter[str]) -> RawMessage | None:
+        """A per-message zstd message decompressed within the budget; None (counted) when it cannot be."""
+        limit = self.limits.max_decompressed_bytes
+        where = f"{self.path}: the {clip_repr(raw.type)} message on {clip_repr(raw.topic)} at {raw.log_time_ns} ns"
+        try:
+            data, more = bounded_decompress("zstd", raw.data, limit)
+        except zstandard.ZstdError as exc:
+            self._problem(skipped, "corrupt_message", f"{where} does not decompress ({clip_repr(exc)}); skipped")
+            return None
+        if more:
+            self._problem(skipped, "decompression_limit",
+                          f"{where} refused: it {DecompressionLimit(limit)}")
+            return None
+        return raw._replace(data=data)
 
     def schema_text(self, type_name: str) -> tuple[str, str]:
         for conn in self._reader.connections:

@@ -1,0 +1,362 @@
+"""Bags built to hurt the reader: decompression bombs, schema amplification, endless names, misleading paths.
+
+Every bag is written here, byte by byte (MCAP records) or by rosbags (sqlite3), and in each a good message
+after the hostile part must still be read. Memory is checked with tracemalloc: zstd's and lz4's output are
+Python bytes, so a reader that inflates a bomb shows it in the peak.
+"""
+from __future__ import annotations
+
+import logging
+import shutil
+import sqlite3
+import tracemalloc
+import zlib
+from pathlib import Path
+
+import pytest
+import yaml
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.records import Channel, Chunk, DataEnd, Header, Message, Schema
+from rclpy.serialization import serialize_message
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, Writer
+from rosbags.typesys import Stores, get_typestore
+from std_msgs.msg import String
+
+from riav_ros.bag import BagError, BagLimits, BagReader
+from riav_ros.bag.limits import MIB
+
+MAGIC = b"\x89MCAP0\r\n"
+STRING = "std_msgs/msg/String"
+STRING_SCHEMA = "string data\n"
+TF = "tf2_msgs/msg/TFMessage"  # no rclpy class in the pip install: decoded from the bag's own schema
+BOMB = 64 * MIB                # what a bomb inflates to; the budget in these tests is 1 MiB
+SMALL = BagLimits(max_decompressed_bytes=1 * MIB)
+SEP = "\n" + "=" * 80 + "\n"
+
+
+def _cdr(text: str) -> bytes:
+    return bytes(serialize_message(String(data=text)))
+
+
+def _zstd_bomb(size: int = BOMB, prefix: bytes = b"", content_size: bool = False) -> bytes:
+    """``prefix`` + 0xFF bytes up to ``size``, zstd-compressed in a few KB (0xFF never parses as a record)."""
+    compressor = zstandard.ZstdCompressor(write_content_size=content_size)
+    obj = compressor.compressobj(size=size if content_size else -1)
+    parts = [obj.compress(prefix)]
+    block = b"\xff" * MIB
+    left = size - len(prefix)
+    while left > 0:
+        parts.append(obj.compress(block[:min(left, MIB)]))
+        left -= MIB
+    parts.append(obj.flush())
+    return b"".join(parts)
+
+
+def _records(*messages: tuple[int, int, bytes]) -> bytes:
+    """Message records (channel, log time, CDR) as they sit inside a chunk."""
+    rb = RecordBuilder()
+    for channel, t, data in messages:
+        Message(channel_id=channel, sequence=0, log_time=t, publish_time=t, data=data).write(rb)
+    return bytes(rb.end())
+
+
+def _chunk(records: bytes, t: int, compression: str = "", data: bytes | None = None,
+           claimed: int | None = None) -> bytes:
+    """A chunk record: ``records`` stored as is, or the given compressed ``data`` claiming ``claimed`` bytes."""
+    rb = RecordBuilder()
+    Chunk(message_start_time=t, message_end_time=t, uncompressed_size=len(records) if claimed is None else claimed,
+          uncompressed_crc=zlib.crc32(records) if data is None else 0, compression=compression,
+          data=records if data is None else data).write(rb)
+    return bytes(rb.end())
+
+
+def _head(*definitions: Schema | Channel) -> bytes:
+    rb = RecordBuilder()
+    Header(profile="ros2", library="test").write(rb)
+    for record in definitions:
+        record.write(rb)
+    return MAGIC + bytes(rb.end())
+
+
+def _end() -> bytes:
+    rb = RecordBuilder()
+    DataEnd(data_section_crc=0).write(rb)
+    return bytes(rb.end()) + MAGIC  # no summary: the reader scans the data section
+
+
+def _string_channel(cid: int = 1, topic: str = "/good", sid: int = 1) -> list[Schema | Channel]:
+    return [Schema(id=sid, name=STRING, encoding="ros2msg", data=STRING_SCHEMA.encode()),
+            Channel(id=cid, topic=topic, message_encoding="cdr", schema_id=sid, metadata={})]
+
+
+def _read(path: Path, limits: BagLimits | None = None) -> tuple[BagReader, list[tuple[str, int, object]], int]:
+    """(reader, decoded messages as (topic, log time, message), tracemalloc peak in bytes while reading)."""
+    tracemalloc.start()
+    try:
+        reader = BagReader(path, limits=limits)
+        got = [(m.topic, m.log_time_ns, m.msg) for m in reader.messages()]
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    reader.close()
+    return reader, got, peak
+
+
+def _texts(got: list[tuple[str, int, object]]) -> list[tuple[int, str]]:
+    return [(t, msg.data) for _, t, msg in got]
+
+
+# -- decompression bombs (MCAP) ------------------------------------------------------------------------
+
+
+def test_a_cut_off_chunk_never_inflates_past_its_header_size(tmp_path: Path) -> None:
+    """A chunk cut by the end of the file, claiming 8 KB, whose zstd stream inflates to 64 MiB: decompression
+    stops at 8 KB + 1 byte and the chunk is refused; the next file of the bag is read."""
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    bomb = _zstd_bomb(prefix=_records((1, 20, _cdr("inside the bomb"))))
+    chunk = _chunk(b"", 20, "zstd", bomb, claimed=8192)
+    (bag / "bag_0.mcap").write_bytes(_head(*_string_channel()) + _chunk(_records((1, 10, _cdr("before"))), 10)
+                                     + chunk[:len(chunk) - 64])
+    (bag / "bag_1.mcap").write_bytes(_head(*_string_channel()) + _chunk(_records((1, 30, _cdr("after"))), 30) + _end())
+    reader, got, peak = _read(bag, SMALL)
+    assert _texts(got) == [(10, "before"), (30, "after")]
+    assert reader.skipped["truncated_chunk"] == 1
+    assert any("inflates past the 8192 bytes it claims" in p for p in reader.problems)
+    assert peak < 8 * MIB  # the old reader inflated the whole readable part: about 64 MiB
+
+
+def test_a_cut_off_chunk_claiming_more_than_the_budget_is_refused_unread(tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    chunk = _chunk(b"", 20, "zstd", _zstd_bomb(), claimed=BOMB)
+    (bag / "bag_0.mcap").write_bytes(_head(*_string_channel()) + _chunk(_records((1, 10, _cdr("before"))), 10)
+                                     + chunk[:len(chunk) - 64])
+    (bag / "bag_1.mcap").write_bytes(_head(*_string_channel()) + _chunk(_records((1, 30, _cdr("after"))), 30) + _end())
+    reader, got, peak = _read(bag, SMALL)
+    assert _texts(got) == [(10, "before"), (30, "after")]
+    assert reader.skipped["decompression_limit"] == 1
+    offset = len(_head(*_string_channel())) + len(_chunk(_records((1, 10, _cdr("before"))), 10))
+    (problem,) = [p for p in reader.problems if "budget" in p]
+    assert f"chunk at byte {offset} refused" in problem
+    assert f"claims {BOMB} bytes uncompressed" in problem and f"budget of {MIB} bytes" in problem
+    assert peak < 8 * MIB
+
+
+@pytest.mark.parametrize("content_size", [True, False], ids=["frame-states-size", "streamed"])
+def test_a_whole_chunk_bomb_is_refused_and_the_next_chunk_read(tmp_path: Path, content_size: bool) -> None:
+    """A complete chunk honestly claiming 64 MiB (a zstd frame that states its size, or not): refused over the
+    1 MiB budget before anything is decompressed; the chunk after it is read."""
+    path = tmp_path / "whole.mcap"
+    bomb = _chunk(b"", 20, "zstd", _zstd_bomb(content_size=content_size), claimed=BOMB)
+    path.write_bytes(_head(*_string_channel()) + _chunk(_records((1, 10, _cdr("before"))), 10) + bomb
+                     + _chunk(_records((1, 30, _cdr("after"))), 30) + _end())
+    reader, got, peak = _read(path, SMALL)
+    assert _texts(got) == [(10, "before"), (30, "after")]
+    assert reader.skipped["decompression_limit"] == 1 and reader.skipped["corrupt_chunk"] == 0
+    assert peak < 8 * MIB
+
+
+def test_a_chunk_that_lies_about_its_size_never_inflates_beyond_the_claim(tmp_path: Path) -> None:
+    """A complete chunk claiming 8 KB whose zstd frame states 64 MiB: the library would allocate what the
+    frame states; the reader stops at the claim and drops the chunk as corrupt."""
+    path = tmp_path / "liar.mcap"
+    bomb = _chunk(b"", 20, "zstd", _zstd_bomb(content_size=True), claimed=8192)
+    path.write_bytes(_head(*_string_channel()) + bomb + _chunk(_records((1, 30, _cdr("after"))), 30) + _end())
+    reader, got, peak = _read(path, SMALL)
+    assert _texts(got) == [(30, "after")]
+    assert reader.skipped["corrupt_chunk"] == 1
+    assert peak < 8 * MIB
+
+
+def test_the_budget_lets_a_chunk_within_it_through(tmp_path: Path) -> None:
+    """The bound is not a ban: a 3 MB zstd chunk reads under the default budget and is refused under 1 MiB."""
+    records = _records(*[(1, 10 + i, _cdr("x" * 1000)) for i in range(3000)])
+    path = tmp_path / "big.mcap"
+    path.write_bytes(_head(*_string_channel()) + _chunk(records, 10, "zstd", zstandard.compress(records),
+                                                        claimed=len(records)) + _end())
+    assert len(records) > 2 * MIB
+    assert len(list(BagReader(path).raw_messages())) == 3000
+    small = BagReader(path, limits=SMALL)
+    assert list(small.raw_messages()) == [] and small.skipped["decompression_limit"] == 1
+
+
+def test_limits_are_validated() -> None:
+    for bad in (0, -1, 1.5, True, "512"):
+        with pytest.raises(ValueError, match="positive integer"):
+            BagLimits(max_decompressed_bytes=bad)
+
+
+# -- decompression bombs (sqlite3, rosbags' zstd compression) ------------------------------------------
+
+
+def _rosbags_bag(path: Path, texts: list[str], mode: CompressionMode | None = None) -> None:
+    store = get_typestore(Stores.ROS2_JAZZY)
+    writer = Writer(path, version=9)
+    if mode is not None:
+        writer.set_compression(mode, CompressionFormat.ZSTD)
+    with writer:
+        conn = writer.add_connection("/good", STRING, typestore=store)
+        for i, text in enumerate(texts):
+            writer.write(conn, 10 * (i + 1), store.serialize_cdr(store.types[STRING](data=text), STRING))
+
+
+def test_a_message_compressed_db3_bomb_is_refused_and_the_next_message_read(tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    _rosbags_bag(bag, ["before", "placeholder", "after"], CompressionMode.MESSAGE)
+    (db,) = bag.glob("*.db3")
+    with sqlite3.connect(db) as con:
+        con.execute("UPDATE messages SET data = ? WHERE timestamp = 20", (_zstd_bomb(),))
+    reader, got, peak = _read(bag, SMALL)
+    assert _texts(got) == [(10, "before"), (30, "after")]
+    assert reader.skipped["decompression_limit"] == 1 and reader.skipped["corrupt_storage"] == 0
+    (problem,) = [p for p in reader.problems if "budget" in p]
+    assert "at 20 ns refused: it decompresses to more than the budget of 1048576 bytes" in problem
+    assert peak < 8 * MIB
+
+
+def test_a_file_compressed_db3_bomb_is_refused_before_rosbags_unpacks_it(tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    _rosbags_bag(bag, ["before", "after"], CompressionMode.FILE)
+    reader, got, _ = _read(bag)  # the real file-compressed bag reads
+    assert _texts(got) == [(10, "before"), (20, "after")]
+    (packed,) = bag.glob("*.zstd")
+    packed.write_bytes(_zstd_bomb(prefix=zstandard.ZstdDecompressor().stream_reader(packed.read_bytes()).read()))
+    tracemalloc.start()
+    try:
+        with pytest.raises(BagError, match=r"zstd file compression\) refused: it decompresses to more than the "
+                                           r"budget of 1048576 bytes"):
+            BagReader(bag, limits=SMALL)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 16 * MIB
+
+
+# -- schema amplification ------------------------------------------------------------------------------
+
+
+def _amplifying_bag(path: Path, schema_text: str) -> None:
+    """A 4-byte TFMessage (the CDR header alone) under ``schema_text``, then a good String message."""
+    path.write_bytes(_head(Schema(id=2, name=TF, encoding="ros2msg", data=schema_text.encode()),
+                           Channel(id=2, topic="/tf", message_encoding="cdr", schema_id=2, metadata={}),
+                           *_string_channel())
+                     + _chunk(_records((2, 10, b"\x00\x01\x00\x00"), (1, 20, _cdr("after"))), 10) + _end())
+
+
+def test_the_nested_array_schema_of_the_issue_is_bounded(tmp_path: Path) -> None:
+    """B[300] -> C[300] -> uint8[0]: 90,000 structs from 4 bytes. Refused under a 100,000-object bound (the
+    bound counts every struct, list and array: 180,602); decoded under the default of 1,000,000."""
+    text = f"B[300] b{SEP}MSG: tf2_msgs/B\nC[300] c{SEP}MSG: tf2_msgs/C\nuint8[0] x\n"
+    path = tmp_path / "tf.mcap"
+    _amplifying_bag(path, text)
+    reader, got, _ = _read(path, BagLimits(max_decoded_objects=100_000))
+    assert [(topic, t) for topic, t, _ in got] == [("/good", 20)]
+    assert reader.skipped["object_limit"] == 1
+    (problem,) = [p for p in reader.problems if "objects" in p]
+    assert "up to 180602 objects, over the limit of 100000 (max_decoded_objects)" in problem
+    with BagReader(path) as reader:  # not traced: tracemalloc slows the 180,602 allocations tenfold
+        got = [(m.topic, m.log_time_ns, m.msg) for m in reader.messages()]
+    assert [(topic, t) for topic, t, _ in got] == [("/tf", 10), ("/good", 20)]
+    assert len(got[0][2].b) == 300 and len(got[0][2].b[0].c) == 300
+
+
+def test_a_deeper_nesting_is_refused_under_the_default_bound(tmp_path: Path) -> None:
+    """B[200] -> C[200] -> D[200] -> uint8[0]: 8 million structs from 4 bytes, refused without decoding."""
+    text = (f"B[200] b{SEP}MSG: tf2_msgs/B\nC[200] c{SEP}MSG: tf2_msgs/C\nD[200] d{SEP}"
+            f"MSG: tf2_msgs/D\nuint8[0] x\n")
+    path = tmp_path / "tf.mcap"
+    _amplifying_bag(path, text)
+    reader, got, peak = _read(path)
+    assert [(topic, t) for topic, t, _ in got] == [("/good", 20)]
+    assert reader.skipped["object_limit"] == 1
+    assert peak < 32 * MIB  # 8 million dataclass instances would take gigabytes
+
+
+def test_a_sequence_of_empty_structs_is_refused(tmp_path: Path) -> None:
+    """E[] of F[] of an empty struct: each count is checked only against the bytes left, which empty elements
+    never use, so 40 KB could make 10^8 objects; such a schema is refused for every message."""
+    text = f"E[] e{SEP}MSG: tf2_msgs/E\nF[] f{SEP}MSG: tf2_msgs/F\nuint8[0] x\n"
+    path = tmp_path / "tf.mcap"
+    _amplifying_bag(path, text)
+    reader, got, _ = _read(path)
+    assert [(topic, t) for topic, t, _ in got] == [("/good", 20)]
+    assert reader.skipped["object_limit"] == 1
+    assert any("a type that takes no bytes" in p for p in reader.problems)
+
+
+def test_real_tf_messages_stay_far_below_the_bound(tmp_path: Path) -> None:
+    """A 1000-transform TFMessage decoded from rosbags' built-in schema: bound and decode both fine."""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    T = store.types
+    stamp = T["builtin_interfaces/msg/Time"](sec=1, nanosec=2)
+    transform = T["geometry_msgs/msg/TransformStamped"](
+        header=T["std_msgs/msg/Header"](stamp=stamp, frame_id="map"), child_frame_id="base",
+        transform=T["geometry_msgs/msg/Transform"](translation=T["geometry_msgs/msg/Vector3"](x=1.0, y=2.0, z=3.0),
+                                                   rotation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0,
+                                                                                               w=1.0)))
+    data = store.serialize_cdr(T[TF](transforms=[transform] * 1000), TF)
+    path = tmp_path / "tf.mcap"
+    path.write_bytes(_head(Schema(id=2, name=TF, encoding="ros2msg", data=b""),
+                           Channel(id=2, topic="/tf", message_encoding="cdr", schema_id=2, metadata={}))
+                     + _chunk(_records((2, 10, bytes(data))), 10) + _end())
+    reader, got, _ = _read(path, BagLimits(max_decoded_objects=50_000))  # it makes 18,002 objects
+    assert reader.skipped["object_limit"] == 0
+    assert len(got[0][2].transforms) == 1000 and got[0][2].transforms[999].transform.translation.z == 3.0
+
+
+# -- unbounded names in messages -----------------------------------------------------------------------
+
+
+def test_ten_kilobyte_names_are_clipped_in_problems_and_logs(tmp_path: Path, caplog) -> None:
+    long_topic, long_type = "/" + "t" * 10_000, "pkg/msg/" + "T" * 10_000
+    path = tmp_path / "names.mcap"
+    path.write_bytes(_head(*_string_channel(),
+                           Channel(id=2, topic=long_topic, message_encoding="cdr", schema_id=1, metadata={}),
+                           Schema(id=3, name=long_type, encoding="ros2msg", data=b""),
+                           Channel(id=3, topic=long_topic + "/b", message_encoding="cdr", schema_id=3, metadata={}),
+                           Channel(id=4, topic=long_topic + "/c", message_encoding="cdr", schema_id=99, metadata={}),
+                           Channel(id=5, topic=long_topic + "/d", message_encoding="x" * 10_000, schema_id=1,
+                                   metadata={}))
+                     + _chunk(_records((2, 10, b"\x00\x01\x00\x00" + b"\xff" * 10_000), (3, 11, b"\x00\x01\x00\x00"),
+                                       (4, 12, b""), (5, 13, b""), (1, 20, _cdr("after"))), 10) + _end())
+    with caplog.at_level(logging.WARNING, logger="riav_ros.bag"):
+        reader, got, _ = _read(path)
+    assert _texts(got) == [(20, "after")]
+    assert {k: reader.skipped[k] for k in ("deserialize_error", "unknown_type", "unknown_schema",
+                                           "unsupported_encoding")} == dict.fromkeys(
+        ("deserialize_error", "unknown_type", "unknown_schema", "unsupported_encoding"), 1)
+    assert len(reader.problems) == 5  # and "no footer record"
+    assert max(len(p) for p in reader.problems) < 400 + len(str(path))
+    assert max(len(r.getMessage()) for r in caplog.records) < 400 + len(str(path))
+
+
+# -- paths that SQLite's file: URI misreads ------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("name", "decoy"), [("a?b.db3", "a"), ("a#b.db3", "a"), ("a%62.db3", "ab.db3")])
+def test_sqlite_uri_characters_in_a_path_are_refused(tmp_path: Path, name: str, decoy: str) -> None:
+    """``file:a?b.db3?immutable=1`` opens the file ``a``; ``%62`` is 'b'. Such a path is refused by name, never
+    read as the decoy; the same bag under a clean name reads."""
+    _rosbags_bag(tmp_path / "right", ["right"])
+    _rosbags_bag(tmp_path / "wrong", ["wrong"])
+    shutil.copy(next((tmp_path / "right").glob("*.db3")), tmp_path / name)
+    shutil.copy(next((tmp_path / "wrong").glob("*.db3")), tmp_path / decoy)
+    bad = name[1]
+    with pytest.raises(BagError, match=rf"its path contains \{bad}" if bad != "%" else "its path contains %"):
+        BagReader(tmp_path / name)
+    shutil.copy(tmp_path / name, tmp_path / "clean.db3")
+    assert _texts(_read(tmp_path / "clean.db3")[1]) == [(10, "right")]
+
+
+def test_a_bag_directory_listing_such_a_file_is_refused(tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    _rosbags_bag(bag, ["right"])
+    (db,) = bag.glob("*.db3")
+    db.rename(bag / "x#y.db3")
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+    meta["rosbag2_bagfile_information"]["relative_file_paths"] = ["x#y.db3"]
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    with pytest.raises(BagError, match="its path contains #"):
+        BagReader(bag)
