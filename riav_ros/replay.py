@@ -22,7 +22,9 @@ speed; there is no DDS, no clock and no thread, so two runs give identical bags.
 * ``--gt-depth T`` scores every prediction (riav_ros.evaluate): ``<stem>_metrics.json/.csv`` and
   ``<stem>_previews/`` next to OUTPUT.
 * A damaged INPUT replays whatever BagReader salvages; the summary lists what was skipped; an INPUT of
-  which nothing could be read is an error. Ctrl-C (or SIGTERM) stops the replay but still finishes OUTPUT
+  which nothing could be read is an error. A chunk (or compressed message) that would decompress to more
+  than ``--max-decompressed-mib`` (default 512) is skipped and counted, as is a message whose schema could
+  decode into more than a million objects (riav_ros.bag.limits). Ctrl-C (or SIGTERM) stops the replay but still finishes OUTPUT
   and the metrics (exit 130); any other error finishes OUTPUT too. A failed write of OUTPUT (disk full, file
   size limit) ends the replay with exit 1: OUTPUT is closed after the last chunk written whole, so every
   message before the failure stays readable, and the metrics of the predictions made are written.
@@ -55,7 +57,8 @@ from riav_core.checkpoint import CheckpointError
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
 from riav_core.text import clip_repr
-from riav_ros.bag import BagError, BagReader, BagWriteError, BagWriter, RawMessage
+from riav_ros.bag import BagError, BagLimits, BagReader, BagWriteError, BagWriter, RawMessage
+from riav_ros.bag.limits import MIB
 from riav_ros.bag.output_safety import (UnsafeOutputError, bag_files, check_bag_output, check_output_dir,
                                         refuse_existing, refuse_overlap)
 from riav_ros.evaluate import DepthEvaluator, EvaluationResult, evaluation_paths, write_results
@@ -262,18 +265,20 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
            params: NodeParams | None = None, model: Any | None = None, start: float | None = None,
            duration: float | None = None, max_frames: int | None = None, copy_inputs: bool = False,
            overwrite: bool = False, namespace: str = "", progress: TextIO | None = None,
-           gt_tolerance_s: float = 1e-3, on_output: Callable[[str, Any], None] | None = None) -> ReplaySummary:
+           gt_tolerance_s: float = 1e-3, on_output: Callable[[str, Any], None] | None = None,
+           bag_limits: BagLimits | None = None) -> ReplaySummary:
     """Replay ``input`` into ``output``; see the module docstring. Returns the summary, also when interrupted.
 
     ``start``/``duration`` are seconds relative to the bag's first message; ``max_frames`` stops before the
     image after the N-th; ``model`` injects a built model (else ``params.checkpoint`` is loaded);
-    ``on_output(key, msg)`` is called after each output message is written (tests, custom sinks).
+    ``on_output(key, msg)`` is called after each output message is written (tests, custom sinks);
+    ``bag_limits`` bounds what reading INPUT may decompress and decode (riav_ros.bag.limits).
     KeyboardInterrupt ends the replay early with ``summary.interrupted``; other errors propagate, after
     OUTPUT and the metrics have been finished.
     """
     input, output = Path(input), Path(output)
     params = params or NodeParams()
-    reader = BagReader(input)
+    reader = BagReader(input, limits=bag_limits)
     try:
         _check_paths(reader, output, topics.gt_depth is not None, overwrite)
         _refuse_unreadable(reader)
@@ -539,6 +544,9 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="replace OUTPUT and its metrics if they exist (only the files this run writes)")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's choice; 1 is faster on an oversubscribed machine)")
+    ap.add_argument("--max-decompressed-mib", type=int, default=BagLimits().max_decompressed_bytes // MIB,
+                    help="largest INPUT chunk or compressed message to decompress, in MiB; bigger ones are "
+                         "skipped and counted (default %(default)s)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     args = ap.parse_args(argv)
     if (args.start is not None and args.start < 0) or (args.duration is not None and args.duration <= 0):
@@ -547,6 +555,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         ap.error("--max-frames must be >= 1")
     if args.threads is not None and args.threads < 1:
         ap.error("--threads must be >= 1")
+    if args.max_decompressed_mib < 1:
+        ap.error("--max-decompressed-mib must be >= 1")
     return args
 
 
@@ -569,7 +579,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                              tuple(args.pose_frames) if args.pose_frames else None),
                          max_frames=args.max_frames, copy_inputs=args.copy_inputs, overwrite=args.overwrite,
                          namespace=args.namespace, gt_tolerance_s=args.gt_tolerance,
-                         progress=None if args.quiet else sys.stderr)
+                         progress=None if args.quiet else sys.stderr,
+                         bag_limits=BagLimits(max_decompressed_bytes=args.max_decompressed_mib * MIB))
     except KeyboardInterrupt:  # before the read loop (model loading): nothing written yet
         print("riav-replay: interrupted", file=sys.stderr)
         return 130

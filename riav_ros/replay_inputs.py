@@ -16,6 +16,7 @@ import posixpath
 from dataclasses import dataclass
 from typing import Any
 
+from riav_core.text import clip_repr
 from riav_ros.bag import BagReader, TopicInfo
 from riav_ros.conversions import COLOR_ENCODINGS
 from riav_ros.image_codec import COMPRESSED_IMAGE_TYPE, is_compressed, is_compressed_depth
@@ -50,8 +51,13 @@ class ReplayTopics:
     pose_frames: tuple[str, str] | None = None
 
 
+def _shown(name: str) -> str:
+    """A topic or type name from the bag for a message: as it is up to 80 characters, else clipped."""
+    return name if len(name) <= 80 else clip_repr(name)
+
+
 def _listing(names: list[str], available: dict[str, TopicInfo]) -> str:
-    shown = [f"{t} [{available[t].type}]" for t in sorted(names)[:_SHOWN]]
+    shown = [f"{_shown(t)} [{_shown(available[t].type)}]" for t in sorted(names)[:_SHOWN]]
     return ", ".join(shown) + (f", ... ({len(names)} in all)" if len(names) > _SHOWN else "") if shown else "(none)"
 
 
@@ -79,7 +85,7 @@ def _pick_image(reader: BagReader, name: str, default: str, exclude: set[str]) -
     chosen = None
     if name in available:
         if available[name].type not in IMAGE_TYPES:
-            raise ReplayError(f"image topic {name} has type {available[name].type}, expected "
+            raise ReplayError(f"image topic {_shown(name)} has type {_shown(available[name].type)}, expected "
                                    f"{IMAGE_TYPE} or {COMPRESSED_IMAGE_TYPE}")
         chosen = name
     elif available.get(name + "/compressed", TopicInfo("", "", 0, [])).type == COMPRESSED_IMAGE_TYPE:
@@ -88,22 +94,22 @@ def _pick_image(reader: BagReader, name: str, default: str, exclude: set[str]) -
         candidates = [t for t in images if t not in exclude]
         colour = [t for t in candidates if (m := _first_message(reader, t)) is not None and _image_kind(m) == "colour"]
         if len(colour) > 1:
-            raise ReplayError(f"no image topic {name!r} in the bag and several colour image topics could be "
+            raise ReplayError(f"no image topic {clip_repr(name)} in the bag and several colour image topics could be "
                                    f"it: {_listing(colour, available)}; name one with --image")
         if not colour:
-            raise ReplayError(f"no image topic {name!r} and no colour image topic in the bag (image topics: "
+            raise ReplayError(f"no image topic {clip_repr(name)} and no colour image topic in the bag (image topics: "
                                    f"{_listing(images, available)}); name it with --image")
         chosen = colour[0]
     if chosen is None:
-        raise ReplayError(f"no image topic {name!r} in the bag (image topics: {_listing(images, available)}); "
+        raise ReplayError(f"no image topic {clip_repr(name)} in the bag (image topics: {_listing(images, available)}); "
                                "name it with --image")
     first = _first_message(reader, chosen)
     if first is not None and (kind := _image_kind(first)) != "colour":
         others = [t for t in images if t != chosen and t not in exclude]
-        raise ReplayError(f"image topic {chosen} carries {kind}, a depth image, not colour; name the colour "
+        raise ReplayError(f"image topic {_shown(chosen)} carries {kind}, a depth image, not colour; name the colour "
                                f"topic with --image (other image topics: {_listing(others, available)})")
     if chosen != name:
-        log.info("image topic %s not in the bag; using %s", name, chosen)
+        log.info("image topic %s not in the bag; using %s", _shown(name), _shown(chosen))
     return chosen
 
 
@@ -112,7 +118,7 @@ def _pick(available: dict[str, TopicInfo], role: str, name: str, default: str, t
     """A named topic of one of ``types``; a missing default falls back to ``preferred``, then to the only one."""
     if name in available:
         if available[name].type not in types:
-            raise ReplayError(f"{role} topic {name} has type {available[name].type}, "
+            raise ReplayError(f"{role} topic {_shown(name)} has type {_shown(available[name].type)}, "
                                    f"expected {' or '.join(sorted(types))}")
         return name
     candidates = [t for t, i in available.items() if i.type in types]
@@ -122,14 +128,14 @@ def _pick(available: dict[str, TopicInfo], role: str, name: str, default: str, t
         elif len(candidates) == 1:
             chosen = candidates[0]
         elif candidates:
-            raise ReplayError(f"no {role} topic {name!r} in the bag and several could be it: "
+            raise ReplayError(f"no {role} topic {clip_repr(name)} in the bag and several could be it: "
                                    f"{_listing(candidates, available)}; name one with --{role}")
         else:
             chosen = None
         if chosen is not None:
-            log.info("%s topic %s not in the bag; using %s", role, name, chosen)
+            log.info("%s topic %s not in the bag; using %s", role, _shown(name), _shown(chosen))
             return chosen
-    raise ReplayError(f"no {role} topic {name!r} in the bag ({role} candidates: "
+    raise ReplayError(f"no {role} topic {clip_repr(name)} in the bag ({role} candidates: "
                            f"{_listing(candidates, available)}); name it with --{role}")
 
 

@@ -360,3 +360,23 @@ def test_a_bag_directory_listing_such_a_file_is_refused(tmp_path: Path) -> None:
     (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
     with pytest.raises(BagError, match="its path contains #"):
         BagReader(bag)
+
+
+# -- the budget on riav-replay's command line ----------------------------------------------------------
+
+
+def test_riav_replay_passes_its_budget_flag_to_the_reader(tmp_path: Path, monkeypatch) -> None:
+    from riav_ros import replay as replay_module
+
+    seen: dict[str, object] = {}
+
+    def fake_replay(input, output, **kwargs):
+        seen.update(kwargs)
+        raise replay_module.ReplayError("stop here")
+
+    monkeypatch.setattr(replay_module, "replay", fake_replay)
+    assert replay_module.main([str(tmp_path / "in"), "-o", str(tmp_path / "out.mcap"), "--max-decompressed-mib", "3",
+                               "-q"]) == 1
+    assert seen["bag_limits"] == BagLimits(max_decompressed_bytes=3 * MIB)
+    with pytest.raises(SystemExit):
+        replay_module.main([str(tmp_path / "in"), "-o", str(tmp_path / "out.mcap"), "--max-decompressed-mib", "0"])

@@ -19,6 +19,8 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from rclpy.qos import QoSProfile
 from rclpy.serialization import serialize_message
 
+from riav_core.text import clip_repr
+
 from .output_safety import bag_files, check_bag_output, write_atomically
 from .qos import _dump_qos, qos_to_dicts
 from .schema import message_class, message_definition, normalize_type_name, type_hash
@@ -180,7 +182,8 @@ class BagWriter:
             known = self._topics.get(topic)
             if known is not None:
                 if known.type != type_name:
-                    raise ValueError(f"topic {topic} already has type {known.type}, not {type_name}")
+                    raise ValueError(f"topic {clip_repr(topic)} already has type {clip_repr(known.type)}, "
+                                     f"not {clip_repr(type_name)}")
                 return
             profiles = qos_to_dicts(qos)
             thash = topic_type_hash or type_hash(type_name)
@@ -203,14 +206,14 @@ class BagWriter:
             t = self._topics.get(topic)
             if t is None:
                 if raw:
-                    raise KeyError(f"add_topic({topic!r}, type) before writing raw CDR bytes to it")
+                    raise KeyError(f"add_topic({clip_repr(topic)}, type) before writing raw CDR bytes to it")
                 self.add_topic(topic, type(msg))
                 t = self._topics[topic]
             if raw:
                 data = bytes(msg)
             else:
                 if t.msg_class is not None and not isinstance(msg, t.msg_class):
-                    raise TypeError(f"topic {topic} has type {t.type}, got {type(msg).__name__}")
+                    raise TypeError(f"topic {clip_repr(topic)} has type {clip_repr(t.type)}, got {type(msg).__name__}")
                 data = serialize_message(msg)
             log_time = int(log_time_ns)
             if log_time < 0:
