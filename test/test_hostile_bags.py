@@ -301,7 +301,7 @@ def test_real_tf_messages_stay_far_below_the_bound(tmp_path: Path) -> None:
     path.write_bytes(_head(Schema(id=2, name=TF, encoding="ros2msg", data=b""),
                            Channel(id=2, topic="/tf", message_encoding="cdr", schema_id=2, metadata={}))
                      + _chunk(_records((2, 10, bytes(data))), 10) + _end())
-    reader, got, _ = _read(path, BagLimits(max_decoded_objects=50_000))  # it makes 18,002 objects
+    reader, got, _ = _read(path, BagLimits(max_decoded_objects=50_000))  # it makes 17,002 objects (bound: 20,780)
     assert reader.skipped["object_limit"] == 0
     assert len(got[0][2].transforms) == 1000 and got[0][2].transforms[999].transform.translation.z == 3.0
 
