@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from .atomic_file import torch_save_atomically
 from .config import ModelConfig, variant_config
 from .model import RIAVMVS
 from .text import clip_repr
@@ -150,13 +151,15 @@ def build_model(variant: str = "full", device: str | torch.device = "cpu", **ove
 
 def save_checkpoint(model: RIAVMVS, path: str | Path, half: bool = True,
                     metadata: dict[str, Any] | None = None) -> Path:
-    """Write the project format; floats as float16 by default (the released files do the same)."""
+    """Write the project format; floats as float16 by default (the released files do the same).
+
+    Written atomically (atomic_file): a reader, or a node loading it, never sees half a checkpoint, and a
+    symlink at ``path`` is replaced rather than written through."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     state = {}
     for key, value in model.state_dict().items():
         value = value.detach().cpu()
         state[key] = value.half() if half and value.is_floating_point() else value.clone()
-    torch.save({"format": FORMAT, "config": model.config.to_dict(), "state_dict": state,
-                "metadata": dict(metadata or {})}, path)
+    torch_save_atomically({"format": FORMAT, "config": model.config.to_dict(), "state_dict": state,
+                           "metadata": dict(metadata or {})}, path)
     return path

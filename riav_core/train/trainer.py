@@ -29,6 +29,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from ..atomic_file import torch_save_atomically
 from ..checkpoint import build_model, load_model, save_checkpoint
 from ..model import RIAVMVS
 from ..text import clip_repr
@@ -39,6 +40,8 @@ from .losses import LossConfig, total_loss
 from .matching import matching_loss
 
 TRAIN_STATE_FORMAT = "riav_ros.train_state/1"
+#: The files a run writes in `out_dir` (previews aside): what starting a run afresh may remove, nothing else.
+RUN_FILES = ("last.pt", "model.pt", "model_averaged.pt", "log.csv")
 OBJECTIVES = ("paper", "matching")
 
 
@@ -209,18 +212,26 @@ def _batches(loader: DataLoader, sampler: DistributedSampler | None) -> Iterator
         epoch += 1
 
 
-def load_train_state(path: Path) -> dict[str, Any]:
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0][:200] if text else type(exc).__name__
+
+
+def load_train_state(path: Path, mmap: bool = False) -> dict[str, Any]:
     """Read `last.pt` without running code from it: tensors and plain Python data only (weights_only).
 
     A training state is nothing else (state dicts, RNG states, the config as a dict), so no allow-list is
-    needed; a file holding any other object, e.g. one planted to run code when unpickled, is refused.
+    needed; a file holding any other object, e.g. one planted to run code when unpickled, is refused, and so
+    is one that is no torch file at all or is cut short (ValueError either way). `mmap`: map the tensors
+    instead of reading them, for a look at the small entries of a large state.
     """
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as exc:
-        first_line = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{path}: refusing to load it: it holds more than tensors and plain data "
-                         f"({first_line})") from None
+                         f"({_first_line(exc)})") from None
+    except (RuntimeError, EOFError, ValueError) as exc:  # no torch file, or a truncated one
+        raise ValueError(f"{path}: cannot read it as a training state ({_first_line(exc)})") from None
     if not isinstance(state, dict):
         raise ValueError(f"{path} is not a training state (a {type(state).__name__}, not a dict)")
     return state
@@ -329,9 +340,7 @@ class Trainer:
         if self.average is not None and self.average.count:
             state["average"] = {"weights": self.average.export(), "step": self._averaged_step}
         state.update(self.extra_state())
-        tmp = self.out_dir / "last.pt.tmp"
-        torch.save(state, tmp)
-        os.replace(tmp, self.out_dir / "last.pt")       # never leave a half-written resume file
+        torch_save_atomically(state, self.out_dir / "last.pt")  # never a half-written resume file
         save_checkpoint(self.model, self.out_dir / "model.pt",
                         metadata={"steps": self.step, "train_config": dataclasses.asdict(self.config)})
         if averaging:
