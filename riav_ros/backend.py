@@ -3,6 +3,10 @@
 Both are called the same way (``backend(images, intrinsics, cam_to_world, iters=..., depth_range=...)`` returns
 ``depth`` and, for the full variant, ``confidence``) and expose the model facts the pipeline reads, so the
 pipeline never branches on which one runs. ``backend`` and ``onnx_providers`` (NodeParams) choose it.
+
+The live node never waits for an ONNX export while it has a graph to run: with background exports on, a
+prediction whose graph (gru_iters, views) is not exported yet runs the current one and the new setting takes
+effect when the export finishes; ``prediction_details`` tells diagnostics what actually ran.
 """
 from __future__ import annotations
 
@@ -12,7 +16,7 @@ import torch
 
 from riav_ros.params import NodeParams, ParamError
 
-__all__ = ["DepthBackend", "make_backend", "check_device"]
+__all__ = ["DepthBackend", "make_backend", "check_device", "use_background_exports", "prediction_details"]
 
 
 class DepthBackend(Protocol):
@@ -48,3 +52,28 @@ def make_backend(params: NodeParams, model: Any) -> DepthBackend:
         return OnnxRuntimeModel(model, device=params.device, providers=params.provider_list)
     except (OnnxRuntimeMissing, ValueError) as err:
         raise ParamError(f"backend onnxruntime: {err}") from err
+
+
+def use_background_exports(backend: DepthBackend, enabled: bool) -> None:
+    """Live node: ONNX graphs that need an export are prepared off the inference path (no-op for torch)."""
+    if hasattr(backend, "background_exports"):
+        backend.background_exports = enabled
+
+
+def prediction_details(backend: DepthBackend, gru_iters: int, n_measurement_frames: int) -> dict[str, Any]:
+    """The iteration count and measurement frames the latest prediction ran, for diagnostics.
+
+    Under onnxruntime a prediction whose graph is still being exported runs a ready one meanwhile; then
+    ``onnx_pending`` names the requested setting that takes effect when its export finishes (or that failed).
+    """
+    from riav_core.export.runtime import RunInfo
+
+    run = getattr(backend, "last_run", None)
+    if not isinstance(run, RunInfo):
+        return {"gru_iters": gru_iters, "n_measurement_frames": n_measurement_frames}
+    details: dict[str, Any] = {"gru_iters": run.used.iters, "n_measurement_frames": run.used.views - 1}
+    if run.used != run.requested:
+        state = "export failed, see the log" if run.requested in run.failed else "exporting, applies when done"
+        details["onnx_pending"] = (f"gru_iters {run.requested.iters}, {run.requested.views - 1} measurement "
+                                   f"frames ({state})")
+    return details

@@ -37,7 +37,8 @@ from riav_core.depth_range import AutoDepthRange
 from riav_core.geometry import resize_intrinsics
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
 from riav_core.text import clip_repr
-from riav_ros.backend import DepthBackend, check_device, make_backend
+from riav_ros.backend import (DepthBackend, check_device, make_backend, prediction_details,
+                              use_background_exports)
 from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
                                   transform_from_xyz_quat)
 from riav_ros.params import OUTPUT_KEYS, NodeParams
@@ -483,6 +484,7 @@ class DepthPipeline:
         if self._worker is not None:
             return
         self._stopping = False
+        use_background_exports(self.model, True)  # the worker never waits for an export it can run around
         self._worker = threading.Thread(target=self._worker_loop, name="riav-inference", daemon=True)
         self._worker.start()
 
@@ -500,6 +502,7 @@ class DepthPipeline:
         self._worker.join(timeout)
         stopped = not self._worker.is_alive()
         self._worker = None
+        use_background_exports(self.model, False)
         return stopped
 
     def _worker_loop(self) -> None:
@@ -552,7 +555,7 @@ class DepthPipeline:
             return
         self.stats.prediction(end_to_end_s=self._clock() - reference.receipt_time, model_s=model_s,
                               stamp=f"{reference.header.stamp.sec}.{reference.header.stamp.nanosec:09d}",
-                              gru_iters=params.gru_iters, n_measurement_frames=len(job.measurements),
+                              **prediction_details(self.model, params.gru_iters, len(job.measurements)),
                               planes_m=f"{self.last_planes[0]:.2f}-{self.last_planes[1]:.2f}")
 
     def _predict(self, job: _Job, active: _Active) -> tuple[np.ndarray, np.ndarray | None]:

@@ -35,7 +35,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import torch
 
@@ -136,11 +136,13 @@ def graph_source_files(roots: Iterable[str] = GRAPH_ROOT_MODULES) -> list[Path]:
 
 
 def sources_sha256(files: Iterable[Path]) -> str:
-    """sha256 over the names and bytes of source files (order-independent)."""
+    """sha256 over the names and bytes of source files (independent of their order and install location)."""
     digest = hashlib.sha256()
-    for path in sorted(Path(p) for p in files):
-        digest.update(f"{path.parent.name}/{path.name}:{path.stat().st_size}:".encode())
-        digest.update(path.read_bytes())
+    labelled = sorted((f"{path.parent.name}/{path.name}", path) for path in map(Path, files))
+    for label, path in labelled:  # the label (package/file), not the install location, enters the hash
+        data = path.read_bytes()
+        digest.update(f"{label}:{len(data)}:".encode())
+        digest.update(data)
     return digest.hexdigest()
 
 
@@ -231,13 +233,19 @@ class OnnxCache:
         return CacheEntry(self.directory / f"{stem}.onnx", self.directory / f"{stem}.json",
                           self.directory / f"{stem}.trt", fields)
 
-    def get(self, model: RIAVMVS, spec: ExportSpec, weights_hash: str, checkpoint_sha256: str = "") -> CacheEntry:
-        """The verified entry for (model, spec), exported now when missing or not valid."""
+    def get(self, model: RIAVMVS, spec: ExportSpec, weights_hash: str, checkpoint_sha256: str = "",
+            exporter: Callable[..., Any] | None = None) -> CacheEntry:
+        """The verified entry for (model, spec), exported now when missing or not valid.
+
+        exporter: called like export_onnx (default); riav_core.export.child_export.export_in_child exports in
+        a child process.
+        """
         entry = self.entry(model.variant, weights_hash, spec)
         if self.lookup(entry):
             return entry
         started = time.monotonic()
-        export_onnx(model, entry.onnx, spec, checkpoint_sha256=checkpoint_sha256, weights_hash=weights_hash)
+        (exporter or export_onnx)(model, entry.onnx, spec, checkpoint_sha256=checkpoint_sha256,
+                                  weights_hash=weights_hash)
         self.record(entry)
         log.info("exported %s in %.1f s", entry.onnx, time.monotonic() - started)
         self.evict(keep=entry)

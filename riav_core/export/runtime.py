@@ -9,8 +9,8 @@ creating a session (a TensorRT engine build takes minutes) run on a background t
 
 - ``background_exports = False`` (default: tools, replay): the call waits for its graph, so every call runs
   exactly the iteration count and views it asked for.
-- ``background_exports = True`` (the live node): a call whose graph is not ready starts its preparation and
-  runs the most recently used ready graph of the same size with at most as many views (the first views of the
+- ``background_exports = True`` (the live node): a call whose graph is not ready starts its preparation (the
+  export in a child process, see child_export) and runs the most recently used ready graph of the same size with at most as many views (the first views of the
   input: the reference and the best measurement frames); ``last_run`` says what ran. Only when no such graph
   exists does the call wait. A preparation that failed is not retried in this process.
 
@@ -19,13 +19,15 @@ build has; with a CUDA device an InferenceSession that would run on the CPU is a
 """
 from __future__ import annotations
 
+import atexit
+import functools
 import logging
 import threading
 from collections import OrderedDict
 from concurrent.futures import Future, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -33,6 +35,7 @@ import torch
 from ..model import RIAVMVS, validate_inputs, validate_iters
 from ..text import clip_repr
 from .cache import CacheEntry, CacheLimits, OnnxCache
+from .child_export import export_in_child
 from .graph import INPUT_NAMES, output_names
 from .onnx_file import DEFAULT_OPSET, ExportSpec, weights_sha256
 
@@ -40,6 +43,19 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 GPU_PROVIDERS = frozenset({"TensorrtExecutionProvider", "CUDAExecutionProvider"})
+
+
+# Session builds run on daemon threads, which Python ends mid-C++ at exit (aborting the process): at exit,
+# the build in progress finishes and no new one starts.
+_session_builds = threading.Lock()
+_exiting = threading.Event()
+
+
+@atexit.register
+def _finish_session_builds() -> None:
+    _exiting.set()
+    with _session_builds:
+        pass
 
 
 class OnnxRuntimeMissing(ImportError):
@@ -104,6 +120,8 @@ class OnnxRuntimeModel:
         self.opset = opset
         #: True: a graph that is not ready is prepared in the background meanwhile (see the module docstring)
         self.background_exports = False
+        #: How background mode exports: in a child process (called like export_onnx)
+        self.background_exporter: Callable[..., Any] = export_in_child
         self._weights_hash = weights_sha256(model)
         self._lock = threading.Lock()  # guards _graphs and _preparing
         self._one_export = threading.Lock()  # exports and session builds run one at a time
@@ -136,8 +154,13 @@ class OnnxRuntimeModel:
                 return self._graphs[spec]
             future = self._preparing.get(spec)
             if future is not None and future.done() and future.exception() is not None:
-                del self._preparing[spec]  # a caller that waits asks again
-        return self._prepare_in_background(spec).result()
+                future = None  # a caller that waits asks again
+            run_here = future is None
+            if run_here:
+                future = self._preparing[spec] = Future()
+        if run_here:  # in this thread: Ctrl-C interrupts it, and an exit never finds it half done
+            self._prepare(spec, future, in_child=False)
+        return future.result()
 
     def wait_for_exports(self, timeout: float | None = None) -> None:
         """Block until every preparation in flight has ended (tools and tests; never the inference path)."""
@@ -153,14 +176,14 @@ class OnnxRuntimeModel:
             future = self._preparing.get(spec)
             if future is None:
                 future = self._preparing[spec] = Future()
-                threading.Thread(target=self._prepare, args=(spec, future), name="riav-onnx-export",
-                                 daemon=True).start()
+                threading.Thread(target=self._prepare, args=(spec, future, self.background_exports),
+                                 name="riav-onnx-export", daemon=True).start()
             return future
 
-    def _prepare(self, spec: ExportSpec, future: Future) -> None:
+    def _prepare(self, spec: ExportSpec, future: Future, in_child: bool) -> None:
         try:
             with self._one_export:
-                graph = self._load(spec)
+                graph = self._load(spec, in_child)
         except BaseException as err:  # kept in the future: the calls that need this graph report it
             log.error("ONNX graph for %s could not be prepared: %s: %s", _describe(spec), type(err).__name__,
                       clip_repr(str(err), 300))
@@ -173,14 +196,23 @@ class OnnxRuntimeModel:
             del self._preparing[spec]
         future.set_result(graph)
 
-    def _load(self, spec: ExportSpec) -> Any:
-        entry = self.cache.get(self.model, spec, self._weights_hash)
+    def _load(self, spec: ExportSpec, in_child: bool) -> Any:
+        exporter = None
+        if in_child:
+            exporter = self.background_exporter
+            if "TensorrtExecutionProvider" in self.providers:  # the child builds the engines too
+                engines_for = self.cache.entry(self.model.variant, self._weights_hash, spec)
+                exporter = functools.partial(exporter, build_providers=self._provider_options(engines_for))
+        entry = self.cache.get(self.model, spec, self._weights_hash, exporter=exporter)
         options = self._ort.SessionOptions()
         threads = self.threads if self.threads is not None else torch.get_num_threads()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
-        graph = self._ort.InferenceSession(str(entry.onnx), sess_options=options,
-                                           providers=self._provider_options(entry))
+        with _session_builds:
+            if _exiting.is_set():
+                raise RuntimeError("the process is exiting")
+            graph = self._ort.InferenceSession(str(entry.onnx), sess_options=options,
+                                               providers=self._provider_options(entry))
         active = graph.get_providers()
         if self.device.startswith("cuda") and active[0] not in GPU_PROVIDERS:
             raise RuntimeError(f"device={self.device} but onnxruntime placed the graph on {active[0]} "
