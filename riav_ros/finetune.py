@@ -17,14 +17,19 @@ start's (--keep). It is what the node (``checkpoint:=OUT.pt``), riav-replay and 
 
 The run's state lives in --work-dir (default OUT.run/): last.pt, model.pt (latest weights), log.csv. Running
 the same command again resumes from last.pt; Ctrl-C or SIGTERM stops after the current step (or validation)
-and saves first.
+and saves first. The work directory is never trusted: last.pt is read as tensors and plain data only, and it
+is resumed only when it records the same run (start checkpoint's sha256, bags, topics, training options, the
+frames read); otherwise the tool refuses, naming what differs, and --overwrite starts afresh (removing only
+the files a run writes there).
 
-Exit status: 0 done, 1 input/topic/model problem, 2 usage or parameter error, 130 interrupted.
+Exit status: 0 done, 1 input/topic/model problem, 2 usage or parameter error or a work directory it will not
+resume, 130 interrupted.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import logging
 import math
 import sys
@@ -40,9 +45,8 @@ import yaml
 from riav_core.checkpoint import CheckpointError, load_model
 from riav_core.keyframes import KeyframeConfig
 from riav_core.train.finetune import (OUTPUT_CHOICES, TRAINABLE, UNBOUNDED_STEPS, FinetuneConfig, FinetuneResult,
-                                      PosedSequence, prepare)
+                                      PosedSequence, RunStateError, plan_resume, prepare, run_identity)
 from riav_core.train.stopping import INTERRUPTED_EXIT_CODE, StopRequest
-from riav_core.train.trainer import TRAIN_STATE_FORMAT
 from riav_ros.bag import BagError, BagReader
 from riav_ros.conversions import ConversionError
 from riav_ros.evaluate import ground_truth_metres
@@ -242,29 +246,43 @@ class FinetuneRequest:
         return Path(self.work_dir) if self.work_dir else Path(self.output).with_suffix(".run")
 
 
-def _check_run_dir(run_dir: Path, overwrite: bool) -> None:
-    """Refuse a work directory with content that is not a run of ours (we would overwrite its files)."""
-    if not run_dir.exists() or not any(run_dir.iterdir()) or overwrite:
-        return
-    state = run_dir / "last.pt"
-    if state.exists():
-        try:
-            if torch.load(state, map_location="cpu", mmap=True, weights_only=False).get("format") == TRAIN_STATE_FORMAT:
-                return
-        except Exception:  # unreadable: not ours to replace
-            pass
-    raise FileExistsError(f"{run_dir} exists and holds no fine-tuning run to resume (pass --overwrite or choose "
-                          "--work-dir)")
+def _config(request: FinetuneRequest) -> FinetuneConfig:
+    """The FinetuneConfig of a request; --overwrite starts afresh, so it never resumes."""
+    params = request.params
+    keyframe_config = KeyframeConfig(buffer_size=params.keyframe_buffer_size,
+                                     keyframe_pose_distance=params.keyframe_pose_distance,
+                                     optimal_t_score=params.optimal_t_score, optimal_R_score=params.optimal_R_score,
+                                     tracking_lost_timeout_s=params.tracking_lost_timeout or None)
+    return FinetuneConfig(
+        init_checkpoint=request.checkpoint, output=request.output, out_dir=str(request.run_dir),
+        height=params.inference_height, width=params.inference_width, device=params.device,
+        steps=request.steps if request.steps else UNBOUNDED_STEPS, max_minutes=request.minutes or 0.0,
+        val_fraction=request.val_fraction, lr=request.lr, lr_milestones=request.lr_milestones,
+        iters=request.iters, val_iters=params.gru_iters,
+        trainable=request.trainable, n_measurement_frames=params.n_measurement_frames,
+        keyframe_config=keyframe_config, seed=request.seed, color_augment=request.color_augment,
+        scale_augment=request.scale_augment,
+        crawler_samples=request.crawler_samples, output_choice=request.keep,
+        supervision="supervised" if request.topics.gt_depth else "self_supervised", resume=not request.overwrite)
+
+
+def _source(request: FinetuneRequest) -> dict[str, Any]:
+    """The run's identity entries only the CLI knows (run_identity's `source`): what is read, and how."""
+    return {"bags": [str(Path(bag).resolve()) for bag in request.bags],
+            "topics": dataclasses.asdict(request.topics), "gt_tolerance_s": request.gt_tolerance_s}
 
 
 def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None,
                   stop: StopRequest | None = None) -> FinetuneResult:
-    """Read the bags through the pipeline, then fine-tune (resuming the work dir's run when there is one).
+    """Read the bags through the pipeline, then fine-tune (resuming the work dir's run when it is this run).
 
-    ``stop``: the CLI's installed StopRequest; while training, a signal ends the run after the current step."""
+    ``stop``: the CLI's installed StopRequest; while training, a signal ends the run after the current step.
+    RunStateError: the work directory holds something else (checked before any bag is read, and again with
+    the frames read)."""
     run_dir = request.run_dir
-    _check_run_dir(run_dir, request.overwrite)
+    config = _config(request)
     model = load_model(request.checkpoint or None, device=request.params.device)
+    plan_resume(run_dir, run_identity(config, source=_source(request)), request.overwrite, config.resume)
     sequences = []
     for bag in request.bags:
         sequence, samples = read_bag_samples(bag, request.topics, request.params, model, request.gt_tolerance_s,
@@ -276,22 +294,7 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None,
                            f"{len(sequence)} keyframes{gt}\n")
         sequences.append(sequence)
     params = request.params
-    keyframe_config = KeyframeConfig(buffer_size=params.keyframe_buffer_size,
-                                     keyframe_pose_distance=params.keyframe_pose_distance,
-                                     optimal_t_score=params.optimal_t_score, optimal_R_score=params.optimal_R_score,
-                                     tracking_lost_timeout_s=params.tracking_lost_timeout or None)
-    config = FinetuneConfig(
-        init_checkpoint=request.checkpoint, output=request.output, out_dir=str(run_dir),
-        height=params.inference_height, width=params.inference_width, device=params.device,
-        steps=request.steps if request.steps else UNBOUNDED_STEPS, max_minutes=request.minutes or 0.0,
-        val_fraction=request.val_fraction, lr=request.lr, lr_milestones=request.lr_milestones,
-        iters=request.iters, val_iters=params.gru_iters,
-        trainable=request.trainable, n_measurement_frames=params.n_measurement_frames,
-        keyframe_config=keyframe_config, seed=request.seed, color_augment=request.color_augment,
-        scale_augment=request.scale_augment,
-        crawler_samples=request.crawler_samples, output_choice=request.keep,
-        supervision="supervised" if request.topics.gt_depth else "self_supervised")
-    result = prepare(sequences, config, overwrite=request.overwrite)
+    result = prepare(sequences, config, overwrite=request.overwrite, source=_source(request))
     trainer = result.trainer
     bar = TrainingProgress(progress, trainer.step, request.steps, request.minutes)
     trainer.on_step = bar
@@ -436,6 +439,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"riav-finetune: interrupted; state saved in {request.run_dir} (run the command again to resume)"
               if (request.run_dir / "last.pt").exists() else "riav-finetune: interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT_CODE
+    except RunStateError as err:
+        print(f"riav-finetune: {err}", file=sys.stderr)
+        return 2
     except (ReplayError, BagError, ParamError, CheckpointError, ValueError, OSError) as err:
         print(f"riav-finetune: {err}", file=sys.stderr)
         return 1

@@ -83,7 +83,7 @@ def _run_cli(bag: Path, output: Path, *extra: str) -> int:
 
 
 def _state(run_dir: Path) -> dict:
-    return torch.load(run_dir / "last.pt", map_location="cpu", weights_only=False)
+    return torch.load(run_dir / "last.pt", map_location="cpu", weights_only=True)
 
 
 @pytest.mark.slow

@@ -202,4 +202,4 @@ def test_a_stop_request_ends_the_run_after_the_current_step_and_saves(tmp_path):
     trainer.train_step = step_then_request_stop
     trainer.run()
     assert trainer.step == 2
-    assert torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=False)["step"] == 2
+    assert torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=True)["step"] == 2

@@ -18,16 +18,24 @@ start's, because the photometric error flattens long before depth stops improvin
 average (SWA) of the validated weights from half-way through the run on, which smooths out the step-to-step
 wander of a constant learning rate.
 Everything else is riav-train's Trainer: resumable from out_dir/last.pt, SIGTERM-safe, log.csv.
+
+Resuming: out_dir is never trusted. Its last.pt is read as tensors and plain data only (no code in it runs),
+and it is resumed only when it records the same run (`run_identity`: the start checkpoint's sha256, the
+training data, the output and every configuration field but the budget and where it runs); anything else is
+refused (RunStateError, naming what differs) unless `overwrite`, which starts afresh and removes only the
+files a run writes (trainer.RUN_FILES).
 """
 from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
+import json
 import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -38,10 +46,12 @@ from .. import keyframes
 from ..checkpoint import DEFAULT_WEIGHTS, load_model, save_checkpoint
 from ..data import datasets
 from ..evaluation.metrics import MetricsAccumulator, MetricsConfig
+from ..export.onnx_file import file_sha256
 from ..geometry import resize_intrinsics
+from ..text import clip_repr
 from .augment import color_augment
 from .self_supervised import SelfSupervisedConfig, self_supervised_loss, validation_photometric_error
-from .trainer import TrainConfig, Trainer
+from .trainer import RUN_FILES, TRAIN_STATE_FORMAT, TrainConfig, Trainer, load_train_state
 
 SUPERVISION = ("auto", "supervised", "self_supervised")
 #: What `output` holds: "best" = the lowest validation score so far; "latest" = the newest validated weights
@@ -239,6 +249,136 @@ class FinetuneDataset(Dataset):
                 "frame_indices": torch.as_tensor(frames, dtype=torch.long)}
 
 
+# ------------------------------------------------------------------------------------------ resuming
+
+class RunStateError(ValueError):
+    """out_dir holds something this run will not resume: a foreign or unsafe last.pt, or another run's state."""
+
+
+#: FinetuneConfig fields a resumed run may change: its budget, where it runs, how often it reports, and the
+#: fields `prepare` takes from the start checkpoint (whose sha256 the identity holds instead).
+_FREE_ON_RESUME = frozenset({"steps", "max_minutes", "device", "num_threads", "num_workers", "out_dir", "resume",
+                             "log_every", "preview_every", "init_checkpoint", "variant", "min_depth", "max_depth"})
+_LABELS = {"checkpoint_sha256": "start checkpoint (sha256)",
+           "data_sha256": "training data (sha256 of the frames, poses, ground truth and samples)"}
+_SHOWN_DIFFERENCES = 4
+
+
+def _plain(value: Any) -> Any:
+    """JSON-shaped data (tuples become lists): what last.pt stores and what a comparison sees."""
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
+
+
+def sequences_sha256(sequences: Sequence[PosedSequence]) -> str:
+    """A hash of everything a run trains and validates on: frames, intrinsics, poses, depth, stamps, samples."""
+    digest = hashlib.sha256()
+    for sequence in sequences:
+        for name in ("images", "K", "cam_to_world", "depth", "stamps"):
+            value = getattr(sequence, name)
+            if value is None:
+                digest.update(f"{name}:none;".encode())
+                continue
+            array = np.ascontiguousarray(value)
+            digest.update(f"{name}:{array.dtype.str}:{array.shape};".encode())
+            digest.update(memoryview(array).cast("B"))
+        rows = None if sequence.samples is None else [[int(i) for i in row] for row in sequence.samples]
+        digest.update(json.dumps(rows).encode() + b";")
+    return digest.hexdigest()
+
+
+def run_identity(config: FinetuneConfig, sequences: Sequence[PosedSequence] | None = None,
+                 source: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """What makes two runs the same run, as plain data: the start checkpoint's sha256 (the same file under
+    another path is the same start), the training data's (when `sequences` are given), the resolved output
+    path, every config field not in _FREE_ON_RESUME, and the caller's `source` entries (riav-finetune: the
+    bags and topics, known before any bag is read)."""
+    identity: dict[str, Any] = {"checkpoint_sha256": file_sha256(config.init_checkpoint or DEFAULT_WEIGHTS)}
+    if sequences is not None:
+        identity["data_sha256"] = sequences_sha256(sequences)
+    identity.update({k: v for k, v in dataclasses.asdict(config).items() if k not in _FREE_ON_RESUME})
+    identity["output"] = str(Path(config.output).resolve())
+    for key, value in (source or {}).items():
+        if key in identity:
+            raise ValueError(f"source entry {key!r} would hide the run's own {key!r}")
+        identity[key] = value
+    return _plain(identity)
+
+
+def _shown(key: str, value: Any) -> str:
+    return value[:12] + "…" if key in _LABELS and isinstance(value, str) else clip_repr(value, 60)
+
+
+def identity_differences(recorded: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+    """'field: value there, value now' for every entry of `current` that `recorded` does not share."""
+    out = []
+    for key, value in current.items():
+        label = _LABELS.get(key, key)
+        if key not in recorded:
+            out.append(f"{label}: not recorded there")
+        elif _plain(recorded[key]) != value:
+            out.append(f"{label}: {_shown(key, recorded[key])} there, {_shown(key, value)} now")
+    return out
+
+
+def recorded_identity(out_dir: str | Path) -> dict[str, Any]:
+    """The identity out_dir/last.pt records ({} for a state written without one), read without running any of
+    its code (load_train_state); RunStateError for a file that is no training state or holds other objects."""
+    path = Path(out_dir) / "last.pt"
+    try:
+        state = load_train_state(path, mmap=True)
+    except (ValueError, OSError) as err:
+        raise RunStateError(f"{out_dir} cannot be resumed: {err}") from None
+    if state.get("format") != TRAIN_STATE_FORMAT:
+        raise RunStateError(f"{out_dir} cannot be resumed: its last.pt is not a training state "
+                            f"(format {clip_repr(state.get('format'))})")
+    identity = (state.get("finetune") or {}).get("identity") if isinstance(state.get("finetune"), dict) else None
+    return identity if isinstance(identity, dict) else {}
+
+
+def plan_resume(out_dir: str | Path, identity: Mapping[str, Any], overwrite: bool = False,
+                resume: bool = True) -> bool:
+    """True: resume out_dir's last.pt; False: start afresh. Changes nothing.
+
+    An empty or missing out_dir starts afresh. With `resume`, a last.pt that records the same identity (every
+    key of `identity`) resumes. Anything else refuses (RunStateError saying why) unless `overwrite`, which
+    starts afresh (`clear_run_files` then removes what an earlier run wrote, and nothing else).
+    """
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir() or not any(out_dir.iterdir()):
+        return False
+    afresh = "pass overwrite=True / --overwrite to start afresh, or choose another out_dir / --work-dir"
+    if resume and os.path.lexists(out_dir / "last.pt"):
+        try:
+            differences = identity_differences(recorded_identity(out_dir), identity)
+        except RunStateError as err:
+            if overwrite:
+                return False
+            raise RunStateError(f"{err}; {afresh}") from None
+        if not differences:
+            return True
+        if overwrite:
+            return False
+        more = len(differences) - _SHOWN_DIFFERENCES
+        raise RunStateError(f"{out_dir} holds a fine-tuning run with another configuration: "
+                            + "; ".join(differences[:_SHOWN_DIFFERENCES])
+                            + (f"; and {more} more" if more > 0 else "") + f". Not resuming it: {afresh}")
+    if overwrite:
+        return False
+    reason = "holds no fine-tuning run to resume" if resume else "holds files and resume is off"
+    raise RunStateError(f"{out_dir} is not empty and {reason}; {afresh}")
+
+
+def clear_run_files(out_dir: str | Path) -> list[Path]:
+    """Remove the files a run writes in out_dir (trainer.RUN_FILES; a symlink itself, never its target)."""
+    removed = []
+    for name in RUN_FILES:
+        path = Path(out_dir) / name
+        if path.is_symlink() or path.is_file():
+            path.unlink()
+            removed.append(path)
+    return removed
+
+
 # ------------------------------------------------------------------------------------------ trainer
 
 def replaces_output(choice: str, score: float, kept: float | None, start: float | None) -> bool:
@@ -259,8 +399,10 @@ class FinetuneTrainer(Trainer):
     """Trainer with the self-supervised objective, frozen parts, and validation that keeps the best weights."""
 
     def __init__(self, config: FinetuneConfig, train_set: FinetuneDataset, val_set: FinetuneDataset,
-                 supervised: bool, model: Any = None) -> None:
+                 supervised: bool, model: Any = None, identity: Mapping[str, Any] | None = None) -> None:
+        """`identity`: the run's run_identity, recorded in last.pt (computed from the config and data if None)."""
         self.supervised = supervised
+        self.identity = dict(identity) if identity is not None else run_identity(config, train_set.sequences)
         self.val_set = val_set
         self.validations: list[dict[str, float]] = []
         self.best: dict[str, float] | None = None
@@ -368,13 +510,13 @@ class FinetuneTrainer(Trainer):
         return row
 
     def _write_best(self, weights: torch.nn.Module) -> None:
-        output = Path(self.config.output)
-        tmp = output.with_name(output.name + ".tmp")
-        save_checkpoint(weights, tmp, metadata={
+        # save_checkpoint writes atomically: never a half-written checkpoint under the output name. A resumed run
+        # has the start's sha256 (run_identity), so finetuned_from names the file the weights came from.
+        save_checkpoint(weights, self.config.output, metadata={
             "steps": self.step, "finetuned_from": self.config.init_checkpoint or str(DEFAULT_WEIGHTS),
+            "finetuned_from_sha256": self.identity.get("checkpoint_sha256"),
             "supervision": "supervised" if self.supervised else "self_supervised", "validation": self.best,
             "train_config": dataclasses.asdict(self.config)})
-        os.replace(tmp, output)  # never a half-written checkpoint under the output name
 
     def save(self) -> None:
         if not self.stop_requested and not (self.validations and self.validations[-1]["step"] == self.step):
@@ -382,7 +524,7 @@ class FinetuneTrainer(Trainer):
         super().save()
 
     def extra_state(self) -> dict[str, Any]:
-        return {"finetune": {"validations": self.validations, "best": self.best}}
+        return {"finetune": {"validations": self.validations, "best": self.best, "identity": self.identity}}
 
     def restore_extra_state(self, state: dict[str, Any]) -> None:
         saved = state.get("finetune") or {}
@@ -423,14 +565,18 @@ def choose_supervision(sequences: Sequence[PosedSequence], train_rows: list[tupl
     return True, kept
 
 
-def prepare(sequences: Sequence[PosedSequence], config: FinetuneConfig, overwrite: bool = False) -> FinetuneResult:
+def prepare(sequences: Sequence[PosedSequence], config: FinetuneConfig, overwrite: bool = False,
+            source: Mapping[str, Any] | None = None) -> FinetuneResult:
     """Samples, objective and trainer for a run (nothing trained yet); `run()` on `.trainer` trains.
 
-    The start checkpoint fixes the variant and the planes; `output` is refused if it exists and this is not a
-    resumed run of `out_dir` (it is not ours to replace) unless `overwrite`.
+    The start checkpoint fixes the variant and the planes. `out_dir` is resumed only when it holds this run
+    (plan_resume; `source`: the caller's extra identity entries, see run_identity), otherwise refused unless
+    `overwrite`, which starts afresh; `output` is refused if it exists and this is not a resumed run of
+    `out_dir` (it is not ours to replace) unless `overwrite`.
     """
-    resuming = config.resume and (Path(config.out_dir) / "last.pt").exists()
-    if Path(config.output).exists() and not (resuming or overwrite):
+    identity = run_identity(config, sequences, source)
+    resuming = plan_resume(config.out_dir, identity, overwrite, config.resume)
+    if os.path.lexists(config.output) and not (resuming or overwrite):
         raise FileExistsError(f"{config.output} already exists and {config.out_dir} holds no run to resume "
                               "(pass overwrite=True / --overwrite to replace it)")
     train_rows, val_rows = build_samples(sequences, config)
@@ -442,10 +588,12 @@ def prepare(sequences: Sequence[PosedSequence], config: FinetuneConfig, overwrit
     start = load_model(config.init_checkpoint or None)  # the Trainer moves it to the training device
     config = dataclasses.replace(config, variant=start.variant, min_depth=start.config.min_depth,
                                  max_depth=start.config.max_depth,
-                                 init_checkpoint=config.init_checkpoint or str(DEFAULT_WEIGHTS))
+                                 init_checkpoint=config.init_checkpoint or str(DEFAULT_WEIGHTS), resume=resuming)
     train_set = FinetuneDataset(sequences, train_rows, config.height, config.width)
     val_set = FinetuneDataset(sequences, val_rows, config.height, config.width)
-    trainer = FinetuneTrainer(config, train_set, val_set, supervised, start)
+    if not resuming and overwrite:
+        clear_run_files(config.out_dir)  # an earlier run's log and state must not mix with this one's
+    trainer = FinetuneTrainer(config, train_set, val_set, supervised, start, identity)
     return FinetuneResult(trainer, len(train_rows), len(val_rows), supervised)
 
 
