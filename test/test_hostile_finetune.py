@@ -202,3 +202,16 @@ def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+def test_a_temporary_file_a_killed_run_left_is_no_foreign_content(sequence, tiny_checkpoint, tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    left = run_dir / ".last.pt.k1ll3d.tmp"            # what a kill -9 during the first save leaves
+    left.write_bytes(b"half")
+    prepare([sequence], _config(tmp_path, tiny_checkpoint))             # starts, as in an empty directory
+    (run_dir / "notes.tmp").write_text("mine")                           # not a run file's temporary name
+    with pytest.raises(RunStateError, match="holds no fine-tuning run"):
+        prepare([sequence], _config(tmp_path, tiny_checkpoint))
+    prepare([sequence], _config(tmp_path, tiny_checkpoint), overwrite=True)
+    assert sorted(p.name for p in run_dir.iterdir()) == ["notes.tmp"]

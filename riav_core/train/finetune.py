@@ -344,7 +344,7 @@ def plan_resume(out_dir: str | Path, identity: Mapping[str, Any], overwrite: boo
     starts afresh (`clear_run_files` then removes what an earlier run wrote, and nothing else).
     """
     out_dir = Path(out_dir)
-    if not out_dir.is_dir() or not any(out_dir.iterdir()):
+    if not out_dir.is_dir() or not any(not _is_left_over(entry) for entry in out_dir.iterdir()):
         return False
     afresh = "pass overwrite=True / --overwrite to start afresh, or choose another out_dir / --work-dir"
     if resume and os.path.lexists(out_dir / "last.pt"):
@@ -368,11 +368,22 @@ def plan_resume(out_dir: str | Path, identity: Mapping[str, Any], overwrite: boo
     raise RunStateError(f"{out_dir} is not empty and {reason}; {afresh}")
 
 
+def _is_left_over(path: Path) -> bool:
+    """A temporary file of an interrupted atomic write of a run file (`.last.pt.<random>.tmp`, atomic_file)."""
+    name = path.name
+    return (name.startswith(".") and name.endswith(".tmp") and not path.is_dir()
+            and any(name.startswith(f".{run_file}.") for run_file in RUN_FILES))
+
+
 def clear_run_files(out_dir: str | Path) -> list[Path]:
-    """Remove the files a run writes in out_dir (trainer.RUN_FILES; a symlink itself, never its target)."""
+    """Remove the files a run writes in out_dir (trainer.RUN_FILES, and temporary files a killed run left of
+    them; a symlink itself, never its target)."""
+    out_dir = Path(out_dir)
+    paths = [out_dir / name for name in RUN_FILES]
+    if out_dir.is_dir():
+        paths += sorted(entry for entry in out_dir.iterdir() if _is_left_over(entry))
     removed = []
-    for name in RUN_FILES:
-        path = Path(out_dir) / name
+    for path in paths:
         if path.is_symlink() or path.is_file():
             path.unlink()
             removed.append(path)
