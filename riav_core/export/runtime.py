@@ -4,15 +4,16 @@
     out = model(images, intrinsics, cam_to_world, iters=12, depth_range=(0.25, 20.0))   # out["depth"], ...
 
 One onnxruntime InferenceSession per (iters, width, height, views), created from the verified cached export
-(riav_core.export.cache) the first time that combination is asked for. Exporting (seconds to minutes) and
-creating a session (a TensorRT engine build takes minutes) run on a background thread, one at a time:
+(riav_core.export.cache) the first time that combination is asked for; exports and session builds (a TensorRT
+engine build takes minutes) run one at a time.
 
-- ``background_exports = False`` (default: tools, replay): the call waits for its graph, so every call runs
-  exactly the iteration count and views it asked for.
-- ``background_exports = True`` (the live node): a call whose graph is not ready starts its preparation (the
-  export in a child process, see child_export) and runs the most recently used ready graph of the same size with at most as many views (the first views of the
-  input: the reference and the best measurement frames); ``last_run`` says what ran. Only when no such graph
-  exists does the call wait. A preparation that failed is not retried in this process.
+- ``background_exports = False`` (default: tools, replay): the call prepares its graph in the calling thread
+  and waits, so every call runs exactly the iteration count and views it asked for.
+- ``background_exports = True`` (the live node): a call whose graph is not ready starts its preparation on a
+  background thread (the export itself in a child process, see child_export) and runs the most recently used
+  ready graph of the same size with at most as many views (the first views of the input: the reference and
+  the best measurement frames); ``last_run`` says what ran. Only when no such graph exists does the call wait.
+  A preparation that failed is not retried in this mode.
 
 Execution providers are tried in the given order (default TensorRT, CUDA, CPU) among those this onnxruntime
 build has; with a CUDA device an InferenceSession that would run on the CPU is an error, never a silent fallback.
@@ -166,7 +167,7 @@ class OnnxRuntimeModel:
         """Block until every preparation in flight has ended (tools and tests; never the inference path)."""
         with self._lock:
             futures = list(self._preparing.values())
-        done, not_done = wait(futures, timeout)  # a failure is reported to the calls that need that graph
+        _, not_done = wait(futures, timeout)  # a failure is reported to the calls that need that graph
         if not_done:
             raise TimeoutError(f"{len(not_done)} ONNX graph(s) still being prepared after {timeout} s")
 
@@ -242,6 +243,8 @@ class OnnxRuntimeModel:
             return spec, self.graph(spec)
         future = self._prepare_in_background(spec)
         with self._lock:
+            if spec in self._graphs:  # became ready just now
+                return spec, self._graphs[spec]
             stand_ins = [(s.views, order, s) for order, s in enumerate(self._graphs)
                          if (s.width, s.height, s.opset) == (spec.width, spec.height, spec.opset)
                          and s.views <= spec.views]
