@@ -1,0 +1,16 @@
+"""Online self-supervised adaptation: the model keeps learning from the keyframes it predicts, safely.
+
+`AdaptConfig` holds every setting; `OnlineLearner` owns the bounded replay buffer (`AdaptationBuffer`), a
+training copy of the weights and the `WeightsSlot` the predictor reads between predictions; see learner.py
+for how it trains, validates, adopts, yields to inference and saves. No ROS here: the node and riav-replay
+drive it.
+"""
+from .buffer import AdaptationBuffer, AdaptSample, make_sample
+from .config import AdaptConfig
+from .learner import OnlineLearner, adopts, photometric_scorer
+from .persist import is_adaptation_checkpoint, load_adaptation_checkpoint, save_adaptation_checkpoint
+from .slot import WeightsSlot
+
+__all__ = ["AdaptConfig", "AdaptSample", "AdaptationBuffer", "OnlineLearner", "WeightsSlot", "adopts",
+           "is_adaptation_checkpoint", "load_adaptation_checkpoint", "make_sample", "photometric_scorer",
+           "save_adaptation_checkpoint"]
