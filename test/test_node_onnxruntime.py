@@ -51,10 +51,20 @@ def test_onnxruntime_backend_exports_on_first_use_and_follows_gru_iters(tiny_che
         assert np.isfinite(depth).any() and (depth[np.isfinite(depth)] > 0).all()
         (result,) = tester.set_parameters(gru_iters=3)
         assert result.successful, result.reason
-        depth = tester.send_and_wait_for_depth(stream, i, timeout=120.0)
-        stamp = f"{depth.header.stamp.sec}.{depth.header.stamp.nanosec:09d}"
-        assert tester.spin_until(lambda: tester.value("inference", "last prediction stamp") == stamp, 10.0)
-        assert tester.value("inference", "last prediction gru_iters") == "3"
+        # The T=3 graph exports off the inference path: meanwhile the ready T=2 graph keeps predicting and the
+        # diagnostics say the new setting is pending; once exported, predictions run T=3.
+        ran = []
+        for frame in range(i, i + 200):
+            depth = tester.send_and_wait_for_depth(stream, frame, timeout=120.0)
+            stamp = f"{depth.header.stamp.sec}.{depth.header.stamp.nanosec:09d}"
+            assert tester.spin_until(lambda: tester.value("inference", "last prediction stamp") == stamp, 10.0)
+            ran.append((tester.value("inference", "last prediction gru_iters"),
+                        tester.value("inference", "last prediction onnx_pending", "")))
+            if ran[-1][0] == "3":
+                break
+        assert ran[-1] == ("3", ""), ran
+        assert all(iters == "2" and pending.startswith("gru_iters 3, 1 measurement frames (exporting")
+                   for iters, pending in ran[:-1]), ran
         assert sorted(p.name.split("-")[2] for p in cache.glob("*.onnx")) == ["T2", "T3"]
     finally:
         assert proc.stop(timeout=60.0) == 0, proc.output
