@@ -45,11 +45,14 @@ def _random_sample(rng: np.random.Generator, views: int = 3, height: int = 64, w
 
 @pytest.fixture
 def counting_step(monkeypatch):
-    """The optimiser step replaced by `weight += 1` on one trained weight; `calls` counts, `fail_at` raises."""
-    state = {"calls": 0, "fail_at": set()}
+    """The optimiser step replaced by `weight += 1` on one trained weight; `calls` counts, `fail_at` raises,
+    `during` is called inside the step."""
+    state = {"calls": 0, "fail_at": set(), "during": None}
 
     def fake_step(self, batch):
         state["calls"] += 1
+        if state["during"] is not None:
+            state["during"]()
         if state["calls"] in state["fail_at"]:
             raise RuntimeError("injected failure " + "x" * 5000)
         with torch.no_grad():
@@ -429,3 +432,19 @@ def test_pause_keeps_the_adopted_weights_and_reset_returns_to_the_start(tiny_mod
     learner.set_paused(False)
     learner.step_now()                                     # 0.8 against the start's 1.0: adopted again
     assert learner.slot.version == 3 and learner.slot.apply_if_newer(consumer) and _offset(consumer, learner) == 1
+
+
+def test_a_reset_during_a_step_is_not_undone_by_that_step(tiny_model, counting_step):
+    learner = OnlineLearner(tiny_model, AdaptConfig(enabled=True, validate_every=1, holdout_every=2),
+                            scorer=QueueScorer([1.0, 0.5, 0.5]))
+    rng = np.random.default_rng(9)
+    for _ in range(2):
+        learner.observe(*_random_sample(rng))
+    counting_step["during"] = learner.reset               # adapt_reset arrives while a step runs
+    learner.step_now()                                     # validates better (0.5) but began before the reset
+    consumer = copy.deepcopy(tiny_model)
+    assert learner.slot.version == 1 and learner.snapshot()["swaps"] == 0
+    assert learner.slot.apply_if_newer(consumer) and _offset(consumer, learner) == 0
+    counting_step["during"] = None
+    learner.step_now()                                     # from the start weights again: one step, adopted
+    assert learner.slot.version == 2 and learner.slot.apply_if_newer(consumer) and _offset(consumer, learner) == 1
