@@ -14,9 +14,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, BinaryIO, Callable
 
-import torch
 
-__all__ = ["replace_file", "torch_save_atomically"]
+__all__ = ["place_file", "replace_file", "write_bytes_atomically", "torch_save_atomically"]
 
 
 def _umask() -> int:
@@ -29,8 +28,40 @@ def _umask() -> int:
 _FILE_MODE = 0o666 & ~_umask()  # what open() would give a new file; mkstemp's own is 0600
 
 
-def replace_file(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> Path:
-    """Create or replace ``path`` with what ``write`` writes into the open (binary) temporary file."""
+def place_file(tmp: str | os.PathLike, path: str | os.PathLike, *, exclusive: bool = False) -> None:
+    """Move the finished temporary file ``tmp`` (beside ``path``) to ``path``.
+
+    Renamed over ``path`` by default; with ``exclusive`` hard-linked instead, which fails with
+    FileExistsError if anything appeared at ``path`` meanwhile (a file system without hard links, FAT or
+    exFAT, gets a check and a rename). The directory entry is then flushed to disk where the system allows.
+    """
+    tmp, path = Path(tmp), Path(path)
+    if not exclusive:
+        os.replace(tmp, path)
+    else:
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            raise FileExistsError(f"{path} already exists") from None
+        except OSError:
+            if os.path.lexists(path):
+                raise FileExistsError(f"{path} already exists") from None
+            os.replace(tmp, path)
+        else:
+            os.unlink(tmp)
+    with contextlib.suppress(OSError):  # not every file system lets a directory be opened for fsync
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def replace_file(path: str | os.PathLike, write: Callable[[BinaryIO], None], *, exclusive: bool = False) -> Path:
+    """Create or replace ``path`` with what ``write`` writes into the open (binary) temporary file.
+
+    ``exclusive``: never replace an existing ``path`` (FileExistsError), even one that appears meanwhile.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -40,7 +71,7 @@ def replace_file(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> 
             handle.flush()
             os.fsync(handle.fileno())
             os.fchmod(handle.fileno(), _FILE_MODE)
-        os.replace(tmp, path)
+        place_file(tmp, path, exclusive=exclusive)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -48,6 +79,13 @@ def replace_file(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> 
     return path
 
 
+def write_bytes_atomically(path: str | os.PathLike, data: bytes, *, exclusive: bool = False) -> Path:
+    """``data`` at ``path`` through replace_file."""
+    return replace_file(path, lambda handle: handle.write(data), exclusive=exclusive)
+
+
 def torch_save_atomically(obj: Any, path: str | os.PathLike) -> Path:
     """``torch.save(obj, path)`` through replace_file."""
+    import torch  # here, so the byte writers above serve the bag tools without loading torch
+
     return replace_file(path, lambda handle: torch.save(obj, handle))

@@ -31,7 +31,6 @@ import os
 import re
 import shutil
 import stat
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +38,7 @@ from typing import Any, Callable, Iterable
 
 import torch
 
+from ..atomic_file import write_bytes_atomically
 from ..model import RIAVMVS
 from ..text import clip_repr
 from .onnx_file import ExportSpec, export_onnx, file_sha256
@@ -182,20 +182,6 @@ def entry_stem(fields: dict[str, Any]) -> str:
 
 # -------------------------------------------------------------------------------------------- the files
 
-def write_atomically(path: Path, data: bytes) -> None:
-    """`data` at `path` via a temporary file in the same directory, so a kill leaves the old or the new file."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def _kind(path: Path) -> str:
     """'missing', 'link', 'file', 'dir' or 'other', without following a link."""
     try:
@@ -276,7 +262,7 @@ class OnnxCache:
             values = dict(entry.fields, onnx_sha256=file_sha256(entry.onnx), onnx_bytes=entry.onnx.stat().st_size,
                           created=time.time())
         values["last_used"] = time.time()
-        write_atomically(entry.record, json.dumps(values, sort_keys=True, indent=1).encode())
+        write_bytes_atomically(entry.record, json.dumps(values, sort_keys=True, indent=1).encode())
 
     def discard(self, entry: CacheEntry) -> None:
         """Delete an entry's graph, record and engines (links excepted: they are never followed or deleted)."""

@@ -13,12 +13,12 @@ The rules every writer in riav_ros follows (BagWriter, riav-replay, the evaluati
 """
 from __future__ import annotations
 
-import contextlib
 import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Iterable
+
+from riav_core.atomic_file import write_bytes_atomically
 
 __all__ = ["UnsafeOutputError", "bag_files", "check_bag_output", "check_output_dir", "refuse_existing",
            "refuse_overlap", "prepare_output_dir", "write_atomically"]
@@ -106,31 +106,9 @@ def prepare_output_dir(path: Path, overwrite: bool, replaced: re.Pattern[str] | 
 def write_atomically(path: str | os.PathLike, data: bytes, overwrite: bool = False) -> Path:
     """Write ``data`` to a temporary file beside ``path``, fsync it, then move it to ``path``.
 
-    Without ``overwrite`` the move is a hard link, which fails if anything appeared at ``path`` meanwhile;
-    on a file system without hard links (FAT, exFAT) it is a rename after a check.
+    Without ``overwrite`` an existing ``path``, even one that appears meanwhile, is never replaced.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        if overwrite:
-            os.replace(tmp, path)
-            return path
-        try:
-            os.link(tmp, path)
-        except FileExistsError:
-            raise FileExistsError(f"{path} already exists (pass --overwrite / overwrite=True to replace it)") from None
-        except OSError:
-            refuse_existing([path], overwrite=False)
-            os.replace(tmp, path)
-            return path
-        os.unlink(tmp)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    return path
+        return write_bytes_atomically(path, data, exclusive=not overwrite)
+    except FileExistsError:
+        raise FileExistsError(f"{path} already exists (pass --overwrite / overwrite=True to replace it)") from None

@@ -49,6 +49,7 @@ from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Footer, Header, McapRecord, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
+from riav_core.atomic_file import place_file
 from riav_core.text import clip_repr
 
 from .mcap_records import FOOTER_SIZE, MAGIC, Corrupt, chunk_header, chunk_records, is_opcode, read_record
@@ -298,31 +299,12 @@ def is_complete(path: Path) -> bool:
 
 # ------------------------------------------------------------------------------------------- placing
 
-def _fsync_dir(directory: Path) -> None:
-    with contextlib.suppress(OSError):  # not every file system lets a directory be opened for fsync
-        fd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 def _move_into_place(tmp: Path, dest: Path, replace: bool) -> None:
     """``tmp`` becomes ``dest``: renamed over it with ``replace``, else linked (fails if ``dest`` exists)."""
-    if replace:
-        os.replace(tmp, dest)
-    else:
-        try:
-            os.link(tmp, dest)
-        except FileExistsError:
-            raise RepairError(f"{dest} already exists (pass --overwrite to replace it)") from None
-        except OSError:  # no hard links on this file system (FAT, exFAT): check, then rename
-            if os.path.lexists(dest):
-                raise RepairError(f"{dest} already exists (pass --overwrite to replace it)") from None
-            os.replace(tmp, dest)
-        else:
-            os.unlink(tmp)
-    _fsync_dir(dest.parent)
+    try:
+        place_file(tmp, dest, exclusive=not replace)
+    except FileExistsError:
+        raise RepairError(f"{dest} already exists (pass --overwrite to replace it)") from None
 
 
 def _fingerprint(st: os.stat_result) -> tuple[int, int, int, int]:
