@@ -83,6 +83,18 @@ def _offset(model, learner) -> float:
     return float((_weight(model, name).cpu() - start).mean())
 
 
+def test_config_refuses_values_it_cannot_run_and_clips_the_echo():
+    for bad, message in ((dict(holdout_every=1), "holdout_every must be an integer >= 2"),
+                         (dict(threads=-1), "threads must be an integer >= 0"),
+                         (dict(buffer_count=True), "buffer_count must be an integer >= 1"),
+                         (dict(lr=float("nan")), "lr must be a positive number"),
+                         (dict(trainable="x" * 10_000), "trainable must be one of")):
+        with pytest.raises(ValueError, match=message) as error:
+            AdaptConfig(**bad)
+        assert len(str(error.value)) < 200
+    assert AdaptConfig().lr == 1e-4 and AdaptConfig().trainable == "no_features"  # riav-finetune's recipe
+
+
 # -- buffer ----------------------------------------------------------------------------------------------
 
 def _small(value: int):

@@ -36,18 +36,14 @@ class AdaptConfig:
     resume: bool = True                #: start from `checkpoint` when it exists
 
     def __post_init__(self) -> None:
-        positive = {"buffer_count": self.buffer_count, "buffer_bytes": self.buffer_bytes,
-                    "holdout_count": self.holdout_count, "validate_every": self.validate_every,
-                    "steps_per_keyframe": self.steps_per_keyframe, "iters": self.iters}
-        for name, value in positive.items():
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"adapt {name} must be an integer >= 1, got {clip_repr(value)}")
-        if not isinstance(self.holdout_every, int) or isinstance(self.holdout_every, bool) or self.holdout_every < 2:
-            raise ValueError("adapt holdout_every must be an integer >= 2 (every k-th keyframe validates; "
-                             f"without held-out keyframes nothing is ever adopted), got {clip_repr(self.holdout_every)}")
-        if not isinstance(self.threads, int) or isinstance(self.threads, bool) or self.threads < 0:
-            raise ValueError(f"adapt threads must be an integer >= 0 (0 = the process's), got {clip_repr(self.threads)}")
-        if not (isinstance(self.lr, (int, float)) and 0 < float(self.lr) < float("inf")):
+        minimum = {"buffer_count": 1, "buffer_bytes": 1, "holdout_count": 1, "validate_every": 1,
+                   "steps_per_keyframe": 1, "iters": 1, "threads": 0,
+                   "holdout_every": 2}  # every k-th keyframe validates: without any, nothing is ever adopted
+        for name, least in minimum.items():
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < least:
+                raise ValueError(f"adapt {name} must be an integer >= {least}, got {clip_repr(value)}")
+        if isinstance(self.lr, bool) or not (isinstance(self.lr, (int, float)) and 0 < float(self.lr) < float("inf")):
             raise ValueError(f"adapt lr must be a positive number, got {clip_repr(self.lr)}")
         if self.trainable not in TRAINABLE:
             raise ValueError(f"adapt trainable must be one of {TRAINABLE}, got {clip_repr(self.trainable)}")
