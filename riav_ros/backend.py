@@ -27,7 +27,7 @@ class DepthBackend(Protocol):
     has_confidence: bool
 
     def __call__(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, *,
-                 iters: int, depth_range: tuple[float, float]) -> Mapping[str, torch.Tensor]: ...
+                 iters: int, depth_range: tuple[float, float], precision: str) -> Mapping[str, torch.Tensor]: ...
 
 
 def check_device(device: str) -> None:

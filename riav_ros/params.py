@@ -14,6 +14,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
+from riav_core.precision import unsupported_reason
 from riav_core.text import clip_repr
 
 __all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS", "OUTPUT_TOPICS"]
@@ -94,6 +95,9 @@ class NodeParams:
                         runtime=True, min=1, max=64, step=1)
     min_depth: float = _p(0.0, "Nearest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=100.0)
+    precision: str = _p("fp32", "Numeric precision of inference: fp32, or bf16/fp16 autocast where the device runs "
+                        "them natively (refused on a CPU without AVX512-BF16/AMX instead of running emulated; "
+                        "torch backend only)", runtime=True, choices=("fp32", "bf16", "fp16"))
     max_depth: float = _p(0.0, "Farthest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=1000.0)
     depth_range_mode: str = _p("fixed", "fixed: planes over min_depth-max_depth; auto: planes follow the previous "
@@ -266,6 +270,11 @@ class NodeParams:
             raise ParamError(f"camera_from_pose_frame quaternion has norm {norm:.4f}; it must be a unit quaternion")
 
 
+        if self.backend == "onnxruntime" and self.precision != "fp32":
+            raise ParamError(f"precision {self.precision} needs backend torch: the onnxruntime graphs are fp32")
+        reason = unsupported_reason(self.precision, self.device.split(":")[0])
+        if reason is not None:
+            raise ParamError(reason)
 def _coerce(spec: ParamSpec, value: Any) -> Any:
     """Value converted to the type of the spec's default, or ParamError naming both types."""
     default = spec.default

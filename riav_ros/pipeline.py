@@ -567,7 +567,8 @@ class DepthPipeline:
         if params.depth_range_mode == "auto":
             planes = self.auto_range.current(planes)
         with torch.inference_mode():
-            out = self.model(images, intrinsics, poses, iters=params.gru_iters, depth_range=planes)
+            out = self.model(images, intrinsics, poses, iters=params.gru_iters, depth_range=planes,
+                             precision=params.precision)
         depth = out["depth"][0, 0].float().cpu().numpy()
         confidence = out.get("confidence")
         if confidence is not None:

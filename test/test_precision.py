@@ -47,3 +47,36 @@ def test_the_probe_reads_this_cpus_features():
     expected = bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
     assert precision_module.cpu_has_native("bf16") is expected
     assert precision_module.cpu_has_native("fp16") is bool(torch.cpu._is_amx_fp16_supported())
+
+
+# -- the node parameter ------------------------------------------------------------------------------------
+
+def test_the_node_parameter_refuses_an_emulated_precision_at_start_up_and_at_runtime(monkeypatch):
+    from riav_ros.params import NodeParams, ParamError
+
+    monkeypatch.setattr(precision_module, "cpu_has_native", lambda name: False)
+    with pytest.raises(ParamError, match="precision bf16 needs AVX512-BF16 or AMX"):
+        NodeParams.from_dict({"precision": "bf16"})
+    running = NodeParams()
+    with pytest.raises(ParamError, match="precision fp16 needs AMX-FP16"):
+        running.with_changes({"precision": "fp16"})
+    monkeypatch.setattr(precision_module, "cpu_has_native", lambda name: True)
+    assert running.with_changes({"precision": "bf16"}).precision == "bf16"
+    with pytest.raises(ParamError, match="needs backend torch"):
+        NodeParams.from_dict({"precision": "bf16", "backend": "onnxruntime"})
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(60)
+@pytest.mark.skipif(precision_module.cpu_has_native("fp16"), reason="this CPU runs fp16 natively (AMX-FP16)")
+def test_the_node_exits_2_when_asked_for_an_emulated_precision(tiny_checkpoint):
+    from conftest import unique_namespace
+    from node_process import NodeProcess
+
+    proc = NodeProcess(tiny_checkpoint, "-p", "precision:=fp16", namespace=unique_namespace("riav_fp16"))
+    try:
+        code = proc.proc.wait(45)
+    finally:
+        proc.stop()
+    assert code == 2 and "precision fp16 needs AMX-FP16" in proc.output and "cannot start" in proc.output, \
+        proc.output

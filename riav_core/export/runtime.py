@@ -255,7 +255,10 @@ class OnnxRuntimeModel:
         return spec, future.result()  # nothing to run meanwhile; raises when the preparation failed
 
     def __call__(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
-                 iters: int | None = None, depth_range: tuple[float, float] | None = None) -> dict[str, torch.Tensor]:
+                 iters: int | None = None, depth_range: tuple[float, float] | None = None,
+                 precision: str = "fp32") -> dict[str, torch.Tensor]:
+        if precision != "fp32":  # the exported graphs are fp32; the same call as the torch model otherwise
+            raise ValueError(f"the onnxruntime backend runs fp32 graphs only, not {clip_repr(precision)}")
         config = self.model.config
         iters = config.default_iters if iters is None else int(iters)
         depth_range = (config.min_depth, config.max_depth) if depth_range is None else depth_range
