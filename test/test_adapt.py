@@ -321,6 +321,30 @@ def test_the_learner_thread_trains_only_while_inference_is_idle(tiny_model, coun
     assert at_first_step == [7]  # five busy answers, the idle one that let it step, then the next check
 
 
+def test_a_background_step_is_abandoned_when_a_keyframe_arrives_during_it(tiny_model):
+    images, K, poses = _synthetic_views()
+    learner = OnlineLearner(tiny_model, AdaptConfig(enabled=True, iters=1, validate_every=1000))
+    learner.observe(images[[12, 6, 0]], np.stack([K] * 3), poses[[12, 6, 0]])
+    start = {k: v.clone() for k, v in learner.model.state_dict().items()}
+    answers = iter([False, True])       # idle before the step; busy at the first block of its forward pass
+    weights_after_abandoning = []
+
+    def should_yield() -> bool:
+        answer = next(answers, False)
+        if learner.yielded and not weights_after_abandoning:
+            weights_after_abandoning.append({k: v.clone() for k, v in learner.model.state_dict().items()})
+        return answer
+
+    learner.start(should_yield)
+    deadline = time.monotonic() + 120
+    while learner.snapshot()["steps"] < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert learner.close()
+    status = learner.snapshot()
+    assert status["yielded"] == 1 and status["steps"] >= 1 and status["errors"] == 0
+    assert all(torch.equal(v, start[k]) for k, v in weights_after_abandoning[0].items())  # nothing applied
+
+
 @pytest.mark.skipif("OpenMP" not in torch.__config__.parallel_info(), reason="per-thread counts need OpenMP")
 def test_adapt_threads_caps_the_learner_thread_only(tiny_model):
     previous = torch.get_num_threads()

@@ -26,8 +26,9 @@ so a validation scores only the learner's weights anew.
 Faults: an exception in a step, a validation or a save is counted (`errors`, `save_errors`), reported through
 `log` and learning restarts from the weights in use with a fresh optimiser; the thread never ends on one.
 
-Yielding and threads: the learner thread steps only while `should_yield()` is False (checked before every
-step; a step under way finishes), so on a CPU inference keeps the cores it needs. torch's intra-op thread
+Yielding and threads: the learner thread steps only while `should_yield()` is False, checked before every
+step and at every top block of its forward pass, where a step is abandoned (`yielded`; its backward pass, once
+begun, finishes), so on a CPU inference keeps the cores it needs. torch's intra-op thread
 count lives in each thread under the OpenMP backend of the pip wheels: with `threads` > 0 the learner thread
 sets its own count, and puts the process default back for threads started later, so inference keeps its
 count. On a GPU the caller may pass a `should_yield` that never yields: the learner then runs beside inference.
@@ -91,6 +92,10 @@ def photometric_scorer(iters: int, depth_range: tuple[float, float]) -> Scorer:
                 scores.append(validation_photometric_error(out, batch))
         return scores
     return score
+
+
+class _Yielded(Exception):
+    """Raised inside the learner's forward pass when inference needs the CPU: the step is abandoned."""
 
 
 class _StepEngine(FinetuneTrainer):
@@ -201,7 +206,11 @@ class OnlineLearner:
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self._should_yield: Callable[[], bool] = lambda: False
-        self.steps = self.errors = self.save_errors = self.rejected = 0
+        self._yield_inside_step = False  # the background thread: a forward under way is abandoned on demand
+        for name, module in self.model.named_modules():  # the top blocks: checked many times per forward
+            if name and name.count(".") <= 1:
+                module.register_forward_pre_hook(self._maybe_yield)
+        self.steps = self.errors = self.save_errors = self.rejected = self.yielded = 0
         self.swaps = self.validations = self.resets = self.skipped_nonfinite = 0
         self.last_error = ""
         self.last_swap_time: float | None = None
@@ -340,11 +349,18 @@ class OnlineLearner:
                     return 0
                 generation = self._model_generation
                 with _seeded(self.config.seed * 1_000_003 + self.steps):
-                    row = self._engine.train_step(sample.batch(self.device))
+                    self._yield_inside_step = self._thread is not None and threading.current_thread() is self._thread
+                    try:
+                        row = self._engine.train_step(sample.batch(self.device))
+                    finally:
+                        self._yield_inside_step = False
                 self.steps += 1
                 self.skipped_nonfinite += int(bool(row.get("skipped_nonfinite")))
                 if self.steps % self.config.validate_every == 0:
                     self._validate(generation)
+            except _Yielded:  # inference needs the CPU: nothing was applied, the next step starts afresh
+                self.yielded += 1
+                return 0
             except Exception as err:  # noqa: BLE001 - counted and reported; learning goes on from the weights in use
                 self.errors += 1
                 self.last_error = f"{type(err).__name__}: {_first_line(err)}"
@@ -355,6 +371,11 @@ class OnlineLearner:
                 return 0
         self._save_if_changed()
         return 1
+
+    def _maybe_yield(self, module: nn.Module, inputs: Any) -> None:
+        """Forward pre-hook of the learner's top blocks: abandon a background step when inference waits."""
+        if self._yield_inside_step and self._should_yield():
+            raise _Yielded()
 
     def _scored(self, key: str | int, state: Mapping[str, torch.Tensor] | None,
                 samples: Sequence[AdaptSample]) -> list[float]:
@@ -454,7 +475,8 @@ class OnlineLearner:
                 "validations": self.validations, "validation_start": self.validation_start,
                 "validation_now": self.validation_now, "validation_candidate": self.validation_candidate,
                 "swaps": self.swaps, "version": self.slot.version, "last_swap_age_s": age, "errors": self.errors,
-                "save_errors": self.save_errors, "last_error": self.last_error, "resets": self.resets,
+                "save_errors": self.save_errors, "last_error": self.last_error, "yielded": self.yielded,
+                "resets": self.resets,
                 "skipped_nonfinite": self.skipped_nonfinite, "paused": self._paused, "running": self.running,
                 "resumed_from": self.resumed_from}
 
