@@ -343,6 +343,7 @@ def test_a_background_step_is_abandoned_when_a_keyframe_arrives_during_it(tiny_m
     status = learner.snapshot()
     assert status["yielded"] == 1 and status["steps"] >= 1 and status["errors"] == 0
     assert all(torch.equal(v, start[k]) for k, v in weights_after_abandoning[0].items())  # nothing applied
+    copy.deepcopy(learner.model)  # the yield hook does not stop the learner's model from being copied
 
 
 @pytest.mark.skipif("OpenMP" not in torch.__config__.parallel_info(), reason="per-thread counts need OpenMP")

@@ -98,6 +98,23 @@ class _Yielded(Exception):
     """Raised inside the learner's forward pass when inference needs the CPU: the step is abandoned."""
 
 
+class _YieldSwitch:
+    """The learner model's forward pre-hook: while `armed`, raises _Yielded when `should_yield()` says so.
+
+    Shared, not copied, by a deepcopy of the model (it holds the learner's callback, not weights)."""
+
+    def __init__(self) -> None:
+        self.armed = False
+        self.should_yield: Callable[[], bool] = lambda: False
+
+    def __call__(self, module: nn.Module, inputs: Any) -> None:
+        if self.armed and self.should_yield():
+            raise _Yielded()
+
+    def __deepcopy__(self, memo: dict) -> "_YieldSwitch":
+        return self
+
+
 class _StepEngine(FinetuneTrainer):
     """FinetuneTrainer's optimiser step on a model in memory: its objective, freezing, BatchNorm mode,
     learning rate and gradient clipping, without its run machinery.
@@ -206,10 +223,10 @@ class OnlineLearner:
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self._should_yield: Callable[[], bool] = lambda: False
-        self._yield_inside_step = False  # the background thread: a forward under way is abandoned on demand
+        self._yield_switch = _YieldSwitch()  # armed in background steps: a forward under way is abandoned
         for name, module in self.model.named_modules():  # the top blocks: checked many times per forward
             if name and name.count(".") <= 1:
-                module.register_forward_pre_hook(self._maybe_yield)
+                module.register_forward_pre_hook(self._yield_switch)
         self.steps = self.errors = self.save_errors = self.rejected = self.yielded = 0
         self.swaps = self.validations = self.resets = self.skipped_nonfinite = 0
         self.last_error = ""
@@ -349,11 +366,11 @@ class OnlineLearner:
                     return 0
                 generation = self._model_generation
                 with _seeded(self.config.seed * 1_000_003 + self.steps):
-                    self._yield_inside_step = self._thread is not None and threading.current_thread() is self._thread
+                    self._yield_switch.armed = threading.current_thread() is self._thread
                     try:
                         row = self._engine.train_step(sample.batch(self.device))
                     finally:
-                        self._yield_inside_step = False
+                        self._yield_switch.armed = False
                 self.steps += 1
                 self.skipped_nonfinite += int(bool(row.get("skipped_nonfinite")))
                 if self.steps % self.config.validate_every == 0:
@@ -371,11 +388,6 @@ class OnlineLearner:
                 return 0
         self._save_if_changed()
         return 1
-
-    def _maybe_yield(self, module: nn.Module, inputs: Any) -> None:
-        """Forward pre-hook of the learner's top blocks: abandon a background step when inference waits."""
-        if self._yield_inside_step and self._should_yield():
-            raise _Yielded()
 
     def _scored(self, key: str | int, state: Mapping[str, torch.Tensor] | None,
                 samples: Sequence[AdaptSample]) -> list[float]:
@@ -428,6 +440,7 @@ class OnlineLearner:
         if self._thread is not None and self._thread.is_alive():
             return
         self._should_yield = should_yield if should_yield is not None else (lambda: False)
+        self._yield_switch.should_yield = self._should_yield
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="riav-adapt-learner", daemon=True)
         self._thread.start()
