@@ -8,7 +8,7 @@ import pytest
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
-from riav_ros.bag import BagReader
+from riav_ros.bag import BagReader, message_class
 from riav_ros.demo import make_demo_bag_main
 
 from robot_bags import write_robot_bag
@@ -29,14 +29,19 @@ def test_a_sqlite3_bag_plays_its_recorded_bytes(tmp_path: Path, node, player) ->
     got: dict[str, list[bytes]] = {t: [] for t in recorded}
     for topic, cls in (("/camera/image_raw/compressed", CompressedImage), ("/camera/camera_info", CameraInfo)):
         n.create_subscription(cls, topic, lambda data, t=topic: got[t].append(data), QoSProfile(depth=50), raw=True)
-    p = player(str(bag.path), "--wait-for-subscribers", "--rate", "4")
+    # Where tf2_msgs is installed (scripts/build_tf2_msgs.sh, a ROS installation) /tf is playable and would wait for
+    # a subscriber of its own: only the camera topics are played then.
+    tf_installed = message_class("tf2_msgs/msg/TFMessage") is not None
+    only_camera = ["--topics", *recorded] if tf_installed else []
+    p = player(str(bag.path), "--wait-for-subscribers", "--rate", "4", *only_camera)
     assert spin_until(ex, lambda: all(len(got[t]) == FRAMES for t in got), 40), ({t: len(v) for t, v in got.items()},
                                                                                 _log(p))
     for topic in got:
         assert [_unpad(g, r) for g, r in zip(got[topic], recorded[topic])] == recorded[topic]
     assert p.wait(20) == 0, _log(p)
     log = _log(p)
-    assert "/tf" in log and "not installed here; not played" in log  # tf2_msgs has no wheel: said, not fatal
+    if not tf_installed:
+        assert "/tf" in log and "not installed here; not played" in log  # a type not installed: said, not fatal
     assert f"published {2 * FRAMES} messages" in log
 
 

@@ -29,10 +29,19 @@ from riav_ros.bag.limits import MIB
 MAGIC = b"\x89MCAP0\r\n"
 STRING = "std_msgs/msg/String"
 STRING_SCHEMA = "string data\n"
-TF = "tf2_msgs/msg/TFMessage"  # no rclpy class in the pip install: decoded from the bag's own schema
+TF = "tf2_msgs/msg/TFMessage"  # decoded from the bag's own schema (see _schema_decoding_for_tf)
 BOMB = 64 * MIB                # what a bomb inflates to; the budget in these tests is 1 MiB
 SMALL = BagLimits(max_decompressed_bytes=1 * MIB)
 SEP = "\n" + "=" * 80 + "\n"
+
+
+@pytest.fixture(autouse=True)
+def _schema_decoding_for_tf(monkeypatch):
+    """The reader decodes TF from the bag's own schema, as where tf2_msgs is not installed: these bags test that
+    decoder's bounds (where tf2_msgs is installed, its rclpy class would refuse them before any bound applies)."""
+    import riav_ros.bag.reader as bag_reader
+    installed = bag_reader.message_class
+    monkeypatch.setattr(bag_reader, "message_class", lambda name: None if name == TF else installed(name))
 
 
 def _cdr(text: str) -> bytes:

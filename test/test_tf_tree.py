@@ -230,8 +230,14 @@ def _cdr_strings(values: list[str]) -> bytes:
     ("string data", b"\x00\x01\x00\x00" + struct.pack("<I", 3) + b"hi\x00", "no list 'transforms'"),
     ("string[] transforms", _cdr_strings(["map", "odom"]), "a transform lacks a field"),
 ], ids=["no transforms field", "transforms of strings"])
-def test_a_tf_message_without_the_expected_fields_is_a_clear_error(tmp_path, definition, data, what):
-    """A bag whose /tf schema is named tf2_msgs/msg/TFMessage but defines other fields."""
+def test_a_tf_message_without_the_expected_fields_is_a_clear_error(tmp_path, monkeypatch, definition, data, what):
+    """A bag whose /tf schema is named tf2_msgs/msg/TFMessage but defines other fields. The reader decodes it
+    with the bag's own schema, as it does where tf2_msgs is not installed (where it is, the installed class
+    fails to deserialize such a message and the reader skips it, counted)."""
+    import riav_ros.bag.reader as bag_reader
+    installed = bag_reader.message_class
+    monkeypatch.setattr(bag_reader, "message_class",
+                        lambda name: None if name == "tf2_msgs/msg/TFMessage" else installed(name))
     path = tmp_path / "odd_tf.mcap"
     with BagWriter(path) as writer:
         writer.add_topic("/tf", "tf2_msgs/msg/TFMessage", schema=("ros2msg", definition))
