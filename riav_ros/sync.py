@@ -29,6 +29,8 @@ __all__ = ["SyncedFrame", "PoseLookupError", "slerp", "interpolate_pose", "PoseB
 
 DropCallback = Callable[[str, str], None]
 ResetCallback = Callable[[str], None]
+# (camera frame, image stamp, max_pose_gap) -> a PoseStamped of the camera at that stamp, or PoseLookupError.
+PoseLookup = Callable[[str, Any, float], Any]
 
 # Stamps closer than this are the same instant (float64 seconds at epoch scale resolve ~0.2 us).
 _SAME_STAMP_S = 1e-6
@@ -210,6 +212,11 @@ class FrameSynchronizer:
     overflows). Drop reasons: the ConversionError reasons of riav_ros.conversions and riav_ros.image_codec
     (``image_too_large`` above ``image_pixel_limit``), plus ``pose_too_old``, ``pose_gap``, ``pose_timeout``,
     ``no_camera_info``, ``intrinsics_mismatch``.
+
+    ``pose_lookup`` replaces the pose topic by another source of poses (riav_ros.tf_live: TF): each pending
+    image asks it for a PoseStamped at its stamp, which goes through the same conversion as a pose message;
+    ``retry_pending`` resolves the waiting images once that source has news. Its PoseLookupError reasons are
+    drops, except ``pose_not_yet`` (the image keeps waiting).
     """
 
     def __init__(
@@ -222,6 +229,7 @@ class FrameSynchronizer:
         pose_from_camera: np.ndarray | None = None,
         rectified_input: bool = False,
         max_image_pixels: int = 0,
+        pose_lookup: PoseLookup | None = None,
         on_drop: DropCallback | None = None,
         on_reset: ResetCallback | None = None,
     ) -> None:
@@ -231,6 +239,7 @@ class FrameSynchronizer:
         self.max_image_pixels = max_image_pixels  # 0: the automatic rule of image_pixel_limit
         self._largest_camera_pixels = 0  # of every valid camera_info seen, kept across resets
         self.poses = PoseBuffer(pose_buffer_size)
+        self._pose_lookup = pose_lookup
         self.cameras = CameraInfoCache()
         self._pending: deque[_PendingImage] = deque()
         self._max_pending = max_pending_images
@@ -311,7 +320,25 @@ class FrameSynchronizer:
         self.poses.add(stamp, cam_to_world)
         return self._resolve_pending()
 
+    def retry_pending(self) -> list[SyncedFrame]:
+        """The pending images that ``pose_lookup`` can now give a pose (call it when new transforms arrive)."""
+        return self._resolve_pending()
+
     # -- matching ----------------------------------------------------------------------------------
+
+    def _pose_of(self, pending: _PendingImage) -> np.ndarray:
+        """cam_to_world at the image stamp from the pose topic's buffer or from ``pose_lookup``."""
+        if self._pose_lookup is None:
+            return self.poses.lookup(pending.stamp, self.max_pose_gap)
+        frame_id = pending.header.frame_id
+        if not frame_id:  # some drivers only fill camera_info's frame_id
+            camera = self.cameras.lookup(pending.stamp)
+            frame_id = camera.frame_id if camera is not None else ""
+        msg = self._pose_lookup(frame_id, pending.header.stamp, self.max_pose_gap)
+        try:
+            return check_rigid_transform(pose_msg_to_cam_to_world(msg, self.pose_from_camera))
+        except ConversionError as err:
+            raise PoseLookupError(err.reason, err.detail) from None
 
     def _resolve_pending(self) -> list[SyncedFrame]:
         """Complete every pending image whose pose is now known; keep those still waiting for a pose."""
@@ -319,7 +346,7 @@ class FrameSynchronizer:
         waiting: deque[_PendingImage] = deque()
         for pending in self._pending:
             try:
-                cam_to_world = self.poses.lookup(pending.stamp, self.max_pose_gap)
+                cam_to_world = self._pose_of(pending)
             except PoseLookupError as err:
                 if err.reason == "pose_not_yet":
                     waiting.append(pending)

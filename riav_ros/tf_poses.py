@@ -23,7 +23,8 @@ from riav_ros.bag import BagReader
 from riav_ros.conversions import ConversionError, matrix_to_quaternion, stamp_to_seconds, transform_from_xyz_quat
 from riav_ros.tf_tree import TransformLookupError, TransformTree
 
-__all__ = ["TF_TYPE", "TF_TOPICS", "load_transform_tree", "TfPoses", "TransformLookupError"]
+__all__ = ["TF_TYPE", "TF_TOPICS", "add_tf_message", "pose_stamped", "load_transform_tree", "TfPoses",
+           "TransformLookupError"]
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +44,45 @@ def _malformed(topic: str, what: str, exc: Exception | None = None) -> Transform
                                 "child_frame_id, transform.translation, transform.rotation)")
 
 
+def add_tf_message(tree: TransformTree, msg: Any, topic: str) -> int:
+    """Every transform of one TFMessage into ``tree`` (static when ``topic`` ends in tf_static); returns how
+    many were unusable (not rigid, no frame names, refused by the tree: those counted in ``tree.refused``).
+
+    One function for replay and live input, so both build the same tree from the same messages. A message
+    without the fields of a TFMessage is TransformLookupError ``bad_tf_message``.
+    """
+    static = topic.endswith("tf_static")
+    transforms = getattr(msg, "transforms", None)
+    if transforms is None or isinstance(transforms, (str, bytes)) or not hasattr(transforms, "__iter__"):
+        raise _malformed(topic, "a message has no list 'transforms'")
+    bad = 0
+    for ts in transforms:
+        try:
+            parent, child = str(ts.header.frame_id).lstrip("/"), str(ts.child_frame_id).lstrip("/")
+            stamp, matrix = stamp_to_seconds(ts.header.stamp), _matrix(ts.transform)
+        except ConversionError:
+            bad += 1
+            continue
+        except (AttributeError, TypeError, ValueError) as exc:
+            raise _malformed(topic, "a transform lacks a field or has one of another type", exc) from None
+        try:
+            tree.add(parent, child, matrix, stamp, static=static)
+        except ValueError:  # TransformRefusedError included: counted in tree.refused
+            bad += 1
+    return bad
+
+
+def pose_stamped(world_from_camera: np.ndarray, stamp: Any, world: str) -> PoseStamped:
+    """A looked-up pose as the PoseStamped the pipeline takes: ``stamp`` (a Time) copied, frame ``world``."""
+    msg = PoseStamped()
+    msg.header.stamp = Time(sec=int(stamp.sec), nanosec=int(stamp.nanosec))
+    msg.header.frame_id = world
+    p, o = msg.pose.position, msg.pose.orientation
+    p.x, p.y, p.z = (float(v) for v in world_from_camera[:3, 3])
+    o.x, o.y, o.z, o.w = (float(v) for v in matrix_to_quaternion(world_from_camera[:3, :3]))
+    return msg
+
+
 def load_transform_tree(reader: BagReader, topics: list[str],
                         buffer_duration: float = math.inf) -> tuple[TransformTree, int]:
     """Every transform on ``topics`` (``/tf_static`` ones static); returns the tree and how many were unusable.
@@ -54,23 +94,7 @@ def load_transform_tree(reader: BagReader, topics: list[str],
     """
     tree, bad = TransformTree(buffer_duration), 0
     for message in reader.messages(topics=topics):
-        static = message.topic.endswith("tf_static")
-        transforms = getattr(message.msg, "transforms", None)
-        if transforms is None or isinstance(transforms, (str, bytes)) or not hasattr(transforms, "__iter__"):
-            raise _malformed(message.topic, "a message has no list 'transforms'")
-        for ts in transforms:
-            try:
-                parent, child = str(ts.header.frame_id).lstrip("/"), str(ts.child_frame_id).lstrip("/")
-                stamp, matrix = stamp_to_seconds(ts.header.stamp), _matrix(ts.transform)
-            except ConversionError:
-                bad += 1
-                continue
-            except (AttributeError, TypeError, ValueError) as exc:
-                raise _malformed(message.topic, "a transform lacks a field or has one of another type", exc) from None
-            try:
-                tree.add(parent, child, matrix, stamp, static=static)
-            except ValueError:  # TransformRefusedError included: counted in tree.refused
-                bad += 1
+        bad += add_tf_message(tree, message.msg, message.topic)
     if bad:
         refused = ", ".join(f"{reason}: {n}" for reason, n in sorted(tree.refused.items()))
         log.warning("%d transforms in %s are not rigid, name no frames or were refused%s; ignored", bad,
@@ -92,10 +116,4 @@ class TfPoses:
         """The camera pose at the image's stamp; TransformLookupError (reason, detail) when TF cannot give it."""
         stamp = stamp_to_seconds(image.header.stamp)
         T = self.tree.lookup(self.world, self.camera, stamp, max_gap)
-        msg = PoseStamped()
-        msg.header.stamp = Time(sec=int(image.header.stamp.sec), nanosec=int(image.header.stamp.nanosec))
-        msg.header.frame_id = self.world
-        p, o = msg.pose.position, msg.pose.orientation
-        p.x, p.y, p.z = (float(v) for v in T[:3, 3])
-        o.x, o.y, o.z, o.w = (float(v) for v in matrix_to_quaternion(T[:3, :3]))
-        return msg
+        return pose_stamped(T, image.header.stamp, self.world)
