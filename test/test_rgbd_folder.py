@@ -223,19 +223,19 @@ def test_riav_eval_data_with_a_frame_range(tmp_path, capsys):
 
 
 def test_riav_train_rgbd_folder_data(tmp_path):
-    from riav_core.train.cli import folder_dataset
-    from riav_core.train.trainer import TrainConfig
+    from riav_core.train.trainer import TrainConfig, build_dataset
 
     root = write_folder(tmp_path / "seq", count=30, step_m=0.06, repeat_of={5: 4})
     assert datasets.parse_rgbd_folder_spec(f"rgbd_folder:{root}@0:20") == (root, FrameRange(0, 20))
     assert datasets.parse_rgbd_folder_spec("rgbd_folder:/a@b/c") == (datasets.Path("/a@b/c"), None)
-    dataset = folder_dataset(TrainConfig(data=f"rgbd_folder:{root}@0:20", height=HEIGHT, width=WIDTH))
+    dataset = build_dataset(TrainConfig(data=f"rgbd_folder:{root}@0:20", height=HEIGHT, width=WIDTH))
     assert len(dataset) >= 1
     numbers = dataset.scenes[0].frame_numbers
     assert all(numbers[f] < 20 and numbers[f] != 5 for sample in dataset.samples for f in sample[1:])
     item = dataset[0]
     reference = numbers[int(item["frame_indices"][0])]
     np.testing.assert_array_equal(item["depth"][0].numpy(), depth_mm(reference) / np.float32(1000.0))
-    assert folder_dataset(TrainConfig()) is None
+    # a plain path to the folder (or a folder of them) reads the same frames, without a frame range
+    assert len(build_dataset(TrainConfig(data=str(root), height=HEIGHT, width=WIDTH))) >= len(dataset)
     with pytest.raises(ValueError, match="keyframe_sample_share"):
-        folder_dataset(TrainConfig(data=f"rgbd_folder:{root}", keyframe_sample_share=0.5))
+        build_dataset(TrainConfig(data=f"rgbd_folder:{root}", keyframe_sample_share=0.5))

@@ -21,7 +21,7 @@ import yaml
 from ..data import datasets
 from ..text import clip_repr
 from .stopping import INTERRUPTED_EXIT_CODE, StopRequest
-from .trainer import TrainConfig, Trainer
+from .trainer import TrainConfig, Trainer, build_dataset
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -32,20 +32,6 @@ def parse_overrides(items: list[str]) -> dict:
             raise SystemExit(f"override {clip_repr(item)} is not key=value")
         values[key.strip()] = yaml.safe_load(raw)
     return values
-
-
-def folder_dataset(config: TrainConfig) -> datasets.SceneDataset | None:
-    """The dataset of ``data: rgbd_folder:...`` (DVMVS crawler triplets at the training size); None otherwise."""
-    if not config.data.startswith(datasets.RGBD_FOLDER_PREFIX):
-        return None
-    if config.keyframe_sample_share:
-        raise ValueError("keyframe_sample_share applies to synthetic data only; scene folders use the crawler")
-    folder, frames = datasets.parse_rgbd_folder_spec(config.data)
-    dataset = datasets.SceneDataset(datasets.read_scenes(folder, frames),
-                                    datasets.SampleConfig(height=config.height, width=config.width))
-    if len(dataset) == 0:
-        raise ValueError(f"{folder}: the crawler found no training triplets (too few frames or too little motion)")
-    return dataset
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,10 +46,10 @@ def main(argv: list[str] | None = None) -> int:
     values.update(parse_overrides(args.set))
     config = TrainConfig.from_dict(values)
     try:
-        dataset = folder_dataset(config)
+        dataset = build_dataset(config)
     except (OSError, ValueError) as err:
         raise SystemExit(f"riav-train: data {clip_repr(config.data)}: {err}") from None
-    if dataset is not None:
+    if isinstance(dataset, datasets.SceneDataset):
         skipped = sum(len(scene.skipped_repeats) for scene in dataset.scenes)
         print(f"riav-train: {len(dataset)} triplets from {len(dataset.scenes)} folder(s), "
               f"{skipped} repeated frames skipped", flush=True)

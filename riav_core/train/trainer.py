@@ -154,7 +154,8 @@ def learning_rate(config: TrainConfig, step: int) -> float:
 
 
 def build_dataset(config: TrainConfig) -> Dataset:
-    """Synthetic sequences (seeds offset + i) or every scene folder under `config.data`.
+    """Synthetic sequences (seeds offset + i), or every scene at or under `config.data` (DVMVS poses.txt scenes
+    and frame-NNNNNN folders; ``rgbd_folder:PATH@START:END`` limits the frame numbers).
 
     Synthetic seeds must stay below the benchmark's first seed, or the held-out figures would be scored on
     training scenes; an offset override that reaches it is refused rather than trained on.
@@ -181,10 +182,14 @@ def build_dataset(config: TrainConfig) -> Dataset:
                                          data_config)
     if config.keyframe_sample_share:
         raise ValueError("keyframe_sample_share applies to synthetic data only; scene folders use the crawler")
-    roots = sorted(p for p in Path(config.data).iterdir() if (p / "poses.txt").exists())
-    if not roots:
-        raise FileNotFoundError(f"no scene folders with poses.txt under {config.data}")
-    return datasets.SceneDataset(roots, sample)
+    if config.data.startswith(datasets.RGBD_FOLDER_PREFIX):
+        folder, frames = datasets.parse_rgbd_folder_spec(config.data)
+    else:
+        folder, frames = Path(config.data), None
+    dataset = datasets.SceneDataset(datasets.read_scenes(folder, frames), sample)  # FileNotFoundError if none
+    if len(dataset) == 0:
+        raise ValueError(f"{folder}: the crawler found no training triplets (too few frames or too little motion)")
+    return dataset
 
 
 def _options(cls: type, values: dict[str, Any], what: str) -> Any:
