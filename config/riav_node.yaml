@@ -47,6 +47,8 @@
     points_stride: 1
     points_min_depth: 0.0
     points_max_depth: 10.0
+    depth_encoding: 32FC1         # 32FC1 (metres, NaN invalid) or 16UC1 (millimetres, 0 invalid)
+    min_confidence: 0.0           # 0 = off; pixels below it are invalid (full-variant models only)
     # diagnostics
     diagnostics_period: 1.0       # read-only, seconds
     stale_input_timeout: 2.0

@@ -25,7 +25,8 @@ __all__ = [
     "IMAGE_ENCODINGS", "COLOR_ENCODINGS", "DISTORTION_COEFFICIENTS", "CameraModel",
     "DEFAULT_MAX_IMAGE_PIXELS", "CAMERA_PIXELS_FACTOR", "image_pixel_limit", "check_image_pixels",
     "stamp_to_seconds", "seconds_to_stamp", "copy_header",
-    "image_to_numpy", "image_to_rgb8", "numpy_to_image", "depth_to_image",
+    "image_to_numpy", "image_to_rgb8", "numpy_to_image", "depth_to_image", "depth_to_millimetres",
+    "DEPTH_ENCODINGS", "MAX_DEPTH_MM",
     "camera_info_to_camera", "make_camera_info",
     "depth_to_pointcloud", "pointcloud_to_numpy", "pack_rgb", "unpack_rgb",
     "quaternion_to_matrix", "matrix_to_quaternion", "transform_from_xyz_quat",
@@ -217,8 +218,32 @@ def numpy_to_image(
     return msg
 
 
-def depth_to_image(values: np.ndarray, header: Header) -> Image:
-    """(H, W) float array -> 32FC1 Image (REP 118: metres along the optical axis, NaN invalid)."""
+DEPTH_ENCODINGS = ("32FC1", "16UC1")  # REP 118: float metres (NaN invalid) or uint16 millimetres (0 invalid)
+MAX_DEPTH_MM = 65535  # the farthest 16UC1 depth, 65.535 m
+
+
+def depth_to_millimetres(metres: np.ndarray) -> np.ndarray:
+    """Float metres -> uint16 millimetres, rounded to the nearest; NaN, <= 0 and beyond 65.535 m become 0.
+
+    Why 0 and not the largest value: REP 118 reserves 0 for "no depth", so a depth that does not fit is
+    reported as unknown rather than as a wrong, nearer distance.
+    """
+    values = np.asarray(metres, dtype=np.float64) * 1000.0
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(values) & (values >= 0.5) & (values < MAX_DEPTH_MM + 0.5)
+    return np.where(valid, np.rint(np.where(valid, values, 0.0)), 0.0).astype(np.uint16)
+
+
+def depth_to_image(values: np.ndarray, header: Header, encoding: str = "32FC1") -> Image:
+    """(H, W) float metres -> depth Image as REP 118 defines it: 32FC1 metres (NaN invalid) or 16UC1 mm (0 invalid).
+
+    Depth is measured along the optical axis.
+    """
+    if encoding == "16UC1":
+        return numpy_to_image(depth_to_millimetres(values), "16UC1", header)
+    if encoding != "32FC1":
+        raise ImageError("unknown_encoding", f"depth encoding {clip_repr(encoding)} is not one of "
+                         f"{', '.join(DEPTH_ENCODINGS)}")
     return numpy_to_image(np.asarray(values, dtype=np.float32), "32FC1", header)
 
 

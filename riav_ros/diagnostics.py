@@ -1,10 +1,11 @@
 """PipelineStats -> diagnostic_msgs/DiagnosticArray for /diagnostics (what rqt_robot_monitor shows).
 
-Two statuses per report: ``<node>: inputs`` (rates, counts, ages; WARN when an input is stale or the
-node reports an input problem such as pose publishers of the wrong type) and
+Three statuses per report: ``<node>: inputs`` (rates, counts, ages; WARN when an input is stale or the
+node reports an input problem such as pose publishers of the wrong type),
 ``<node>: inference`` (keyframes, predictions, latency, drops by reason, model and device; WARN when
-something was dropped since the previous report). Values are strings, as DiagnosticStatus requires;
-keys are stable so tests and dashboards can read them.
+something was dropped since the previous report) and ``<node>: outputs`` (depth rate and the age of the
+last depth; WARN when depth is wanted and images arrive but no depth went out for the stale timeout).
+Values are strings, as DiagnosticStatus requires; keys are stable so tests and dashboards can read them.
 """
 from __future__ import annotations
 
@@ -39,13 +40,39 @@ class DiagnosticsBuilder:
         self._previous_drops: dict[str, int] = {}
 
     def build(self, stats: StatsSnapshot, *, stamp: Time, model_info: Mapping[str, str],
-              stale_timeout: float, uptime_s: float, input_warnings: Sequence[str] = ()) -> DiagnosticArray:
-        """``input_warnings``: problems the node found with its inputs beyond what the counters show."""
+              stale_timeout: float, uptime_s: float, input_warnings: Sequence[str] = (),
+              depth_wanted: bool = True) -> DiagnosticArray:
+        """``input_warnings``: problems the node found with its inputs beyond what the counters show;
+        ``depth_wanted``: a depth output is subscribed and enabled (otherwise no depth is expected)."""
         array = DiagnosticArray()
         array.header.stamp = stamp
         array.status = [self._inputs(stats, stale_timeout, uptime_s, input_warnings),
-                        self._inference(stats, model_info)]
+                        self._inference(stats, model_info),
+                        self._outputs(stats, stale_timeout, uptime_s, depth_wanted)]
         return array
+
+    def _outputs(self, stats: StatsSnapshot, stale_timeout: float, uptime_s: float,
+                 depth_wanted: bool) -> DiagnosticStatus:
+        age = stats.depth_age_s
+        images_flow = stats.input_ages_s["image"] <= stale_timeout
+        # like a stale input: no depth yet counts only once the node has been up for the timeout
+        late = age > stale_timeout and (math.isfinite(age) or uptime_s > stale_timeout)
+        values = [KeyValue(key="depth rate (Hz)", value=_fmt(stats.depth_rate_hz)),
+                  KeyValue(key="depth published", value=str(stats.depth_published)),
+                  KeyValue(key="depth age (s)", value="never" if math.isinf(age) else _fmt(age)),
+                  KeyValue(key="depth wanted", value=str(depth_wanted).lower())]
+        if depth_wanted and images_flow and late:
+            level = DiagnosticStatus.WARN
+            message = (f"no depth for more than {stale_timeout:g} s while images arrive (only keyframes are "
+                       f"predicted: is the camera moving? see the inference status for drops)")
+        elif not depth_wanted:
+            level, message = DiagnosticStatus.OK, "no depth subscriber"
+        elif math.isinf(age):
+            level, message = DiagnosticStatus.OK, "no depth yet"
+        else:
+            level, message = DiagnosticStatus.OK, f"depth at {stats.depth_rate_hz:.2f} Hz, last {age:.2f} s ago"
+        return DiagnosticStatus(level=level, name=f"{self.node_name}: outputs", message=message,
+                                hardware_id=self.hardware_id, values=values)
 
     def _inputs(self, stats: StatsSnapshot, stale_timeout: float, uptime_s: float,
                 input_warnings: Sequence[str]) -> DiagnosticStatus:

@@ -190,9 +190,9 @@ class DepthEvaluator:
             self._score(match, self._pending.pop(match), gt)
 
     def add_prediction(self, msg: Image) -> None:
-        """A predicted 32FC1 depth message (stamped with its reference image's header)."""
+        """A predicted depth message, 32FC1 m or 16UC1 mm (depth_encoding), stamped with its reference image's header."""
         stamp = _stamp_ns(msg)
-        pred = image_to_numpy(msg).astype(np.float32, copy=True)
+        pred = ground_truth_metres(msg)  # the same REP 118 decoding as the ground truth: 16UC1 is millimetres
         match = _nearest(self._gt, stamp, self.tolerance_ns)
         if match is None:
             evicted = _put(self._pending, stamp, pred, _GT_BUFFER)

@@ -14,7 +14,8 @@ under the same reasons as raw images (plus ``decode_error``; ``image_too_large``
 * ``compressedDepth`` (depth only): ``"16UC1; compressedDepth png"`` (millimetres) or ``"32FC1;
   compressedDepth png"`` (metres, stored as quantised inverse depth). The PNG follows a 12-byte header
   (int32 format, float32 depthParam[2]); ROS 1 bags have an 8-byte header without the format field. RVL
-  payloads are refused.
+  payloads are refused. ``depth_to_compressed_depth`` writes the same payload (12-byte header, format 0 =
+  INV_DEPTH for PNG), so image_transport's ``compressedDepth`` subscribers, and this module, decode it.
 
 Why the payload is checked before OpenCV sees it: ``cv2.imdecode`` picks a decoder by content (TIFF, WebP,
 JPEG 2000, AVIF, HDR, ... would all decode from a topic that promises JPEG) and allocates whatever size the
@@ -24,17 +25,23 @@ the pixel limit is ``image_too_large`` before one pixel is decoded, and every Op
 """
 from __future__ import annotations
 
+import array
+import math
 import struct
 from typing import Any
 
 import cv2
 import numpy as np
+from sensor_msgs.msg import CompressedImage
+from std_msgs.msg import Header
 
 from riav_core.text import clip_repr
-from riav_ros.conversions import DEFAULT_MAX_IMAGE_PIXELS, ImageError, check_image_pixels, image_to_rgb8
+from riav_ros.conversions import (DEFAULT_MAX_IMAGE_PIXELS, DEPTH_ENCODINGS, ImageError, check_image_pixels,
+                                  copy_header, depth_to_millimetres, image_to_rgb8)
 
 __all__ = ["COMPRESSED_IMAGE_TYPE", "is_compressed", "compressed_dimensions", "compressed_to_rgb8",
-           "any_image_to_rgb8", "is_compressed_depth", "compressed_depth_to_metres"]
+           "any_image_to_rgb8", "is_compressed_depth", "compressed_depth_to_metres", "depth_to_compressed_depth",
+           "inverse_depth_quantisation", "COMPRESSED_DEPTH_QUANTIZATION"]
 
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -46,6 +53,11 @@ _JPEG_STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD8)})
 _FORMAT_SHOWN = 60  # characters of a format string quoted in an error (it is sender-controlled text)
 _OPENCV_REASON_SHOWN = 160  # characters of an OpenCV error quoted in a decode_error
 _PNG_MAX_SIDE = 2**31 - 1  # the PNG specification's limit on width and height
+# compressed_depth_image_transport: ConfigHeader {int32 format; float32 depthParam[2]}, little-endian, and
+# format INV_DEPTH (0) for PNG payloads; its default depth_quantization for 32FC1.
+_CONFIG_HEADER = struct.Struct("<iff")
+_FORMAT_INV_DEPTH = 0
+COMPRESSED_DEPTH_QUANTIZATION = 100.0
 
 
 def is_compressed(msg: Any) -> bool:
@@ -198,3 +210,71 @@ def compressed_depth_to_metres(msg: Any, max_pixels: int = DEFAULT_MAX_IMAGE_PIX
         raise ImageError("unknown_encoding", f"compressedDepth of {encoding[:_FORMAT_SHOWN]!r}, expected 16UC1 "
                          "or 32FC1")
     return np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(np.nan))
+
+
+def inverse_depth_quantisation(depth_max: float,
+                               quantization: float = COMPRESSED_DEPTH_QUANTIZATION) -> tuple[float, float]:
+    """(depthQuantA, depthQuantB) of a 32FC1 ``compressedDepth`` PNG whose farthest depth is ``depth_max`` metres.
+
+    compressed_depth_image_transport's quantisation: a pixel stores ``A / depth + B`` as uint16 with
+    ``A = q * (q + 1)`` and ``B = 1 - A / depth_max``, so depth_max maps to 1 and 0 stays "invalid"; the
+    decoder inverts it as ``A / (value - B)``. Depth resolution is ``depth**2 / A`` per step (2.5 mm at 5 m).
+    """
+    if not (math.isfinite(depth_max) and depth_max > 0 and math.isfinite(quantization) and quantization > 0):
+        raise ValueError(f"compressedDepth needs depth_max > 0 and quantization > 0, got {depth_max}, {quantization}")
+    quant_a = quantization * (quantization + 1.0)
+    return quant_a, 1.0 - quant_a / depth_max
+
+
+def _fitted_quantisation(depth: np.ndarray) -> tuple[float, float]:
+    """(A, B) with depth_max = the farthest valid depth and A lowered, if need be, until the nearest one fits.
+
+    Why: with the default A a depth nearer than about 0.15 m does not fit in 16 bits, and a prediction can lie
+    outside the planes it was made with; ``A / near + 1 - A / far <= 65535`` keeps every valid pixel.
+    """
+    valid = depth[np.isfinite(depth) & (depth > 0)].astype(np.float64)
+    if valid.size == 0:
+        return inverse_depth_quantisation(1.0)
+    near, far = float(valid.min()), float(valid.max())
+    quant_a, _ = inverse_depth_quantisation(far)
+    span = 1.0 / near - 1.0 / far
+    if span > 0:
+        quant_a = min(quant_a, 65534.0 / span)
+    return quant_a, 1.0 - quant_a / far
+
+
+def depth_to_compressed_depth(metres: np.ndarray, header: Header, encoding: str,
+                              depth_max: float | None = None) -> CompressedImage:
+    """Float metres -> ``compressedDepth`` CompressedImage (``"<encoding>; compressedDepth png"``).
+
+    16UC1: the PNG holds millimetres (depth_to_millimetres: 0 for invalid or beyond 65.535 m). 32FC1: the PNG
+    holds quantised inverse depth. With ``depth_max`` the quantisation is the transport's own
+    (inverse_depth_quantisation): NaN, non-positive depth, depth beyond depth_max and depth nearer than the
+    16 bits reach (about 0.15 m) are 0, invalid. Without it, depth_max is the farthest valid depth and A is
+    lowered when the nearest valid depth would not fit, so only NaN and non-positive depth are 0. Decoders
+    read A and B from the header either way.
+    """
+    depth = np.asarray(metres, dtype=np.float32)
+    if depth.ndim != 2:
+        raise ImageError("bad_size", f"compressedDepth needs an (H, W) depth array, got shape {depth.shape}")
+    if encoding == "16UC1":
+        pixels, params = depth_to_millimetres(depth), (0.0, 0.0)
+    elif encoding == "32FC1":
+        quant_a, quant_b = inverse_depth_quantisation(depth_max) if depth_max is not None else \
+            _fitted_quantisation(depth)
+        quant_a, quant_b = float(np.float32(quant_a)), float(np.float32(quant_b))  # as the header stores them
+        with np.errstate(divide="ignore", invalid="ignore"):
+            values = np.float64(quant_a) / depth.astype(np.float64) + quant_b
+        valid = np.isfinite(depth) & (depth > 0) & np.isfinite(values) & (values >= 0.5) & (values < 65535.5)
+        pixels = np.where(valid, np.rint(np.where(valid, values, 0.0)), 0.0).astype(np.uint16)
+        params = (quant_a, quant_b)
+    else:
+        raise ImageError("unknown_encoding", f"compressedDepth encoding {clip_repr(encoding)} is not one of "
+                         f"{', '.join(DEPTH_ENCODINGS)}")
+    ok, png = cv2.imencode(".png", pixels)
+    if not ok:
+        raise ImageError("encode_error", f"OpenCV could not encode a {pixels.shape[1]}x{pixels.shape[0]} depth PNG")
+    msg = CompressedImage(format=f"{encoding}; compressedDepth png")
+    msg.header = copy_header(header)
+    msg.data = array.array("B", _CONFIG_HEADER.pack(_FORMAT_INV_DEPTH, *params) + png.tobytes())
+    return msg

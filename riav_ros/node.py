@@ -38,7 +38,8 @@ from riav_ros.stop_signals import INTERRUPTED_EXIT_CODE, StopSignals
 __all__ = ["DepthNode", "main", "NODE_NAME"]
 
 NODE_NAME = "riav_depth_node"
-_OUTPUT_TYPES = {"depth": Image, "depth/camera_info": CameraInfo, "points": PointCloud2, "confidence": Image}
+_OUTPUT_TYPES = {"depth": Image, "depth/camera_info": CameraInfo, "points": PointCloud2, "confidence": Image,
+                 "depth/compressedDepth": CompressedImage, "image_rect": Image, "image_rect/camera_info": CameraInfo}
 _POSE_TYPES = {"PoseStamped": PoseStamped, "Odometry": Odometry}
 # ``-p qos_overrides.<resolved topic>.subscription|publisher.<policy>:=value`` for every input and output,
 # as image_pipeline nodes take them (read-only, start-up only).
@@ -76,7 +77,8 @@ def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
 
 class DepthNode(Node):
     """Subscribes image/camera_info/pose, publishes depth/image, depth/camera_info, points,
-    confidence/image (OUTPUT_TOPICS) and /diagnostics.
+    confidence/image, depth/image/compressedDepth, rgb/image_rect, rgb/camera_info (OUTPUT_TOPICS) and
+    /diagnostics.
 
     ``model`` (optional) injects an already built model; otherwise ``checkpoint``/``device`` are loaded.
     Other keyword arguments go to rclpy's Node (context, parameter_overrides, namespace, ...).
@@ -162,7 +164,8 @@ class DepthNode(Node):
         array = self._diagnostics.build(
             self.pipeline.stats.snapshot(), stamp=self.get_clock().now().to_msg(),
             model_info=self.pipeline.model_info, stale_timeout=self.pipeline.params.stale_input_timeout,
-            uptime_s=time.monotonic() - self._started, input_warnings=[warning] if warning else [])
+            uptime_s=time.monotonic() - self._started, input_warnings=[warning] if warning else [],
+            depth_wanted=self.pipeline.depth_wanted)
         self._diagnostics_pub.publish(array)
 
     def _check_pose_publishers(self) -> str:

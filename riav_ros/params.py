@@ -17,13 +17,20 @@ from typing import Any, Iterable
 from riav_core.precision import unsupported_reason
 from riav_core.text import clip_repr
 
-__all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS", "OUTPUT_TOPICS"]
+__all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS", "OUTPUT_TOPICS", "ON_REQUEST_OUTPUTS"]
 
 # Output streams of the pipeline (the keys its sink receives) and their relative topic names, which follow
-# image_transport: an image on '<base>/image' with its camera_info beside it on '<base>/camera_info'.
-OUTPUT_KEYS = ("depth", "depth/camera_info", "points", "confidence")
+# image_transport: an image on '<base>/image' with its camera_info beside it on '<base>/camera_info', a
+# transport's payload on '<image topic>/<transport>'. The colour the model saw goes to 'rgb/image_rect' (the
+# depth_image_proc naming), so image_transport finds its own camera_info at 'rgb/camera_info' and never the
+# node's input 'camera_info'.
+OUTPUT_KEYS = ("depth", "depth/camera_info", "points", "confidence", "depth/compressedDepth", "image_rect",
+               "image_rect/camera_info")
 OUTPUT_TOPICS = {"depth": "depth/image", "depth/camera_info": "depth/camera_info", "points": "points",
-                 "confidence": "confidence/image"}
+                 "confidence": "confidence/image", "depth/compressedDepth": "depth/image/compressedDepth",
+                 "image_rect": "rgb/image_rect", "image_rect/camera_info": "rgb/camera_info"}
+# Outputs computed only on request: the node when something subscribes, the replay tool with --extra-output.
+ON_REQUEST_OUTPUTS = ("depth/compressedDepth", "image_rect", "image_rect/camera_info")
 
 
 class ParamError(ValueError):
@@ -152,6 +159,12 @@ class NodeParams:
     points_min_depth: float = _p(0.0, "Points nearer than this (metres) are NaN", runtime=True, min=0.0, max=1000.0)
     points_max_depth: float = _p(10.0, "Points farther than this (metres) are NaN", runtime=True,
                                  min=0.01, max=1000.0)
+    depth_encoding: str = _p("32FC1", "Encoding of depth/image and depth/image/compressedDepth (REP 118): 32FC1 "
+                             "metres (NaN invalid) or 16UC1 millimetres (0 invalid, also beyond 65.535 m)",
+                             runtime=True, choices=("32FC1", "16UC1"))
+    min_confidence: float = _p(0.0, "Pixels whose confidence is below this are invalid in depth and points "
+                               "(0 = off; needs a full-variant model, refused with a base one)", runtime=True,
+                               min=0.0, max=1.0)
     # -- diagnostics -------------------------------------------------------------------------------
     diagnostics_period: float = _p(1.0, "Seconds between /diagnostics messages", min=0.05, max=60.0)
     stale_input_timeout: float = _p(2.0, "Seconds without data on an input before diagnostics warn",

@@ -13,8 +13,9 @@ model: a keyframe that arrives while the previous job is still queued replaces i
 ``inference_busy`` drop. Replay calls ``process_pending()`` after every input message instead, which
 gives one prediction per keyframe, deterministically; with ``run_inline = True`` a job runs inside the call
 that completed it, so even an input completing several frames at once (a late pose) drops none. Only the
-outputs in ``wanted_outputs`` (the node sets it from subscriber counts) and enabled by the ``publish_*``
-parameters are computed; when none is wanted the model does not run at all.
+outputs in ``wanted_outputs`` (the node sets it from subscriber counts; by default every output but the
+ON_REQUEST_OUTPUTS) and enabled by the ``publish_*`` parameters are computed; when none is wanted the model
+does not run at all.
 """
 from __future__ import annotations
 
@@ -40,15 +41,19 @@ from riav_core.text import clip_repr
 from riav_ros.backend import (DepthBackend, check_device, make_backend, prediction_details,
                               use_background_exports)
 from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
-                                  transform_from_xyz_quat)
-from riav_ros.params import OUTPUT_KEYS, NodeParams
+                                  numpy_to_image, transform_from_xyz_quat)
+from riav_ros.image_codec import depth_to_compressed_depth
+from riav_ros.params import ON_REQUEST_OUTPUTS, OUTPUT_KEYS, NodeParams, ParamError
 from riav_ros.sync import FrameSynchronizer, SyncedFrame
 
 __all__ = ["DepthPipeline", "PipelineStats", "StatsSnapshot", "Keyframe", "Undistorter", "load_model_for",
-           "check_device"]
+           "check_device", "mask_low_confidence"]
 
 Sink = Callable[[str, Any], None]
-_MODEL_OUTPUTS = frozenset({"depth", "points", "confidence"})  # depth/camera_info alone needs no model run
+# depth/camera_info and image_rect go out with a prediction: alone they do not make the model run
+_MODEL_OUTPUTS = frozenset({"depth", "depth/compressedDepth", "points", "confidence"})
+_DEPTH_OUTPUTS = frozenset({"depth", "depth/compressedDepth"})  # what the outputs diagnostic counts as depth
+_RATE_WINDOW_S = 5.0  # rates in diagnostics count the messages of the last 5 s
 INPUT_NAMES = ("image", "camera_info", "pose")
 
 
@@ -60,6 +65,13 @@ def median_p95(samples: Iterable[float]) -> tuple[float, float]:
     if values.size == 0:
         return math.nan, math.nan
     return float(np.median(values)), float(np.percentile(values, 95))
+
+
+def _rate_and_age(times: deque[float], now: float) -> tuple[float, float]:
+    """(Hz over the last _RATE_WINDOW_S, seconds since the last event; inf when there was none)."""
+    recent = [t for t in times if now - t <= _RATE_WINDOW_S]
+    span = recent[-1] - recent[0] if len(recent) > 1 else 0.0
+    return (len(recent) - 1) / span if span > 0 else 0.0, now - times[-1] if times else math.inf
 
 
 class _Window:
@@ -93,6 +105,9 @@ class StatsSnapshot:
     end_to_end_ms: tuple[float, float]  # (median, p95)
     model_ms: tuple[float, float]
     last_prediction: dict[str, Any]
+    depth_published: int = 0  # predictions whose depth went out (depth/image and/or compressedDepth)
+    depth_rate_hz: float = 0.0
+    depth_age_s: float = math.inf  # seconds since the last depth went out (inf: never)
 
 
 class PipelineStats:
@@ -114,6 +129,8 @@ class PipelineStats:
         self._end_to_end = _Window()
         self._model = _Window()
         self._last_prediction: dict[str, Any] = {}
+        self._depth_times: deque[float] = deque(maxlen=100)
+        self._depth_published = 0
 
     def input(self, name: str) -> None:
         with self._lock:
@@ -144,6 +161,12 @@ class PipelineStats:
         with self._lock:
             self._outputs[key] += 1
 
+    def depth_published(self) -> None:
+        """One prediction's depth went out, in whichever transports were wanted."""
+        with self._lock:
+            self._depth_published += 1
+            self._depth_times.append(self._clock())
+
     def prediction(self, *, end_to_end_s: float, model_s: float, **details: Any) -> None:
         with self._lock:
             self._predictions += 1
@@ -156,16 +179,15 @@ class PipelineStats:
             now = self._clock()
             rates, ages = {}, {}
             for name, times in self._input_times.items():
-                recent = [t for t in times if now - t <= 5.0]
-                span = recent[-1] - recent[0] if len(recent) > 1 else 0.0
-                rates[name] = (len(recent) - 1) / span if span > 0 else 0.0
-                ages[name] = now - times[-1] if times else math.inf
+                rates[name], ages[name] = _rate_and_age(times, now)
+            depth_rate, depth_age = _rate_and_age(self._depth_times, now)
             return StatsSnapshot(
                 now=now, input_counts={n: self._input_counts[n] for n in INPUT_NAMES}, input_rates_hz=rates,
                 input_ages_s=ages, synced_frames=self._synced, decisions=dict(self._decisions),
                 predictions=self._predictions, outputs=dict(self._outputs), skipped_no_subscribers=self._skipped,
                 drops=dict(self._drops), resets=self._resets, end_to_end_ms=self._end_to_end.summary(),
-                model_ms=self._model.summary(), last_prediction=dict(self._last_prediction))
+                model_ms=self._model.summary(), last_prediction=dict(self._last_prediction),
+                depth_published=self._depth_published, depth_rate_hz=depth_rate, depth_age_s=depth_age)
 
 
 # ------------------------------------------------------------------------------------ image preparation
@@ -296,9 +318,10 @@ class DepthPipeline:
         self._log = _Throttled(logger or logging.getLogger("riav_ros.pipeline"), clock=clock)
         self.stats = PipelineStats(clock)
         self.model: DepthBackend = make_backend(params, model if model is not None else load_model_for(params))
+        self._check_min_confidence(params)
         self._active = _Active(params, params.depth_range(self.trained_depth_range))
         self.device = torch.device(params.device)
-        self.wanted_outputs: frozenset[str] = frozenset(OUTPUT_KEYS)
+        self.wanted_outputs: frozenset[str] = frozenset(OUTPUT_KEYS) - frozenset(ON_REQUEST_OUTPUTS)
         self._undistort = Undistorter()
         self._sync = FrameSynchronizer(
             max_pose_gap=params.max_pose_gap, max_time_jump=params.max_time_jump,
@@ -357,9 +380,17 @@ class DepthPipeline:
             optimal_t_score=params.optimal_t_score, optimal_R_score=params.optimal_R_score,
             tracking_lost_timeout_s=params.tracking_lost_timeout or None)
 
+    def _check_min_confidence(self, params: NodeParams) -> None:
+        """Refuse min_confidence > 0 without a confidence head: silently ignoring it would publish unfiltered depth."""
+        if params.min_confidence > 0 and not self.model.has_confidence:
+            raise ParamError(f"min_confidence={params.min_confidence:g} needs a model with a confidence head, but "
+                             f"the {self.model.variant} variant has none (set min_confidence to 0 or load a "
+                             f"full-variant checkpoint)")
+
     def update_params(self, params: NodeParams) -> None:
         """Apply runtime-changeable parameters; the next prediction uses them (read-only ones must not differ)."""
         params.validate()
+        self._check_min_confidence(params)
         planes = params.depth_range(self.trained_depth_range)  # a range crossed against the checkpoint's is refused
         old, self._active = self._params, _Active(params, planes)
         self._sync.max_pose_gap = params.max_pose_gap
@@ -523,9 +554,15 @@ class DepthPipeline:
 
     def _enabled_outputs(self, params: NodeParams) -> set[str]:
         enabled = {"depth": params.publish_depth, "depth/camera_info": params.publish_depth,
-                   "points": params.publish_points,
-                   "confidence": params.publish_confidence and self.model.has_confidence}
+                   "depth/compressedDepth": params.publish_depth, "points": params.publish_points,
+                   "confidence": params.publish_confidence and self.model.has_confidence,
+                   "image_rect": True, "image_rect/camera_info": True}
         return {key for key in self.wanted_outputs if enabled.get(key, False)}
+
+    @property
+    def depth_wanted(self) -> bool:
+        """A depth output is subscribed and enabled, so depth is expected to flow (the outputs diagnostic)."""
+        return bool(self._enabled_outputs(self._params) & _DEPTH_OUTPUTS)
 
     def _run(self, job: _Job) -> None:
         active = self._active  # read once: a parameter change applies from the next prediction
@@ -589,11 +626,22 @@ class DepthPipeline:
         else:
             K, rgb = reference.K_small, reference.rgb_small
         depth = np.where(np.isfinite(depth) & (depth > 0.0), depth, np.float32(np.nan)).astype(np.float32)
+        if params.min_confidence > 0 and confidence is not None:
+            depth = mask_low_confidence(depth, confidence, params.min_confidence)
         header = reference.header
         if "depth" in outputs:
-            self._emit("depth", depth_to_image(depth, header))
+            self._emit("depth", depth_to_image(depth, header, params.depth_encoding))
+        if "depth/compressedDepth" in outputs:
+            # 32FC1: the quantisation is fitted to this depth map, so every valid pixel keeps a value
+            self._emit("depth/compressedDepth", depth_to_compressed_depth(depth, header, params.depth_encoding))
+        if outputs & _DEPTH_OUTPUTS:
+            self.stats.depth_published()
         if "depth/camera_info" in outputs:
             self._emit("depth/camera_info", make_camera_info(header, K, depth.shape[1], depth.shape[0]))
+        if "image_rect" in outputs:
+            self._emit("image_rect", numpy_to_image(rgb, "rgb8", header))
+        if "image_rect/camera_info" in outputs:
+            self._emit("image_rect/camera_info", make_camera_info(header, K, rgb.shape[1], rgb.shape[0]))
         if "points" in outputs:
             self._emit("points", depth_to_pointcloud(depth, K, header, rgb, stride=params.points_stride,
                                                      min_depth=params.points_min_depth,
@@ -604,3 +652,13 @@ class DepthPipeline:
     def _emit(self, key: str, msg: Any) -> None:
         self._sink(key, msg)
         self.stats.output(key)
+
+
+def mask_low_confidence(depth: np.ndarray, confidence: np.ndarray, min_confidence: float) -> np.ndarray:
+    """``depth`` with NaN wherever ``confidence`` is below ``min_confidence`` (or NaN), as isaac_ros_ess thresholds.
+
+    NaN is the one invalid value downstream: depth_to_image writes it as NaN (32FC1) or 0 (16UC1), and the
+    point cloud drops it.
+    """
+    keep = np.asarray(confidence) >= np.float32(min_confidence)  # NaN compares False: masked too
+    return np.where(keep, depth, np.float32(np.nan)).astype(np.float32)

@@ -2,7 +2,8 @@
 
     riav-replay INPUT -o OUTPUT [--image T] [--camera-info T] [--pose T | --pose-frames WORLD CAMERA] [--gt-depth T]
                 [--params-file config/riav_node.yaml] [-p name:=value ...] [--start S] [--duration S]
-                [--max-frames N] [--copy-inputs] [--namespace NS] [--threads N] [--overwrite] [--quiet]
+                [--max-frames N] [--copy-inputs] [--namespace NS] [--extra-output NAME ...] [--threads N]
+                [--overwrite] [--quiet]
 
 Why not ``riav-bag-play`` + the node: live playback has no backpressure, so frames drop whenever the model is
 slower than the bag, and DDS timing makes runs differ. Here every input message goes, in log-time order, to
@@ -13,6 +14,8 @@ speed; there is no DDS, no clock and no thread, so two runs give identical bags.
 * Outputs go to OUTPUT (a '.mcap' path: one bare file; otherwise a bag directory) under the node's topic
   names (``<namespace>/depth/image``, ``depth/camera_info``, ``points``, ``confidence/image``), stamped with the
   reference image's header and logged at the log time of the input message that completed them.
+  ``--extra-output compressedDepth`` adds ``depth/image/compressedDepth`` and ``--extra-output image_rect``
+  adds ``rgb/image_rect`` + ``rgb/camera_info`` (the node publishes these only to subscribers).
 * Inputs (riav_ros.replay_inputs): MCAP or sqlite3 bags; images as ``sensor_msgs/Image`` or
   ``CompressedImage`` (JPEG/PNG); the image topic must carry colour, and a missing default name falls back
   only to a single colour candidate (several: exit 1 listing them). ``--pose-frames WORLD CAMERA`` takes
@@ -233,6 +236,10 @@ class Progress:
 
 # -------------------------------------------------------------------------------------------- replay
 
+#: --extra-output names -> the ON_REQUEST_OUTPUTS keys each adds to the replay's outputs
+EXTRA_OUTPUTS = {"compressedDepth": ("depth/compressedDepth",), "image_rect": ("image_rect", "image_rect/camera_info")}
+
+
 def _output_topics(namespace: str) -> dict[str, str]:
     prefix = "/" + namespace.strip("/") if namespace.strip("/") else ""
     return {key: f"{prefix}/{OUTPUT_TOPICS[key]}" for key in OUTPUT_KEYS}
@@ -266,25 +273,31 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
            duration: float | None = None, max_frames: int | None = None, copy_inputs: bool = False,
            overwrite: bool = False, namespace: str = "", progress: TextIO | None = None,
            gt_tolerance_s: float = 1e-3, on_output: Callable[[str, Any], None] | None = None,
-           bag_limits: BagLimits | None = None) -> ReplaySummary:
+           bag_limits: BagLimits | None = None, extra_outputs: Sequence[str] = ()) -> ReplaySummary:
     """Replay ``input`` into ``output``; see the module docstring. Returns the summary, also when interrupted.
 
     ``start``/``duration`` are seconds relative to the bag's first message; ``max_frames`` stops before the
     image after the N-th; ``model`` injects a built model (else ``params.checkpoint`` is loaded);
     ``on_output(key, msg)`` is called after each output message is written (tests, custom sinks);
-    ``bag_limits`` bounds what reading INPUT may decompress and decode (riav_ros.bag.limits).
+    ``bag_limits`` bounds what reading INPUT may decompress and decode (riav_ros.bag.limits);
+    ``extra_outputs`` names EXTRA_OUTPUTS to write beside the default outputs.
     KeyboardInterrupt ends the replay early with ``summary.interrupted``; other errors propagate, after
     OUTPUT and the metrics have been finished.
     """
     input, output = Path(input), Path(output)
     params = params or NodeParams()
+    unknown = sorted(set(extra_outputs) - set(EXTRA_OUTPUTS))
+    if unknown:
+        raise ReplayError(f"unknown extra output {clip_repr(unknown[0])}; one of {', '.join(EXTRA_OUTPUTS)}")
     reader = BagReader(input, limits=bag_limits)
     try:
         _check_paths(reader, output, topics.gt_depth is not None, overwrite)
         _refuse_unreadable(reader)
         topics, params, tf_poses = resolve_inputs(reader, topics, params)
-        return _Replay(reader, output, topics, params, model, namespace, copy_inputs, overwrite, progress,
-                       gt_tolerance_s, on_output, tf_poses).run(start, duration, max_frames)
+        run = _Replay(reader, output, topics, params, model, namespace, copy_inputs, overwrite, progress,
+                      gt_tolerance_s, on_output, tf_poses)
+        run.pipeline.wanted_outputs |= {key for name in extra_outputs for key in EXTRA_OUTPUTS[name]}
+        return run.run(start, duration, max_frames)
     finally:
         reader.close()
 
@@ -538,6 +551,9 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--max-frames", type=int, default=None, help="stop after this many images")
     ap.add_argument("--copy-inputs", action="store_true", help="also copy the input topics into OUTPUT")
     ap.add_argument("--namespace", default="", help="namespace of the output topics (default: none, /depth/image ...)")
+    ap.add_argument("--extra-output", action="append", default=[], choices=sorted(EXTRA_OUTPUTS),
+                    help="also write depth/image/compressedDepth (compressedDepth) or rgb/image_rect + "
+                         "rgb/camera_info (image_rect); repeatable")
     ap.add_argument("--gt-tolerance", type=float, default=1e-3,
                     help="largest stamp difference between a prediction and its ground truth, s (default 0.001)")
     ap.add_argument("--overwrite", action="store_true",
@@ -580,7 +596,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                          max_frames=args.max_frames, copy_inputs=args.copy_inputs, overwrite=args.overwrite,
                          namespace=args.namespace, gt_tolerance_s=args.gt_tolerance,
                          progress=None if args.quiet else sys.stderr,
-                         bag_limits=BagLimits(max_decompressed_bytes=args.max_decompressed_mib * MIB))
+                         bag_limits=BagLimits(max_decompressed_bytes=args.max_decompressed_mib * MIB),
+                         extra_outputs=args.extra_output)
     except KeyboardInterrupt:  # before the read loop (model loading): nothing written yet
         print("riav-replay: interrupted", file=sys.stderr)
         return 130

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import yaml
 
-from riav_ros.params import OUTPUT_TOPICS, NodeParams
+from riav_ros.params import ON_REQUEST_OUTPUTS, OUTPUT_TOPICS, NodeParams
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH = REPO / "launch" / "riav_depth.launch.py"
@@ -42,7 +42,8 @@ def test_launch_file_starts_the_node_with_its_inputs_remapped():
 
 
 def test_rviz_and_foxglove_configs_show_the_node_outputs():
-    shown = {"/" + topic for key, topic in OUTPUT_TOPICS.items() if key != "depth/camera_info"}
+    shown = {"/" + topic for key, topic in OUTPUT_TOPICS.items()
+             if key != "depth/camera_info" and key not in ON_REQUEST_OUTPUTS}
     assert shown == {"/depth/image", "/points", "/confidence/image"}
     rviz = yaml.safe_load((REPO / "config" / "riav_depth.rviz").read_text())
     rviz_topics = {d["Topic"]["Value"] for d in rviz["Visualization Manager"]["Displays"] if "Topic" in d}

@@ -280,7 +280,7 @@ def test_diagnostics_report_counts_latency_drops_and_stale_inputs(harness):
     builder = DiagnosticsBuilder("/riav_depth_node")
     array = builder.build(h.pipeline.stats.snapshot(), stamp=cv.seconds_to_stamp(5.0),
                           model_info=h.pipeline.model_info, stale_timeout=60.0, uptime_s=1.0)
-    inputs, inference = array.status
+    inputs, inference, _outputs = array.status
     assert inputs.name == "/riav_depth_node: inputs" and inputs.level == DiagnosticStatus.OK
     values = values_of(inference)
     assert inference.level == DiagnosticStatus.WARN and "unknown_encoding=1" in inference.message
