@@ -31,6 +31,10 @@
     pose_buffer_size: 400         # read-only
     pose_msg_type: PoseStamped    # read-only: PoseStamped or Odometry
     camera_from_pose_frame: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]   # x y z qx qy qz qw of the optical frame in the pose frame
+    pose_source: topic            # read-only: topic (the pose topic) or tf (/tf + /tf_static)
+    world_frame: map              # read-only; pose_source tf: the fixed frame of the poses
+    camera_frame: ""              # read-only; pose_source tf: frame looked up, "" = the image's header.frame_id
+    tf_buffer_duration: 10.0      # read-only; pose_source tf: seconds of transforms kept
     # input streams (read-only unless marked)
     image_transport: raw          # raw (Image on image) or compressed (CompressedImage on image/compressed)
     input_rectified: false        # true for image_rect streams: intrinsics from P, never undistort

@@ -34,6 +34,7 @@ from riav_ros.diagnostics import DiagnosticsBuilder
 from riav_ros.params import OUTPUT_KEYS, OUTPUT_TOPICS, NodeParams, ParamError, ParamSpec
 from riav_ros.pipeline import DepthPipeline
 from riav_ros.stop_signals import INTERRUPTED_EXIT_CODE, StopSignals
+from riav_ros.tf_live import TF_STATIC_TOPIC, TF_TOPIC, tf_message_type
 
 __all__ = ["DepthNode", "main", "NODE_NAME"]
 
@@ -118,8 +119,12 @@ class DepthNode(Node):
             self.image_topic = self.resolve_topic_name("image")
             subscribe(Image, "image", self._on_image)
         subscribe(CameraInfo, "camera_info", self.pipeline.on_camera_info)
-        subscribe(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose)
-        self._pose_topic = self.resolve_topic_name("pose")
+        if params.pose_source == "tf":
+            self._subscribe_tf()
+            self._pose_topic = f"{TF_TOPIC} + {TF_STATIC_TOPIC}"
+        else:
+            subscribe(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose)
+            self._pose_topic = self.resolve_topic_name("pose")
         self._pose_type_warning = ""
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -127,6 +132,21 @@ class DepthNode(Node):
         self.pipeline.start_worker()
         if not getattr(self.pipeline.model, "has_confidence", False):
             self.get_logger().info("the model has no confidence head: 'confidence' is never published")
+
+    def _subscribe_tf(self) -> None:
+        """/tf and /tf_static with tf2_ros's listener QoS (reliable, keep last 100; /tf_static transient local,
+        so a static broadcaster that started first still delivers its transforms)."""
+        try:
+            tf_message = tf_message_type()
+        except ImportError as err:
+            raise ParamError(str(err)) from None
+        for topic, durability in ((TF_TOPIC, DurabilityPolicy.VOLATILE),
+                                  (TF_STATIC_TOPIC, DurabilityPolicy.TRANSIENT_LOCAL)):
+            qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=100,
+                             durability=durability)
+            # the name, not a remapped one, tells the pipeline which transforms are static
+            self.create_subscription(tf_message, topic, lambda msg, name=topic: self.pipeline.on_transforms(msg, name),
+                                     qos, qos_overriding_options=QOS_OVERRIDES)
 
     def log_ready(self) -> None:
         """The start-up summary; main logs it once a signal would exit 0 (start-up is over)."""
@@ -164,7 +184,8 @@ class DepthNode(Node):
         array = self._diagnostics.build(
             self.pipeline.stats.snapshot(), stamp=self.get_clock().now().to_msg(),
             model_info=self.pipeline.model_info, stale_timeout=self.pipeline.params.stale_input_timeout,
-            uptime_s=time.monotonic() - self._started, input_warnings=[warning] if warning else [],
+            uptime_s=time.monotonic() - self._started,
+            input_warnings=([warning] if warning else []) + self.pipeline.input_warnings,
             depth_wanted=self.pipeline.depth_wanted)
         self._diagnostics_pub.publish(array)
 
@@ -174,6 +195,8 @@ class DepthNode(Node):
         Their messages never reach the subscription, so without this the only symptom is a stale pose.
         Logged when the set of publishers changes, reported in every /diagnostics message.
         """
+        if self.pipeline.params.pose_source == "tf":
+            return ""
         expected_name = self.pipeline.params.pose_msg_type
         expected = _POSE_TYPE_NAMES[expected_name]
         others = sorted({info.topic_type for info in self.get_publishers_info_by_topic(self._pose_topic)}

@@ -133,6 +133,13 @@ class NodeParams:
                                        "Static pose of the camera optical frame in the frame the pose topic "
                                        "describes, [x y z qx qy qz qw] (identity: the pose is the optical frame)",
                                        runtime=True)
+    pose_source: str = _p("topic", "Where camera poses come from: topic (pose_msg_type on 'pose') or tf (/tf and "
+                          "/tf_static: world_frame <- camera frame at each image stamp)", choices=("topic", "tf"))
+    world_frame: str = _p("map", "pose_source tf: the fixed frame poses are looked up in")
+    camera_frame: str = _p("", "pose_source tf: the frame looked up in world_frame (then camera_from_pose_frame is "
+                           "applied); empty = each image's header.frame_id")
+    tf_buffer_duration: float = _p(10.0, "pose_source tf: seconds of transforms kept behind each frame's newest "
+                                   "(tf2's cache time)", min=0.1, max=3600.0)
     # -- input streams -----------------------------------------------------------------------------
     image_transport: str = _p("raw", "Image input: raw (sensor_msgs/Image on 'image') or compressed "
                               "(sensor_msgs/CompressedImage on '<image>/compressed', JPEG or PNG)",
@@ -275,6 +282,10 @@ class NodeParams:
         if self.points_min_depth >= self.points_max_depth:
             raise ParamError(f"points_min_depth ({self.points_min_depth}) must be smaller than "
                              f"points_max_depth ({self.points_max_depth})")
+        if self.pose_source == "tf" and not self.world_frame.lstrip("/"):
+            raise ParamError("world_frame must name a frame when pose_source is tf")
+        if self.pose_source == "tf" and self.camera_frame.lstrip("/") == self.world_frame.lstrip("/"):
+            raise ParamError(f"camera_frame and world_frame are both {clip_repr(self.world_frame)}")
         values = self.camera_from_pose_frame
         if len(values) != 7 or not all(math.isfinite(v) for v in values):
             raise ParamError("camera_from_pose_frame must be 7 finite numbers [x y z qx qy qz qw]")

@@ -44,7 +44,9 @@ from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointclo
                                   numpy_to_image, transform_from_xyz_quat)
 from riav_ros.image_codec import depth_to_compressed_depth
 from riav_ros.params import ON_REQUEST_OUTPUTS, OUTPUT_KEYS, NodeParams, ParamError
+from riav_ros.frame_checks import PoseFrameCheck
 from riav_ros.sync import FrameSynchronizer, SyncedFrame
+from riav_ros.tf_live import LiveTransforms
 
 __all__ = ["DepthPipeline", "PipelineStats", "StatsSnapshot", "Keyframe", "Undistorter", "load_model_for",
            "check_device", "mask_low_confidence"]
@@ -323,10 +325,16 @@ class DepthPipeline:
         self.device = torch.device(params.device)
         self.wanted_outputs: frozenset[str] = frozenset(OUTPUT_KEYS) - frozenset(ON_REQUEST_OUTPUTS)
         self._undistort = Undistorter()
+        # pose_source tf: poses from live /tf + /tf_static (on_transforms) instead of the pose topic
+        self.transforms = (LiveTransforms(params.world_frame, params.camera_frame, params.tf_buffer_duration)
+                           if params.pose_source == "tf" else None)
+        self.frame_check = PoseFrameCheck(identity_extrinsic=self._pose_from_camera(params) is None)
+        self._image_frame = ""  # the newest image's header.frame_id, for frame_check
         self._sync = FrameSynchronizer(
             max_pose_gap=params.max_pose_gap, max_time_jump=params.max_time_jump,
             pose_buffer_size=params.pose_buffer_size, pose_from_camera=self._pose_from_camera(params),
             rectified_input=params.input_rectified, max_image_pixels=params.max_image_pixels,
+            pose_lookup=self.transforms.pose_at if self.transforms is not None else None,
             on_drop=self._on_sync_drop, on_reset=self._on_sync_reset)
         self.keyframes = self._make_keyframe_buffer(params)
         self.auto_range = AutoDepthRange()  # depth_range_mode auto: the planes follow the previous prediction
@@ -397,6 +405,7 @@ class DepthPipeline:
         self._sync.max_time_jump = params.max_time_jump
         self._sync.max_image_pixels = params.max_image_pixels
         self._sync.pose_from_camera = self._pose_from_camera(params)
+        self.frame_check.identity_extrinsic = self._sync.pose_from_camera is None
         keyframe_fields = ("keyframe_pose_distance", "optimal_t_score", "optimal_R_score", "tracking_lost_timeout")
         if any(getattr(old, name) != getattr(params, name) for name in keyframe_fields):
             self._rebuild_keyframe_buffer(params)
@@ -417,11 +426,28 @@ class DepthPipeline:
     def on_pose(self, msg: Any) -> None:
         """PoseStamped or Odometry of the pose frame (see camera_from_pose_frame) in the world frame."""
         self.stats.input("pose")
+        warning = self.frame_check.check(msg, self._image_frame)
+        if warning is not None:
+            self._log.warning("pose_frames", warning)
         self._handle_synced(self._sync.add_pose(msg))
+
+    def on_transforms(self, msg: Any, topic: str = "/tf") -> None:
+        """pose_source tf: one TFMessage from ``topic`` (/tf, or /tf_static: static); counted as pose input."""
+        self.stats.input("pose")
+        if self.transforms is None:
+            return
+        self.transforms.add(msg, topic)
+        self._handle_synced(self._sync.retry_pending())
+
+    @property
+    def input_warnings(self) -> list[str]:
+        """Input problems the counters do not show (frame mix-ups on the pose topic), for diagnostics."""
+        return self.frame_check.warnings
 
     def on_image(self, msg: Image, receipt_time: float | None = None) -> None:
         """``receipt_time`` (this pipeline's clock) defaults to now; it is the start of the end-to-end latency."""
         self.stats.input("image")
+        self._image_frame = msg.header.frame_id or self._image_frame
         now = self._clock() if receipt_time is None else receipt_time
         self._handle_synced(self._sync.add_image(msg, now))
 
@@ -437,6 +463,8 @@ class DepthPipeline:
         self.stats.reset()
         self.keyframes.reset()
         self.auto_range.reset()
+        if self.transforms is not None:
+            self.transforms.clear()
         self._log.warning("time_jump", f"{reason}: pose, image and keyframe buffers were reset")
 
     def _handle_synced(self, frames: Iterable[SyncedFrame]) -> None:
