@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import itertools
 import signal
+import struct
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import rclpy
@@ -22,9 +24,10 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
 from riav_ros import conversions as cv
+from riav_ros.image_codec import compressed_depth_to_metres
 from riav_ros.params import OUTPUT_TOPICS
 
 from conftest import unique_namespace
@@ -264,6 +267,55 @@ def test_pose_publishers_of_another_type_are_reported_in_the_log_and_diagnostics
         odometry_node.destroy_node()
         rclpy.try_shutdown(context=context)
     assert tester.spin_until(lambda: tester.value("inputs", "input warnings") == "", 30.0), tester.status("inputs")
+
+
+@pytest.mark.timeout(180)
+def test_compressed_depth_image_rect_16uc1_and_the_outputs_status_over_dds(node_process, tester, stream):
+    extra: dict[str, list] = {"depth/compressedDepth": [], "image_rect": [], "image_rect/camera_info": []}
+    reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    for key, msg_type in (("depth/compressedDepth", CompressedImage), ("image_rect", Image),
+                          ("image_rect/camera_info", CameraInfo)):
+        tester.node.create_subscription(msg_type, f"{NAMESPACE}/{OUTPUT_TOPICS[key]}", extra[key].append, reliable)
+    tester.wait_connected(node_process)
+    assert tester.spin_until(lambda: all(tester.node.count_publishers(f"{NAMESPACE}/{OUTPUT_TOPICS[key]}") > 0
+                                         for key in extra), 20.0)
+
+    def of(key: str, stamp) -> object | None:
+        return next((m for m in extra[key] if m.header.stamp == stamp), None)
+
+    i = tester.start_sequence(stream)
+    depth = tester.send_and_wait_for_depth(stream, i)
+    stamp = depth.header.stamp
+    assert tester.spin_until(lambda: all(of(key, stamp) is not None for key in extra), 15.0), \
+        {key: len(v) for key, v in extra.items()}
+    compressed, rect, rect_info = (of(key, stamp) for key in extra)
+    assert compressed.format == "32FC1; compressedDepth png" and compressed.header.frame_id == "cam_optical"
+    metres = cv.image_to_numpy(depth).astype(np.float64)
+    decoded = compressed_depth_to_metres(compressed).astype(np.float64)
+    quant_a = struct.unpack("<iff", bytes(compressed.data)[:12])[1]  # the step is depth**2 / A
+    assert (np.abs(decoded - metres) <= 0.5 * metres ** 2 / quant_a * 1.01 + 1e-6).all()
+    assert (rect.encoding, rect.width, rect.height, rect.header.frame_id) == ("rgb8", 96, 64, "cam_optical")
+    expected = cv2.resize(cv.image_to_rgb8(stream.image(i)), (96, 64), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(cv.image_to_numpy(rect), expected)
+    np.testing.assert_allclose(rect_info.k.reshape(3, 3), [[72.0, 0, 47.5], [0, 60.0, 31.5], [0, 0, 1]])
+
+    (refused,) = tester.set_parameters(min_confidence=0.5)  # the tiny model is the base variant
+    assert not refused.successful and "needs a model with a confidence head" in refused.reason
+    (mm,) = tester.set_parameters(depth_encoding="16UC1")
+    assert mm.successful, mm.reason
+    try:
+        depth_mm = tester.send_and_wait_for_depth(stream, i + 1)
+        assert (depth_mm.encoding, depth_mm.step) == ("16UC1", 192)
+        assert tester.spin_until(lambda: of("depth/compressedDepth", depth_mm.header.stamp) is not None, 15.0)
+        assert of("depth/compressedDepth", depth_mm.header.stamp).format == "16UC1; compressedDepth png"
+    finally:
+        (back,) = tester.set_parameters(depth_encoding="32FC1")
+        assert back.successful
+    assert tester.spin_until(lambda: int(tester.value("outputs", "depth published", "0")) >= 2, 10.0)
+    status = tester.status("outputs")
+    values = {kv.key: kv.value for kv in status.values}
+    assert values["depth wanted"] == "true" and float(values["depth rate (Hz)"]) > 0
+    assert float(values["depth age (s)"]) < 30.0 and status.message.startswith("depth at ")
 
 
 @pytest.mark.timeout(90)
