@@ -283,3 +283,16 @@ def test_replay_writes_the_on_request_outputs_only_when_asked(tmp_path, tiny_che
     n = plain["/depth/image"]
     assert n >= 1 and extra == {**plain, "/depth/image/compressedDepth": n, "/rgb/image_rect": n,
                                 "/rgb/camera_info": n}
+
+
+def test_evaluation_reads_a_16uc1_prediction_as_millimetres():
+    from riav_core.evaluation.metrics import MetricsConfig
+    from riav_ros.evaluate import DepthEvaluator
+
+    header = Header(frame_id="cam")
+    header.stamp.sec = 5
+    evaluator = DepthEvaluator(MetricsConfig(min_depth=0.25, max_depth=20.0))
+    evaluator.add_ground_truth(cv.numpy_to_image(np.full((32, 32), 2.0, np.float32), "32FC1", header))
+    evaluator.add_prediction(cv.depth_to_image(np.full((32, 32), 2.2, np.float32), header, "16UC1"))  # 2200 mm
+    (frame,) = evaluator.finish().frames
+    assert frame.status == "scored" and frame.metrics["abs_rel"] == pytest.approx(0.1, abs=1e-6)
