@@ -9,8 +9,9 @@ builds its hostile input in a temporary directory with the generators below (str
 never held whole), notes ``ru_maxrss`` (the baseline: imports and building, before the input reaches the
 project's code), feeds it to the entry point the node or the command line tools use, and prints {"case",
 "input_size", "outcome", "peak_rss_mib", "baseline_rss_mib", "seconds"}: ``seconds`` is the time of feeding
-the input, ``outcome`` the drop reason, the exception class with its short text, or the exit code. The parent prints the table (added = peak - baseline) under the
-provenance line of benchmarks/stamp.py. A case whose process dies is a row too, with its exit status.
+the input, ``outcome`` the drop reason, the exception class with its short text, or the exit code. The
+parent prints the table (added = peak - baseline) under the provenance line of benchmarks/stamp.py. A case
+whose process dies is a row too, with its exit status.
 
 Bag cases read with the default ``BagLimits`` (512 MiB decompression budget), as riav-replay does without
 ``--max-decompressed-mib``; one case repeats the whole-chunk bomb under a 64 MiB budget to show what the flag
@@ -372,8 +373,8 @@ def case_long_topic(tmp: Path, probe: Probe) -> Result:
         delivered = [m.topic for m in reader.messages()]
         longest = max(len(p) - len(str(path)) for p in reader.problems)
         skipped = {k: v for k, v in reader.skipped.items() if v}
-    return Result(size_text(path.stat().st_size), f"read {len(delivered)} ({', '.join(delivered)}); skipped {skipped}; longest "
-                                       f"problem text {longest} characters besides the path")
+    return Result(size_text(path.stat().st_size), f"read {len(delivered)} ({', '.join(delivered)}); skipped "
+                  f"{skipped}; longest problem text {longest} characters besides the path")
 
 
 def case_sqlite_question_mark(tmp: Path, probe: Probe) -> Result:
@@ -422,7 +423,8 @@ def case_tf_cycle(tmp: Path, probe: Probe) -> Result:
         tree.add("camera", "map", _shifted(-1.5), 1.0)
     except TransformRefusedError as err:
         camera_x = tree.lookup("map", "camera", 1.0)[0, 3]
-        return Result("3 transforms", f"TransformRefusedError {err.reason}: {err.detail}; map->camera still {camera_x:g} m")
+        return Result("3 transforms", f"TransformRefusedError {err.reason}: {err.detail}; map->camera still "
+                      f"{camera_x:g} m")
     return Result("3 transforms", "accepted")
 
 
@@ -460,18 +462,16 @@ def _tf_out_of_order(window: float) -> Callable[[Path, Probe], Result]:
         order = np.random.default_rng(5).permuted(order, axis=1).ravel()
         tree = TransformTree(buffer_duration=window)
         tree.add("map", "odom", np.eye(4), static=True)
-        T = np.eye(4)
         probe.feeding()
         refused = 0
         for i in order:
-            T[0, 3] = i * 1e-3
             try:
-                tree.add("odom", "base", T, float(i) * 1e-3)
+                tree.add("odom", "base", _shifted(i * 1e-3), float(i) * 1e-3)
             except TransformRefusedError:
                 refused += 1
         x = tree.lookup("map", "base", 199.9985, max_gap=0.01)[0, 3]
-        return Result(f"{n} transforms", f"accepted {n - refused}, refused {refused}; {tree.stored} stamped transforms held; "
-                         f"lookup at 199.9985 s: x = {x:.4f} m")
+        return Result(f"{n} transforms", f"accepted {n - refused}, refused {refused}; {tree.stored} stamped "
+                      f"transforms held; lookup at 199.9985 s: x = {x:.4f} m")
     return run
 
 
@@ -567,12 +567,12 @@ def case_cut_mcap_repair(tmp: Path, probe: Probe) -> Result:
         summary = make_reader(fh).get_summary()
     with open(tmp / "repaired.mcap", "rb") as fh:
         messages = sum(1 for _ in make_reader(fh).iter_messages())
-    return Result(size_text(cut.stat().st_size), f"{before}; riav-bag-repair exit {code}; strict reader after: summary with "
-                                      f"{len(summary.chunk_indexes)} chunks, {messages} of 200 messages")
+    return Result(size_text(cut.stat().st_size), f"{before}; riav-bag-repair exit {code}; strict reader after: "
+                  f"summary read ({len(summary.chunk_indexes)} chunk indexes), {messages} of 200 messages")
 
 
 def case_onnx_cache_corrupt(tmp: Path, probe: Probe) -> Result:
-    """A cached graph of a tiny random model (96x64, T=1) with its middle half of bytes flipped, then asked for again."""
+    """A cached graph of a tiny random model (96x64, T=1), its middle half of bytes flipped, then asked for again."""
     import logging
 
     import numpy as np
@@ -602,8 +602,9 @@ def case_onnx_cache_corrupt(tmp: Path, probe: Probe) -> Result:
     seconds = time.perf_counter() - started
     same = file_sha256(again.onnx) == good
     detected = next((w for w in warnings if "discarded" in w), "no warning")
-    return Result(size_text(entry.onnx.stat().st_size), f"{detected.split('(', 1)[-1].split(')', 1)[0]}; re-exported in "
-                                             f"{seconds:.1f} s, hash equals the first export: {same}")
+    problem = detected.split("(", 1)[-1].split(")", 1)[0]  # "... discarded (PROBLEM); exporting it again"
+    return Result(size_text(entry.onnx.stat().st_size), f"{problem}; re-exported in {seconds:.1f} s, hash equals the "
+                  f"first export: {same}")
 
 
 def case_replay_png_bomb(tmp: Path, probe: Probe) -> Result:
