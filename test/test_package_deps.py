@@ -79,7 +79,8 @@ def test_every_third_party_import_is_declared_in_package_xml_or_setup_py():
     for module, at_module_level in sorted(imports.items()):
         names = {d.lower() for d in distributions.get(module, [])}
         assert names, f"{module} is imported but not installed in this environment"
-        if any(name.startswith("ros-") for name in names):   # a ROS package (the PyPI wheels are ros-*)
+        if any(name.startswith("ros-") for name in names) or module in depends:
+            # a ROS package: a ros-* wheel from PyPI, or one that scripts/ builds locally (tf2_msgs)
             ok = module in depends
         else:
             ok = bool(names & required) or (not at_module_level and bool(names & extras))
