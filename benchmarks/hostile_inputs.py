@@ -145,6 +145,8 @@ def synchroniser_outcome(msg: Any, max_image_pixels: int = 0) -> str:
 
 def _image_case(build: Callable[[], Any], max_image_pixels: int = 0) -> Callable[[Path, Probe], Result]:
     def run(tmp: Path, probe: Probe) -> Result:
+        import riav_ros.sync  # noqa: F401 - the synchroniser and its decoders, imported before the baseline
+
         msg = build()
         probe.feeding()
         return Result(size_text(len(msg.data)), synchroniser_outcome(msg, max_image_pixels))
@@ -545,7 +547,7 @@ def case_cut_mcap_repair(tmp: Path, probe: Probe) -> Result:
     from riav_ros.bag.repair import main as repair_main
 
     full = tmp / "full.mcap"
-    with BagWriter(full, chunk_size=4096) as writer:
+    with BagWriter(full, chunk_size=4096, flush_period_s=1e9) as writer:  # chunks by size only: the same file each run
         for i in range(200):
             image = Image(height=16, width=32, encoding="rgb8", step=96)
             image.data = bytes((i * 7 + k) % 256 for k in range(16 * 32 * 3))
