@@ -22,6 +22,7 @@ estimated; without one, depth is taken as registered to colour, which is what th
 from __future__ import annotations
 
 import hashlib
+import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +35,8 @@ from riav_core.text import clip_repr
 
 __all__ = ["INTRINSICS_NAME", "RgbdFolderError", "FrameRange", "RepeatConfig", "CameraRegistration", "RgbdFolder", "is_rgbd_folder",
            "parse_frame_range", "read_rgbd_folder", "read_intrinsics", "read_pose", "check_rigid",
-           "register_depth", "load_depth_mm"]
+           "register_depth", "load_depth_mm", "registration_to_dict", "registration_from_dict",
+           "read_registration", "color_poses"]
 
 INTRINSICS_NAME = "camera-intrinsics.txt"
 COLOR_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -212,6 +214,57 @@ def register_depth(depth: np.ndarray, registration: CameraRegistration) -> np.nd
     return out
 
 
+REGISTRATION_KEYS = ("color_K", "depth_K", "color_from_depth", "color_size")
+
+
+def registration_to_dict(registration: CameraRegistration) -> dict:
+    """The JSON-ready form of a registration (matrices as nested lists, color_size [width, height] or None)."""
+    return {"color_K": registration.color_K.tolist(), "depth_K": registration.depth_K.tolist(),
+            "color_from_depth": registration.color_from_depth.tolist(),
+            "color_size": None if registration.color_size is None else list(registration.color_size)}
+
+
+def registration_from_dict(record: dict) -> CameraRegistration:
+    """A registration from ``registration_to_dict``'s form; other keys (a fit's report) are ignored."""
+    if not isinstance(record, dict):
+        raise ValueError(f"a registration must be a JSON object, got {type(record).__name__}")
+    missing = [key for key in REGISTRATION_KEYS[:3] if key not in record]
+    if missing:
+        raise ValueError(f"the registration lacks {', '.join(missing)}")
+    try:
+        matrices = {key: np.asarray(record[key], dtype=np.float64) for key in REGISTRATION_KEYS[:3]}
+    except (TypeError, ValueError):
+        raise ValueError("the registration's color_K, depth_K and color_from_depth must be numeric matrices") from None
+    for key, value in matrices.items():
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"the registration's {key} contains NaN or inf")
+    size = record.get("color_size")
+    if size is not None:
+        if (not isinstance(size, (list, tuple)) or len(size) != 2
+                or not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in size)):
+            raise ValueError(f"the registration's color_size must be [width, height], got {clip_repr(size)}")
+        size = (int(size[0]), int(size[1]))
+    return CameraRegistration(color_size=size, **matrices)
+
+
+def read_registration(path: str | Path) -> CameraRegistration:
+    """A registration JSON file (as written by ``riav-fit-registration``); an unusable one names the file."""
+    path = Path(path)
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise RgbdFolderError(f"{path}: cannot read the registration: {clip_repr(str(err))}") from None
+    try:
+        return registration_from_dict(record)
+    except ValueError as err:
+        raise RgbdFolderError(f"{path}: {err}") from None  # messages of bounded size (input clipped)
+
+
+def color_poses(depth_cam_to_world: np.ndarray, registration: CameraRegistration) -> np.ndarray:
+    """Colour camera-to-world [N,4,4] of depth camera-to-world poses: pose_depth @ inv(color_from_depth)."""
+    return depth_cam_to_world @ np.linalg.inv(registration.color_from_depth)
+
+
 # --------------------------------------------------------------------------------------------------------
 # The folder
 # --------------------------------------------------------------------------------------------------------
@@ -226,7 +279,7 @@ class RgbdFolder:
     frame_numbers: tuple[int, ...]
     color_paths: tuple[Path, ...]
     depth_paths: tuple[Path, ...] | None  # None when the folder has no depth files
-    cam_to_world: np.ndarray = field(repr=False)  # [N,4,4] metres
+    cam_to_world: np.ndarray = field(repr=False)  # [N,4,4] metres; the colour camera's when registered
     K: np.ndarray = field(repr=False)  # [3,3] of the colour images as stored
     skipped_repeats: tuple[int, ...] = ()  # frame numbers dropped as repeats
     registration: CameraRegistration | None = None  # applied to depth by load_depth
@@ -305,7 +358,10 @@ def read_rgbd_folder(root: str | Path, frames: FrameRange | None = None,
     """Index a ``frame-NNNNNN`` folder: frames in ``frames``, repeats skipped (``repeats=None`` keeps all).
 
     K is ``registration.color_K`` when a registration is given, else ``color_intrinsics``, else the folder's
-    camera-intrinsics.txt. Raises RgbdFolderError naming the first missing or unusable file.
+    camera-intrinsics.txt. With a registration the pose files are taken as depth-camera poses (KinectFusion
+    tracks the depth camera) and ``cam_to_world`` holds the colour camera's, ``pose @ inv(color_from_depth)``,
+    so K, poses and (registered) depth all describe the colour images. Raises RgbdFolderError naming the first
+    missing or unusable file.
     """
     root = Path(root)
     if not root.is_dir():
@@ -329,6 +385,7 @@ def read_rgbd_folder(root: str | Path, frames: FrameRange | None = None,
     poses = np.stack([read_pose(p) for _, p in numbered])
     if registration is not None:
         K = registration.color_K
+        poses = color_poses(poses, registration)  # the pose files track the depth camera
     elif color_intrinsics is not None:
         K = np.asarray(color_intrinsics, dtype=np.float64).reshape(3, 3)
     else:
