@@ -62,6 +62,7 @@ setup(
             "riav-bag-repair = riav_ros.bag.repair:main",
             "riav-make-demo-bag = riav_ros.demo:make_demo_bag_main",
             "riav-make-bag = riav_ros.make_bag:main",
+            "riav-fit-registration = riav_core.data.registration_fit:main",
             "riav-demo = riav_ros.demo:main",
             "riav-train = riav_core.train.cli:main",
             "riav-eval = riav_ros.eval_cli:main",

@@ -46,6 +46,8 @@ def evaluate_bag(args: argparse.Namespace) -> dict[str, dict[str, Any]] | None:
         raise SystemExit("riav-eval: --bag needs --gt-topic (the ground-truth depth topic)")
     if args.frame_range is not None:
         raise SystemExit("riav-eval: --frame-range applies to --data only (riav-replay --max-frames limits a bag)")
+    if args.registration is not None:
+        raise SystemExit("riav-eval: --registration applies to --data only (a bag carries its own camera_info)")
     try:
         replay_module = importlib.import_module("riav_ros.replay")  # only now: it needs the ROS wheels
     except ImportError as exc:

@@ -143,3 +143,33 @@ def test_command_writes_the_registration_and_refuses_to_overwrite(tmp_path):
     with pytest.raises(SystemExit, match="is not a folder"):
         main([str(tmp_path / "nowhere"), "-o", str(tmp_path / "other.json")])
     assert not (tmp_path / "other.json").exists()
+
+
+def test_scene_benchmark_scores_registered_depth_from_colour_camera_poses(tmp_path):
+    from riav_core.evaluation.datasets_eval import DatasetEvalConfig, SceneBenchmark
+    from rgbd_folders import HEIGHT as H, K, WIDTH as W, depth_mm, pose
+
+    root = write_folder(tmp_path / "seq", count=30, step_m=0.06)
+    M = np.eye(4)
+    M[0, 3] = -0.025  # the colour camera 25 mm along +x of the depth camera
+    colour_K = K.copy()
+    colour_K[0, 0] = colour_K[1, 1] = 36.0
+    registration = CameraRegistration(color_K=colour_K, depth_K=K, color_from_depth=M)
+    scenes = SceneBenchmark(root, DatasetEvalConfig(height=H, width=W), registration=registration)
+    assert len(scenes) >= 1
+    for sample in scenes:
+        expected_pose = pose(sample.reference * 0.06, 0.3 * sample.reference)
+        expected_pose[:3, 3] += expected_pose[:3, :3] @ np.array([0.025, 0.0, 0.0])
+        np.testing.assert_allclose(sample.cam_to_world[0, 0].numpy(), expected_pose, atol=1e-6)
+        np.testing.assert_allclose(sample.intrinsics[0, 0].numpy(), colour_K, atol=1e-5)
+        from riav_core.data.rgbd_folder import register_depth
+
+        expected_depth = register_depth(depth_mm(sample.reference) / np.float32(1000.0), registration)
+        np.testing.assert_array_equal(sample.depth[0, 0].numpy(), expected_depth)
+
+
+def test_riav_eval_refuses_a_registration_without_data(tmp_path):
+    from riav_core.evaluation import cli
+
+    with pytest.raises(SystemExit, match="--registration applies to --data only"):
+        cli.main(["--registration", str(tmp_path / "r.json"), "--methods", "plane_sweep", "--quiet"])

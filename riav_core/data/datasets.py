@@ -263,17 +263,19 @@ def _slice_scene(scene: SceneRecording, frames: rgbd_folder.FrameRange) -> Scene
                    cam_to_world=scene.cam_to_world[keep], frame_numbers=tuple(keep))
 
 
-def read_scenes(folder: str | Path, frames: rgbd_folder.FrameRange | None = None) -> list[SceneRecording]:
+def read_scenes(folder: str | Path, frames: rgbd_folder.FrameRange | None = None,
+                registration: rgbd_folder.CameraRegistration | None = None) -> list[SceneRecording]:
     """Every scene at or under ``folder``: DVMVS-layout scenes (poses.txt) and frame-NNNNNN folders, sorted.
 
     ``frames`` keeps the frames with those numbers (file numbers of frame-NNNNNN folders, positions in a DVMVS
-    scene); repeated frames of frame-NNNNNN folders are skipped (rgbd_folder.RepeatConfig).
+    scene); repeated frames of frame-NNNNNN folders are skipped (rgbd_folder.RepeatConfig). ``registration``
+    applies to the frame-NNNNNN folders: registered depth, colour K and colour-camera poses.
     """
     folder = Path(folder)
 
     def read(root: Path) -> SceneRecording:
         if rgbd_folder.is_rgbd_folder(root):
-            return recording_from_rgbd(rgbd_folder.read_rgbd_folder(root, frames))
+            return recording_from_rgbd(rgbd_folder.read_rgbd_folder(root, frames, registration=registration))
         scene = read_scene(root)
         return scene if frames is None else _slice_scene(scene, frames)
 

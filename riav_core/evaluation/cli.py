@@ -21,7 +21,7 @@ from typing import Any, Callable
 import torch
 
 from riav_core.checkpoint import DEFAULT_WEIGHTS, load_model
-from riav_core.data.rgbd_folder import FrameRange, parse_frame_range
+from riav_core.data.rgbd_folder import FrameRange, parse_frame_range, read_registration
 from riav_core.evaluation.benchmark import (
     DEFAULT_CACHE_DIR, BenchmarkConfig, EvalSet, build_benchmark, evaluate_method, metrics_by_baseline,
     model_method, plane_sweep_method, relative_improvement, renderer_fingerprint, selection_fingerprint,
@@ -98,6 +98,9 @@ def build_parser(add_sources: SourceHook | None = None) -> argparse.ArgumentPars
     p.add_argument("--frame-range", type=_frame_range, metavar="START:END",
                    help="--data: score only frames START..END-1 (frame numbers; either end may be left out, "
                         "e.g. 800: for the held-out tail of a sequence trained on 0:800)")
+    p.add_argument("--registration", type=Path, metavar="JSON",
+                   help="--data: depth-to-colour registration (riav-fit-registration's JSON): depth registered "
+                        "into the colour camera, colour K and colour-camera poses")
     p.add_argument("--pose-noise", type=parse_pose_noise, default=(0.0, 0.0), metavar="DEG,METRES",
                    help="noise on the given synthetic poses (default 0,0)")
     p.add_argument("--planes", type=int, help="plane-sweep planes (default: the model's coarse bins, else 64)")
@@ -125,17 +128,21 @@ def _eval_set(args: argparse.Namespace) -> tuple[EvalSet, dict[str, Any]]:
         config = DatasetEvalConfig(height=height, width=width, max_predictions=args.max_predictions,
                                    frames=args.frame_range)
         try:
-            scenes = SceneBenchmark(args.data, config)
+            registration = None if args.registration is None else read_registration(args.registration)
+            scenes = SceneBenchmark(args.data, config, registration=registration)
         except (OSError, ValueError) as err:  # missing folder or file, unreadable or non-rigid pose, empty range
             raise SystemExit(f"riav-eval: --data {args.data}: {err}") from None
         log_progress(args, f"riav-eval: {len(scenes)} predictions from {args.data}"
                            + "".join(f"; {name}: {n} repeated frames skipped"
                                      for name, n in scenes.skipped_repeats.items() if n))
         setup = {"data": str(args.data), **dataclasses.asdict(config), "frames": None if config.frames is None
-                 else str(config.frames), "skipped_repeats": scenes.skipped_repeats}
+                 else str(config.frames), "skipped_repeats": scenes.skipped_repeats,
+                 "registration": None if args.registration is None else str(args.registration)}
         return scenes, setup
     if args.frame_range is not None:
         raise SystemExit("riav-eval: --frame-range applies to --data only")
+    if args.registration is not None:
+        raise SystemExit("riav-eval: --registration applies to --data only")
     config = BenchmarkConfig(num_sequences=args.sequences, num_frames=args.frames, height=height, width=width,
                              pose_rotation_deg=args.pose_noise[0], pose_translation_m=args.pose_noise[1],
                              iters=args.iters, max_predictions=args.max_predictions)

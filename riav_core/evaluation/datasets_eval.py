@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Iterator
 
 from riav_core.data import datasets
-from riav_core.data.rgbd_folder import FrameRange
+from riav_core.data.rgbd_folder import CameraRegistration, FrameRange
 from riav_core.evaluation.benchmark import EvalSample, cap_round_robin, select_predictions
 from riav_core.evaluation.metrics import MetricsConfig
 
@@ -35,12 +35,13 @@ class DatasetEvalConfig:
 class SceneBenchmark:
     """Keyframe predictions of DVMVS-layout scenes, loaded lazily one sample at a time."""
 
-    def __init__(self, folder: str | Path, config: DatasetEvalConfig = DatasetEvalConfig()) -> None:
+    def __init__(self, folder: str | Path, config: DatasetEvalConfig = DatasetEvalConfig(),
+                 registration: CameraRegistration | None = None) -> None:
         self.config = config
         self.metrics_config = MetricsConfig(min_depth=config.depth_range[0], max_depth=config.depth_range[1])
         sample_config = datasets.SampleConfig(height=config.height, width=config.width, selection="keyframes",
                                               depth_units_per_metre=config.depth_units_per_metre)
-        self.dataset = datasets.SceneDataset(datasets.read_scenes(folder, config.frames), sample_config, samples=[])
+        self.dataset = datasets.SceneDataset(datasets.read_scenes(folder, config.frames, registration), sample_config, samples=[])
         scenes = self.dataset.scenes
         without_depth = [s.name for s in scenes if s.depth_paths is None]
         if without_depth:
