@@ -43,6 +43,7 @@ from riav_ros.backend import (DepthBackend, check_device, make_backend, predicti
 from riav_ros.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
                                   numpy_to_image, transform_from_xyz_quat)
 from riav_ros.image_codec import depth_to_compressed_depth
+from riav_ros.inference_worker import InferenceWorker, JobSlot
 from riav_ros.params import ON_REQUEST_OUTPUTS, OUTPUT_KEYS, NodeParams, ParamError
 from riav_ros.frame_checks import PoseFrameCheck
 from riav_ros.sync import FrameSynchronizer, SyncedFrame
@@ -319,7 +320,10 @@ class DepthPipeline:
         self._clock = clock
         self._log = _Throttled(logger or logging.getLogger("riav_ros.pipeline"), clock=clock)
         self.stats = PipelineStats(clock)
-        self.model: DepthBackend = make_backend(params, model if model is not None else load_model_for(params))
+        # A backend another pipeline already made (several cameras, one model) is used as it is.
+        shared = model is not None and hasattr(model, "background_exports")
+        self.model: DepthBackend = model if shared else make_backend(
+            params, model if model is not None else load_model_for(params))
         self._check_min_confidence(params)
         self._active = _Active(params, params.depth_range(self.trained_depth_range))
         self.device = torch.device(params.device)
@@ -339,10 +343,9 @@ class DepthPipeline:
         self.keyframes = self._make_keyframe_buffer(params)
         self.auto_range = AutoDepthRange()  # depth_range_mode auto: the planes follow the previous prediction
         self.last_planes = self.depth_range  # the plane range (metres) of the latest prediction
-        self._slot: _Job | None = None
-        self._slot_cond = threading.Condition()
-        self._worker: threading.Thread | None = None
-        self._stopping = False
+        self._inference = InferenceWorker()  # this pipeline's own; use_worker shares one between cameras
+        self._job_slot: JobSlot = self._inference.slot("", self._run, self._count_worker_error)
+        self._serving = False  # between start_worker and stop_worker
         self.run_inline = False  # replay: run each job in the submitting call (no worker, no slot, no drops)
         #: Fine-tuning: each keyframe job (reference, measurement keyframes) goes here instead of to the model.
         self.job_sink: Callable[[Keyframe, list[Keyframe]], None] | None = None
@@ -512,6 +515,30 @@ class DepthPipeline:
 
     # -- the job slot ------------------------------------------------------------------------------
 
+    def use_worker(self, worker: InferenceWorker, camera: str) -> None:
+        """Have ``worker`` serve this pipeline (before ``start_worker``): several cameras on one model take
+        turns on one inference thread, each with its own latest-wins slot."""
+        self._inference = worker
+        self._job_slot = worker.slot(camera, self._run, self._count_worker_error)
+
+    @property
+    def _worker(self) -> InferenceWorker | None:
+        """The inference worker while its thread runs; None in replay or once stopped."""
+        return self._inference if self._inference.running else None
+
+    @property
+    def _stopping(self) -> bool:
+        """The worker is stopping: a prediction that ends now is not published (the publishers may be gone)."""
+        return self._inference.stopping
+
+    @property
+    def _slot(self) -> _Job | None:
+        """The job waiting for the worker, if any."""
+        return self._job_slot.job
+
+    def _count_worker_error(self) -> None:
+        self.stats.drop("model_error")
+
     def _submit(self, job: _Job) -> None:
         if self.job_sink is not None:
             self.job_sink(job.reference, job.measurements)
@@ -519,16 +546,11 @@ class DepthPipeline:
         if self.run_inline and self._worker is None:
             self._run(job)
             return
-        with self._slot_cond:
-            if self._slot is not None:
-                self.stats.drop("inference_busy")
-            self._slot = job
-            self._slot_cond.notify()
+        if self._job_slot.put(job):
+            self.stats.drop("inference_busy")
 
     def _take(self) -> _Job | None:
-        with self._slot_cond:
-            job, self._slot = self._slot, None
-            return job
+        return self._job_slot.take()
 
     def process_pending(self) -> int:
         """Run the queued prediction, if any, in the calling thread; returns how many ran (0 or 1)."""
@@ -540,12 +562,9 @@ class DepthPipeline:
 
     def start_worker(self) -> None:
         """Run predictions on a background thread from now on (live node)."""
-        if self._worker is not None:
-            return
-        self._stopping = False
         use_background_exports(self.model, True)  # the worker never waits for an export it can run around
-        self._worker = threading.Thread(target=self._worker_loop, name="riav-inference", daemon=True)
-        self._worker.start()
+        self._inference.start()  # a no-op when another camera's pipeline started the shared worker
+        self._serving = True
 
     def stop_worker(self, timeout: float = 10.0) -> bool:
         """Stop the worker after its current prediction; the queued job, if any, is discarded.
@@ -553,30 +572,12 @@ class DepthPipeline:
         Returns False when a prediction was still running after ``timeout`` seconds (the thread is a
         daemon; its result is discarded when it ends).
         """
-        if self._worker is None:
+        if not self._serving:
             return True
-        with self._slot_cond:
-            self._stopping = True
-            self._slot_cond.notify_all()
-        self._worker.join(timeout)
-        stopped = not self._worker.is_alive()
-        self._worker = None
+        self._serving = False
+        stopped = self._inference.stop(timeout)  # True at once when another camera's pipeline stopped it
         use_background_exports(self.model, False)
         return stopped
-
-    def _worker_loop(self) -> None:
-        while True:
-            with self._slot_cond:
-                while self._slot is None and not self._stopping:
-                    self._slot_cond.wait()
-                if self._stopping:
-                    return
-                job, self._slot = self._slot, None
-            try:
-                self._run(job)
-            except Exception:  # _run handles model and publisher failures; nothing else may end the thread
-                self.stats.drop("model_error")
-                traceback.print_exc()  # not through the logger: it may be what failed
 
     # -- prediction and outputs (worker thread, or the caller of process_pending) ------------------------
 
