@@ -5,12 +5,15 @@ node reports an input problem such as pose publishers of the wrong type),
 ``<node>: inference`` (keyframes, predictions, latency, drops by reason, model and device; WARN when
 something was dropped since the previous report) and ``<node>: outputs`` (depth rate and the age of the
 last depth; WARN when depth is wanted and images arrive but no depth went out for the stale timeout).
+The node adds ``<node>: adaptation`` (online adaptation's learner: steps, buffer, validation scores at the
+start and now, swaps, last swap age, errors; WARN when a learner or save error happened since the previous
+report).
 Values are strings, as DiagnosticStatus requires; keys are stable so tests and dashboards can read them.
 """
 from __future__ import annotations
 
 import math
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -38,18 +41,59 @@ class DiagnosticsBuilder:
         self.node_name = node_name
         self.hardware_id = hardware_id
         self._previous_drops: dict[str, int] = {}
+        self._previous_adapt_errors = 0
 
     def build(self, stats: StatsSnapshot, *, stamp: Time, model_info: Mapping[str, str],
               stale_timeout: float, uptime_s: float, input_warnings: Sequence[str] = (),
-              depth_wanted: bool = True) -> DiagnosticArray:
+              depth_wanted: bool = True, adaptation: Mapping[str, Any] | None = None) -> DiagnosticArray:
         """``input_warnings``: problems the node found with its inputs beyond what the counters show;
-        ``depth_wanted``: a depth output is subscribed and enabled (otherwise no depth is expected)."""
+        ``depth_wanted``: a depth output is subscribed and enabled (otherwise no depth is expected);
+        ``adaptation``: OnlineLearner.snapshot() ({}: adaptation never turned on; None: no adaptation status)."""
         array = DiagnosticArray()
         array.header.stamp = stamp
         array.status = [self._inputs(stats, stale_timeout, uptime_s, input_warnings),
                         self._inference(stats, model_info),
                         self._outputs(stats, stale_timeout, uptime_s, depth_wanted)]
+        if adaptation is not None:
+            array.status.append(self._adaptation(adaptation))
         return array
+
+    def _adaptation(self, snapshot: Mapping[str, Any]) -> DiagnosticStatus:
+        name = f"{self.node_name}: adaptation"
+        if not snapshot:
+            return DiagnosticStatus(level=DiagnosticStatus.OK, name=name, message="off (adapt false)",
+                                    hardware_id=self.hardware_id, values=[KeyValue(key="state", value="off")])
+        errors = int(snapshot["errors"]) + int(snapshot["save_errors"])
+        new_errors, self._previous_adapt_errors = errors - self._previous_adapt_errors, errors
+        age = snapshot["last_swap_age_s"]
+        state = "paused" if snapshot["paused"] else "learning"
+        values = [KeyValue(key="state", value=state),
+                  KeyValue(key="steps", value=str(snapshot["steps"])),
+                  KeyValue(key="buffer", value=str(snapshot["buffer"])),
+                  KeyValue(key="held out", value=str(snapshot["holdout"])),
+                  KeyValue(key="buffer bytes", value=str(snapshot["bytes"])),
+                  KeyValue(key="keyframes added", value=str(snapshot["added"])),
+                  KeyValue(key="evicted", value=str(snapshot["evicted"])),
+                  KeyValue(key="rejected", value=str(snapshot["rejected"])),
+                  KeyValue(key="validations", value=str(snapshot["validations"])),
+                  KeyValue(key="validation start", value=_fmt(float(snapshot["validation_start"]))),
+                  KeyValue(key="validation now", value=_fmt(float(snapshot["validation_now"]))),
+                  KeyValue(key="swaps", value=str(snapshot["swaps"])),
+                  KeyValue(key="weights version", value=str(snapshot["version"])),
+                  KeyValue(key="last swap age (s)", value="never" if age is None else _fmt(float(age))),
+                  KeyValue(key="errors", value=str(snapshot["errors"])),
+                  KeyValue(key="save errors", value=str(snapshot["save_errors"])),
+                  KeyValue(key="last error", value=str(snapshot["last_error"])),
+                  KeyValue(key="yielded", value=str(snapshot["yielded"])),
+                  KeyValue(key="resets", value=str(snapshot["resets"])),
+                  KeyValue(key="resumed from", value=str(snapshot["resumed_from"]))]
+        if new_errors > 0:
+            level = DiagnosticStatus.WARN
+            message = f"{new_errors} learner error(s) since the last report: {snapshot['last_error'] or 'save failed'}"
+        else:
+            level = DiagnosticStatus.OK
+            message = f"{state}: {snapshot['steps']} steps, {snapshot['swaps']} swaps"
+        return DiagnosticStatus(level=level, name=name, message=message, hardware_id=self.hardware_id, values=values)
 
     def _outputs(self, stats: StatsSnapshot, stale_timeout: float, uptime_s: float,
                  depth_wanted: bool) -> DiagnosticStatus:

@@ -14,7 +14,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
-from riav_core.precision import unsupported_reason
+from riav_core.precision import ALL_PRECISIONS, backend_precision_reason
 from riav_core.text import clip_repr
 
 __all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS", "OUTPUT_TOPICS", "ON_REQUEST_OUTPUTS"]
@@ -49,6 +49,7 @@ class ParamSpec:
     max: float | None = None
     step: float | None = None  # integer parameters only
     choices: tuple[str, ...] | None = None
+    element: type | None = None  # array parameters: the type of their items (float or str)
 
     @property
     def constraints(self) -> str:
@@ -64,10 +65,12 @@ class ParamSpec:
 
 
 def _p(default: Any, description: str, *, runtime: bool = False, min: float | None = None,
-       max: float | None = None, step: float | None = None, choices: tuple[str, ...] | None = None) -> Any:
+       max: float | None = None, step: float | None = None, choices: tuple[str, ...] | None = None,
+       element: type = float) -> Any:
     meta = {"description": description, "runtime": runtime, "min": min, "max": max, "step": step,
             "choices": choices}
     if isinstance(default, list):
+        meta["element"] = element
         return field(default_factory=lambda: tuple(default), metadata=meta)
     return field(default=default, metadata=meta)
 
@@ -77,6 +80,8 @@ ROS_OWNED_PARAMETERS = frozenset({"use_sim_time", "start_type_description_servic
 ROS_OWNED_PREFIXES = ("qos_overrides.",)
 
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
+_CAMERA_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*$")  # a relative ROS name
+MAX_CAMERAS = 16
 _PROVIDER = re.compile(r"^[A-Za-z]\w*ExecutionProvider$")
 
 
@@ -95,6 +100,11 @@ class NodeParams:
     onnx_providers: str = _p("TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider",
                              "onnxruntime execution providers in order of preference, comma-separated (those the "
                              "installed build lacks are skipped; GPU ones are used only with a cuda device)")
+    precision: str = _p("fp32", "Numeric precision of inference: fp32, or bf16/fp16 autocast where the device runs "
+                        "them natively (refused on a CPU without AVX512-BF16/AMX instead of running emulated; "
+                        "torch backend only), or int8 (backend onnxruntime, device cpu: the statically quantised "
+                        "graph, calibrated on synthetic keyframes when first used)", runtime=True,
+                        choices=ALL_PRECISIONS)
     inference_width: int = _p(320, "Model input width in pixels (images are resized to it; multiple of 32)",
                               min=32, max=2048, step=32)
     inference_height: int = _p(256, "Model input height in pixels (multiple of 32)", min=32, max=2048, step=32)
@@ -102,9 +112,6 @@ class NodeParams:
                         runtime=True, min=1, max=64, step=1)
     min_depth: float = _p(0.0, "Nearest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=100.0)
-    precision: str = _p("fp32", "Numeric precision of inference: fp32, or bf16/fp16 autocast where the device runs "
-                        "them natively (refused on a CPU without AVX512-BF16/AMX instead of running emulated; "
-                        "torch backend only)", runtime=True, choices=("fp32", "bf16", "fp16"))
     max_depth: float = _p(0.0, "Farthest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=1000.0)
     depth_range_mode: str = _p("fixed", "fixed: planes over min_depth-max_depth; auto: planes follow the previous "
@@ -141,6 +148,9 @@ class NodeParams:
     tf_buffer_duration: float = _p(10.0, "pose_source tf: seconds of transforms kept behind each frame's newest "
                                    "(tf2's cache time)", min=0.1, max=3600.0)
     # -- input streams -----------------------------------------------------------------------------
+    cameras: tuple = _p([], "Camera names relative to the node's namespace, one stream each on one model (camera "
+                        "'front' reads front/image, front/camera_info, front/pose and publishes under front/); "
+                        "empty = one unnamed stream at the namespace root", element=str)
     image_transport: str = _p("raw", "Image input: raw (sensor_msgs/Image on 'image') or compressed "
                               "(sensor_msgs/CompressedImage on '<image>/compressed', JPEG or PNG)",
                               choices=("raw", "compressed"))
@@ -176,6 +186,30 @@ class NodeParams:
     diagnostics_period: float = _p(1.0, "Seconds between /diagnostics messages", min=0.05, max=60.0)
     stale_input_timeout: float = _p(2.0, "Seconds without data on an input before diagnostics warn",
                                     runtime=True, min=0.1, max=3600.0)
+    # -- online adaptation (riav_core.adapt; NodeParams.adapt_config maps adapt_<field> onto AdaptConfig) --
+    adapt: bool = _p(False, "Online self-supervised adaptation: train a copy of the weights on recent keyframes "
+                     "and predict with it when it validates no worse on held-out keyframes; false pauses learning "
+                     "and keeps the adopted weights (torch backend only)", runtime=True)
+    adapt_threads: int = _p(0, "CPU threads of the learner thread; 0 = the process's count (inference keeps its "
+                            "own)", min=0, max=256, step=1)
+    adapt_validate_every: int = _p(25, "Learner steps between validations on the held-out keyframes (a swap "
+                                   "happens only at a validation)", min=1, max=1000000, step=1)
+    adapt_holdout_every: int = _p(5, "Every N-th keyframe prediction is held out for validation, never trained on",
+                                  min=2, max=1000, step=1)
+    adapt_holdout_count: int = _p(8, "Held-out keyframe predictions kept (oldest out)", min=1, max=10000, step=1)
+    adapt_buffer_count: int = _p(48, "Training keyframe predictions kept (oldest out)", min=1, max=100000, step=1)
+    adapt_buffer_bytes: int = _p(128 * 2**20, "Bytes of image data the adaptation buffer keeps, training and "
+                                 "held-out together (oldest out)", min=1, max=2**40, step=1)
+    adapt_iters: int = _p(4, "GRU iterations of a learner step and of a validation", min=1, max=64, step=1)
+    adapt_lr: float = _p(1e-4, "Learning rate of the learner (AdamW)", min=1e-9, max=1.0)
+    adapt_steps_per_keyframe: int = _p(1, "riav-replay --adapt: learner steps after each keyframe prediction "
+                                       "(synchronous, deterministic); the node's learner runs whenever inference "
+                                       "is idle instead", min=1, max=1000, step=1)
+    adapt_seed: int = _p(0, "Seed of the learner's sample order and augmentation", min=0, max=2**31 - 1, step=1)
+    adapt_checkpoint: str = _p("", "Where the adopted weights are saved (atomically, after every swap and at "
+                               "shutdown); empty = nowhere. Never replaces a file adaptation did not write")
+    adapt_resume: bool = _p(True, "When adaptation starts, continue from adapt_checkpoint if it holds weights "
+                            "adaptation saved")
 
     # -- metadata ----------------------------------------------------------------------------------
 
@@ -237,6 +271,18 @@ class NodeParams:
                                 f" (0 takes the checkpoint's {trained[0]}-{trained[1]} m)"))
         return lo, hi
 
+    def adapt_config(self) -> Any:
+        """The riav_core.adapt.AdaptConfig these parameters describe: ``adapt`` is ``enabled``, and every
+        ``adapt_<field>`` parameter is the AdaptConfig field of that name (the rest keep AdaptConfig's defaults)."""
+        from riav_core.adapt import AdaptConfig  # torch: imported only where adaptation is used
+
+        values = {f.name: getattr(self, f"adapt_{f.name}") for f in dataclasses.fields(AdaptConfig)
+                  if f.name != "enabled" and hasattr(self, f"adapt_{f.name}")}
+        try:
+            return AdaptConfig(enabled=self.adapt, **values)
+        except ValueError as err:
+            raise ParamError(str(err)) from None
+
     @property
     def provider_list(self) -> tuple[str, ...]:
         """onnx_providers split into names."""
@@ -277,6 +323,12 @@ class NodeParams:
                              f"onnxruntime provider names such as CUDAExecutionProvider")
         if self.backend == "onnxruntime" and self.device == "mps":
             raise ParamError("backend onnxruntime runs on cpu or cuda, not mps")
+        reason = backend_precision_reason(self.precision, self.backend, self.device.split(":")[0])
+        if reason is not None:
+            raise ParamError(reason)
+        if self.adapt and self.backend != "torch":
+            raise ParamError(f"adapt needs backend torch (the learner trains the torch model), not "
+                             f"{clip_repr(self.backend)}")
         if self.min_depth > 0 and self.max_depth > 0:
             self.depth_range((self.min_depth, self.max_depth))
         if self.points_min_depth >= self.points_max_depth:
@@ -286,6 +338,7 @@ class NodeParams:
             raise ParamError("world_frame must name a frame when pose_source is tf")
         if self.pose_source == "tf" and self.camera_frame.lstrip("/") == self.world_frame.lstrip("/"):
             raise ParamError(f"camera_frame and world_frame are both {clip_repr(self.world_frame)}")
+        self._validate_cameras()
         values = self.camera_from_pose_frame
         if len(values) != 7 or not all(math.isfinite(v) for v in values):
             raise ParamError("camera_from_pose_frame must be 7 finite numbers [x y z qx qy qz qw]")
@@ -294,11 +347,17 @@ class NodeParams:
             raise ParamError(f"camera_from_pose_frame quaternion has norm {norm:.4f}; it must be a unit quaternion")
 
 
-        if self.backend == "onnxruntime" and self.precision != "fp32":
-            raise ParamError(f"precision {self.precision} needs backend torch: the onnxruntime graphs are fp32")
-        reason = unsupported_reason(self.precision, self.device.split(":")[0])
-        if reason is not None:
-            raise ParamError(reason)
+    def _validate_cameras(self) -> None:
+        if len(self.cameras) > MAX_CAMERAS:
+            raise ParamError(f"cameras names {len(self.cameras)} cameras; at most {MAX_CAMERAS} are served")
+        for name in self.cameras:
+            if not _CAMERA_NAME.match(name):
+                raise ParamError(f"cameras: {clip_repr(name)} is not a relative ROS name (letters, digits, _ "
+                                 f"and /, starting with a letter)")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ParamError("cameras names a camera twice")
+
+
 def _coerce(spec: ParamSpec, value: Any) -> Any:
     """Value converted to the type of the spec's default, or ParamError naming both types."""
     default = spec.default
@@ -311,6 +370,9 @@ def _coerce(spec: ParamSpec, value: Any) -> Any:
         value = float(value) if ok else value
     elif isinstance(default, str):
         ok = isinstance(value, str)
+    elif spec.element is str:
+        ok = isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)
+        value = tuple(value) if ok else value
     else:  # float array
         try:
             value = tuple(float(v) for v in value)

@@ -16,6 +16,13 @@ that completed it, so even an input completing several frames at once (a late po
 outputs in ``wanted_outputs`` (the node sets it from subscriber counts; by default every output but the
 ON_REQUEST_OUTPUTS) and enabled by the ``publish_*`` parameters are computed; when none is wanted the model
 does not run at all.
+
+Online adaptation (``adapt``, riav_core.adapt): the pipeline owns an OnlineLearner, created when adaptation
+is first turned on (a pipeline that never adapts pays nothing). Before every prediction the model takes the
+newest adopted weights (``slot.apply_if_newer``: never mid-prediction); after a keyframe prediction its views
+go to the learner's buffer. With a worker the learner trains on its own thread and, on a CPU, only while no
+job waits in the slot; without one (replay) ``adapt_steps_per_keyframe`` synchronous steps follow each
+prediction, so a replay with adaptation is as deterministic as one without.
 """
 from __future__ import annotations
 
@@ -34,6 +41,8 @@ import torch
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
+from riav_core.adapt import OnlineLearner
+from riav_core.adapt.learner import Scorer
 from riav_core.depth_range import AutoDepthRange
 from riav_core.geometry import resize_intrinsics
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
@@ -311,7 +320,8 @@ class DepthPipeline:
     """Sync -> keyframes -> model -> output messages; see the module docstring for the threading model."""
 
     def __init__(self, params: NodeParams, sink: Sink, model: Any | None = None, *, logger: Any | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, adapt_scorer: Scorer | None = None) -> None:
+        """``adapt_scorer``: the learner's validation score (default: the photometric one; tests inject one)."""
         params.validate()
         check_device(params.device)
         if params.torch_threads:
@@ -349,6 +359,10 @@ class DepthPipeline:
         self.run_inline = False  # replay: run each job in the submitting call (no worker, no slot, no drops)
         #: Fine-tuning: each keyframe job (reference, measurement keyframes) goes here instead of to the model.
         self.job_sink: Callable[[Keyframe, list[Keyframe]], None] | None = None
+        self._adapt_scorer = adapt_scorer
+        self._adapt_log = logger or logging.getLogger("riav_ros.pipeline")
+        self._learner: OnlineLearner | None = None
+        self._sync_learner(params)
 
     # -- configuration -----------------------------------------------------------------------------
 
@@ -412,6 +426,7 @@ class DepthPipeline:
         keyframe_fields = ("keyframe_pose_distance", "optimal_t_score", "optimal_R_score", "tracking_lost_timeout")
         if any(getattr(old, name) != getattr(params, name) for name in keyframe_fields):
             self._rebuild_keyframe_buffer(params)
+        self._sync_learner(params)
 
     def _rebuild_keyframe_buffer(self, params: NodeParams) -> None:
         """New thresholds: re-offer the stored keyframes, oldest first, so history survives the change."""
@@ -419,6 +434,59 @@ class DepthPipeline:
         self.keyframes = self._make_keyframe_buffer(params)
         for keyframe in kept:
             self.keyframes.try_new_keyframe(keyframe.cam_to_world, keyframe, keyframe.stamp)
+
+    # -- online adaptation -------------------------------------------------------------------------
+
+    @property
+    def learner(self) -> OnlineLearner | None:
+        """The online learner (None until ``adapt`` is first true)."""
+        return self._learner
+
+    def _sync_learner(self, params: NodeParams) -> None:
+        """Create the learner at the first ``adapt`` true; pause or resume it; start its thread beside a worker."""
+        if params.adapt and self._learner is None:
+            self._learner = OnlineLearner(self.model, params.adapt_config(), log=self._adapt_log.warning,  # type: ignore[arg-type]
+                                          scorer=self._adapt_scorer, clock=self._clock)
+        if self._learner is None:
+            return
+        self._learner.set_paused(not params.adapt)
+        if self._worker is not None and not self._learner.running:
+            self._learner.start(self._learner_should_yield)
+
+    def _learner_should_yield(self) -> bool:
+        """Stopping, or (on a CPU) a keyframe waiting for inference: the learner leaves the cores to it."""
+        return self._stopping or (self.device.type == "cpu" and self._slot is not None)
+
+    def reset_adaptation(self) -> str:
+        """adapt_reset: the start weights back in use from the next prediction; the answer says what happened."""
+        if self._learner is None:
+            return "adaptation has not run: the start weights are in use"
+        self._learner.reset()
+        return f"the start weights are in use from the next prediction (reset {self._learner.resets})"
+
+    def adaptation_status(self) -> dict[str, Any] | None:
+        """The learner's snapshot for the adaptation diagnostics; None while adaptation never ran."""
+        return None if self._learner is None else self._learner.snapshot()
+
+    def close_adaptation(self, timeout: float = 10.0) -> bool:
+        """Stop the learner thread and save the adopted weights (adapt_checkpoint); False when the thread was
+        still inside a step after ``timeout`` seconds (the weights in use are saved all the same)."""
+        return True if self._learner is None else self._learner.close(timeout)
+
+    def _adapt_after(self, job: _Job) -> None:
+        """A keyframe was predicted: its views to the learner; without a learner thread, the synchronous steps."""
+        learner = self._learner
+        views = [job.reference, *job.measurements]
+        try:
+            learner.observe(np.stack([v.rgb_small for v in views]), np.stack([v.K_small for v in views]),
+                            np.stack([v.cam_to_world for v in views]))
+            if not learner.running:
+                learner.step_now()
+        except Exception as err:  # noqa: BLE001 - counted with the learner's errors; predictions go on
+            learner.errors += 1
+            learner.last_error = f"{type(err).__name__}: {clip_repr(str(err))}"
+            self._log.error("adapt_error", f"adaptation failed after the prediction at {job.reference.stamp:.3f} s: "
+                            f"{learner.last_error}")
 
     # -- inputs (executor thread) ------------------------------------------------------------------
 
@@ -565,6 +633,7 @@ class DepthPipeline:
         use_background_exports(self.model, True)  # the worker never waits for an export it can run around
         self._inference.start()  # a no-op when another camera's pipeline started the shared worker
         self._serving = True
+        self._sync_learner(self._params)
 
     def stop_worker(self, timeout: float = 10.0) -> bool:
         """Stop the worker after its current prediction; the queued job, if any, is discarded.
@@ -577,7 +646,7 @@ class DepthPipeline:
         self._serving = False
         stopped = self._inference.stop(timeout)  # True at once when another camera's pipeline stopped it
         use_background_exports(self.model, False)
-        return stopped
+        return self.close_adaptation(timeout) and stopped
 
     # -- prediction and outputs (worker thread, or the caller of process_pending) ------------------------
 
@@ -618,11 +687,13 @@ class DepthPipeline:
             self.stats.drop("publish_error")
             self._log.error("publish_error", f"could not publish the outputs for {reference.stamp:.3f} s: "
                             f"{type(err).__name__}: {err}")
-            return
-        self.stats.prediction(end_to_end_s=self._clock() - reference.receipt_time, model_s=model_s,
-                              stamp=f"{reference.header.stamp.sec}.{reference.header.stamp.nanosec:09d}",
-                              **prediction_details(self.model, params.gru_iters, len(job.measurements)),
-                              planes_m=f"{self.last_planes[0]:.2f}-{self.last_planes[1]:.2f}")
+        else:
+            self.stats.prediction(end_to_end_s=self._clock() - reference.receipt_time, model_s=model_s,
+                                  stamp=f"{reference.header.stamp.sec}.{reference.header.stamp.nanosec:09d}",
+                                  **prediction_details(self.model, params.gru_iters, len(job.measurements)),
+                                  planes_m=f"{self.last_planes[0]:.2f}-{self.last_planes[1]:.2f}")
+        if self._learner is not None:  # after the outputs: adaptation never delays them
+            self._adapt_after(job)
 
     def _predict(self, job: _Job, active: _Active) -> tuple[np.ndarray, np.ndarray | None]:
         views = [job.reference, *job.measurements]
@@ -632,6 +703,8 @@ class DepthPipeline:
         params, planes = active
         if params.depth_range_mode == "auto":
             planes = self.auto_range.current(planes)
+        if self._learner is not None:  # the newest adopted weights, whole, between two predictions
+            self._learner.slot.apply_if_newer(self.model)  # type: ignore[arg-type]
         with torch.inference_mode():
             out = self.model(images, intrinsics, poses, iters=params.gru_iters, depth_range=planes,
                              precision=params.precision)

@@ -3,7 +3,7 @@
     riav-replay INPUT -o OUTPUT [--image T] [--camera-info T] [--pose T | --pose-frames WORLD CAMERA] [--gt-depth T]
                 [--params-file config/riav_node.yaml] [-p name:=value ...] [--start S] [--duration S]
                 [--max-frames N] [--copy-inputs] [--namespace NS] [--extra-output NAME ...] [--threads N]
-                [--overwrite] [--quiet]
+                [--adapt [--adapt-steps-per-keyframe N] [--seed N]] [--overwrite] [--quiet]
 
 Why not ``riav-bag-play`` + the node: live playback has no backpressure, so frames drop whenever the model is
 slower than the bag, and DDS timing makes runs differ. Here every input message goes, in log-time order, to
@@ -22,6 +22,10 @@ speed; there is no DDS, no clock and no thread, so two runs give identical bags.
   the poses from ``/tf`` + ``/tf_static`` (riav_ros.tf_poses) instead of a pose topic.
 * Parameters are the node's: ``--params-file`` (node YAML, keys ``/**`` or the node name) then ``-p`` in
   order, all validated through NodeParams. ``pose_msg_type`` follows the bag's pose topic type.
+* ``--adapt`` turns on the node's online adaptation (``-p adapt:=true``, the same DepthPipeline and learner):
+  after each keyframe prediction ``--adapt-steps-per-keyframe`` learner steps run in the replay's own thread
+  (seeded with ``--seed``), so two replays of one bag with one seed write identical bags. The adopted weights
+  go to ``adapt_checkpoint`` when it is set.
 * ``--gt-depth T`` scores every prediction (riav_ros.evaluate): ``<stem>_metrics.json/.csv`` and
   ``<stem>_previews/`` next to OUTPUT.
 * A damaged INPUT replays whatever BagReader salvages; the summary lists what was skipped; an INPUT of
@@ -143,6 +147,7 @@ class ReplaySummary:
     wall_s: float = 0.0
     bag_s: float = 0.0  # bag time covered by the replayed messages
     interrupted: bool = False
+    adaptation: dict[str, Any] | None = None  # the learner's final snapshot (--adapt)
     evaluation: EvaluationResult | None = None
     files: list[Path] = field(default_factory=list)
 
@@ -181,6 +186,11 @@ class ReplaySummary:
             if {"truncated_chunk", "truncated_record"} & self.input_skipped.keys():
                 file = self.input if self.input.endswith(".mcap") else "FILE"  # a bag directory: its .mcap
                 lines.append(f"  INPUT was cut short: run riav-bag-repair {file} to make it readable by strict readers")
+        if self.adaptation is not None:
+            a = self.adaptation
+            lines.append(f"  adaptation: {a['steps']} steps, {a['validations']} validations, {a['swaps']} swaps, "
+                         f"{a['errors']} errors; photometric start {a['validation_start']:.4f}, "
+                         f"now {a['validation_now']:.4f}")
         if self.evaluation is not None:
             ev = self.evaluation
             lines.append(f"  evaluation: {ev.scored} of {len(ev.frames)} predictions scored "
@@ -512,8 +522,10 @@ class _Replay:
 
     def _finish(self) -> None:
         """Fill the summary from the pipeline and the reader; write the metrics files (also after an error)."""
+        self.pipeline.close_adaptation()  # saves the adopted weights (adapt_checkpoint)
         snap = self.pipeline.stats.snapshot()
         s = self.summary
+        s.adaptation = self.pipeline.adaptation_status()
         s.synced, s.predictions, s.drops = snap.synced_frames, snap.predictions, dict(snap.drops)
         s.keyframes = sum(n for name, n in snap.decisions.items() if KeyframeDecision[name].stored)
         s.input_skipped = dict(self.input_skipped)
@@ -563,8 +575,15 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--max-decompressed-mib", type=int, default=BagLimits().max_decompressed_bytes // MIB,
                     help="largest INPUT chunk or compressed message to decompress, in MiB; bigger ones are "
                          "skipped and counted (default %(default)s)")
+    ap.add_argument("--adapt", action="store_true",
+                    help="online adaptation (-p adapt:=true): learner steps between keyframes, deterministic")
+    ap.add_argument("--adapt-steps-per-keyframe", type=int, default=None, metavar="N",
+                    help="with --adapt: learner steps after each keyframe prediction (-p adapt_steps_per_keyframe)")
+    ap.add_argument("--seed", type=int, default=None, help="with --adapt: the learner's seed (-p adapt_seed)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     args = ap.parse_args(argv)
+    if not args.adapt and (args.adapt_steps_per_keyframe is not None or args.seed is not None):
+        ap.error("--adapt-steps-per-keyframe and --seed need --adapt")
     if (args.start is not None and args.start < 0) or (args.duration is not None and args.duration <= 0):
         ap.error("--start must be >= 0 and --duration > 0")
     if args.max_frames is not None and args.max_frames < 1:
@@ -576,12 +595,20 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return args
 
 
+def _adapt_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """--adapt, --adapt-steps-per-keyframe and --seed as the node parameters they stand for."""
+    if not args.adapt:
+        return {}
+    named = {"adapt_steps_per_keyframe": args.adapt_steps_per_keyframe, "adapt_seed": args.seed}
+    return {"adapt": True, **{name: value for name, value in named.items() if value is not None}}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Console-script entry point; see the module docstring for options and exit status."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     args = _parse_args(argv)
     try:
-        params = make_params(args.params_file, parse_overrides(args.overrides))
+        params = make_params(args.params_file, {**parse_overrides(args.overrides), **_adapt_overrides(args)})
     except (ParamError, OSError, yaml.YAMLError) as err:
         print(f"riav-replay: parameter error: {err}", file=sys.stderr)
         return 2
