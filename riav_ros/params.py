@@ -14,7 +14,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
-from riav_core.precision import ALL_PRECISIONS, backend_precision_reason
+from riav_core.precision import unsupported_reason
 from riav_core.text import clip_repr
 
 __all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS", "OUTPUT_TOPICS", "ON_REQUEST_OUTPUTS"]
@@ -49,7 +49,6 @@ class ParamSpec:
     max: float | None = None
     step: float | None = None  # integer parameters only
     choices: tuple[str, ...] | None = None
-    element: type | None = None  # array parameters: the type of their items (float or str)
 
     @property
     def constraints(self) -> str:
@@ -65,12 +64,10 @@ class ParamSpec:
 
 
 def _p(default: Any, description: str, *, runtime: bool = False, min: float | None = None,
-       max: float | None = None, step: float | None = None, choices: tuple[str, ...] | None = None,
-       element: type = float) -> Any:
+       max: float | None = None, step: float | None = None, choices: tuple[str, ...] | None = None) -> Any:
     meta = {"description": description, "runtime": runtime, "min": min, "max": max, "step": step,
             "choices": choices}
     if isinstance(default, list):
-        meta["element"] = element
         return field(default_factory=lambda: tuple(default), metadata=meta)
     return field(default=default, metadata=meta)
 
@@ -80,8 +77,6 @@ ROS_OWNED_PARAMETERS = frozenset({"use_sim_time", "start_type_description_servic
 ROS_OWNED_PREFIXES = ("qos_overrides.",)
 
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
-_CAMERA_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*$")  # a relative ROS name
-MAX_CAMERAS = 16
 _PROVIDER = re.compile(r"^[A-Za-z]\w*ExecutionProvider$")
 
 
@@ -100,11 +95,6 @@ class NodeParams:
     onnx_providers: str = _p("TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider",
                              "onnxruntime execution providers in order of preference, comma-separated (those the "
                              "installed build lacks are skipped; GPU ones are used only with a cuda device)")
-    precision: str = _p("fp32", "Numeric precision of inference: fp32, or bf16/fp16 autocast where the device runs "
-                        "them natively (refused on a CPU without AVX512-BF16/AMX instead of running emulated; "
-                        "torch backend only), or int8 (backend onnxruntime, device cpu: the statically quantised "
-                        "graph, calibrated on synthetic keyframes when first used)", runtime=True,
-                        choices=ALL_PRECISIONS)
     inference_width: int = _p(320, "Model input width in pixels (images are resized to it; multiple of 32)",
                               min=32, max=2048, step=32)
     inference_height: int = _p(256, "Model input height in pixels (multiple of 32)", min=32, max=2048, step=32)
@@ -112,6 +102,9 @@ class NodeParams:
                         runtime=True, min=1, max=64, step=1)
     min_depth: float = _p(0.0, "Nearest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=100.0)
+    precision: str = _p("fp32", "Numeric precision of inference: fp32, or bf16/fp16 autocast where the device runs "
+                        "them natively (refused on a CPU without AVX512-BF16/AMX instead of running emulated; "
+                        "torch backend only)", runtime=True, choices=("fp32", "bf16", "fp16"))
     max_depth: float = _p(0.0, "Farthest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=1000.0)
     depth_range_mode: str = _p("fixed", "fixed: planes over min_depth-max_depth; auto: planes follow the previous "
@@ -148,9 +141,6 @@ class NodeParams:
     tf_buffer_duration: float = _p(10.0, "pose_source tf: seconds of transforms kept behind each frame's newest "
                                    "(tf2's cache time)", min=0.1, max=3600.0)
     # -- input streams -----------------------------------------------------------------------------
-    cameras: tuple = _p([], "Camera names relative to the node's namespace, one stream each on one model (camera "
-                        "'front' reads front/image, front/camera_info, front/pose and publishes under front/); "
-                        "empty = one unnamed stream at the namespace root", element=str)
     image_transport: str = _p("raw", "Image input: raw (sensor_msgs/Image on 'image') or compressed "
                               "(sensor_msgs/CompressedImage on '<image>/compressed', JPEG or PNG)",
                               choices=("raw", "compressed"))
@@ -323,9 +313,6 @@ class NodeParams:
                              f"onnxruntime provider names such as CUDAExecutionProvider")
         if self.backend == "onnxruntime" and self.device == "mps":
             raise ParamError("backend onnxruntime runs on cpu or cuda, not mps")
-        reason = backend_precision_reason(self.precision, self.backend, self.device.split(":")[0])
-        if reason is not None:
-            raise ParamError(reason)
         if self.adapt and self.backend != "torch":
             raise ParamError(f"adapt needs backend torch (the learner trains the torch model), not "
                              f"{clip_repr(self.backend)}")
@@ -338,7 +325,6 @@ class NodeParams:
             raise ParamError("world_frame must name a frame when pose_source is tf")
         if self.pose_source == "tf" and self.camera_frame.lstrip("/") == self.world_frame.lstrip("/"):
             raise ParamError(f"camera_frame and world_frame are both {clip_repr(self.world_frame)}")
-        self._validate_cameras()
         values = self.camera_from_pose_frame
         if len(values) != 7 or not all(math.isfinite(v) for v in values):
             raise ParamError("camera_from_pose_frame must be 7 finite numbers [x y z qx qy qz qw]")
@@ -347,17 +333,11 @@ class NodeParams:
             raise ParamError(f"camera_from_pose_frame quaternion has norm {norm:.4f}; it must be a unit quaternion")
 
 
-    def _validate_cameras(self) -> None:
-        if len(self.cameras) > MAX_CAMERAS:
-            raise ParamError(f"cameras names {len(self.cameras)} cameras; at most {MAX_CAMERAS} are served")
-        for name in self.cameras:
-            if not _CAMERA_NAME.match(name):
-                raise ParamError(f"cameras: {clip_repr(name)} is not a relative ROS name (letters, digits, _ "
-                                 f"and /, starting with a letter)")
-        if len(set(self.cameras)) != len(self.cameras):
-            raise ParamError("cameras names a camera twice")
-
-
+        if self.backend == "onnxruntime" and self.precision != "fp32":
+            raise ParamError(f"precision {self.precision} needs backend torch: the onnxruntime graphs are fp32")
+        reason = unsupported_reason(self.precision, self.device.split(":")[0])
+        if reason is not None:
+            raise ParamError(reason)
 def _coerce(spec: ParamSpec, value: Any) -> Any:
     """Value converted to the type of the spec's default, or ParamError naming both types."""
     default = spec.default
@@ -370,9 +350,6 @@ def _coerce(spec: ParamSpec, value: Any) -> Any:
         value = float(value) if ok else value
     elif isinstance(default, str):
         ok = isinstance(value, str)
-    elif spec.element is str:
-        ok = isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)
-        value = tuple(value) if ok else value
     else:  # float array
         try:
             value = tuple(float(v) for v in value)
