@@ -56,3 +56,17 @@
     # diagnostics
     diagnostics_period: 1.0       # read-only, seconds
     stale_input_timeout: 2.0
+    # online adaptation (docs/adaptation.md); read-only unless marked
+    adapt: false                  # runtime; true: learn from the keyframes, predict with weights that validate no worse
+    adapt_threads: 0              # CPU threads of the learner thread, 0 = the process's count
+    adapt_validate_every: 25      # learner steps between validations (and possible swaps)
+    adapt_holdout_every: 5        # every 5th keyframe prediction is held out for validation
+    adapt_holdout_count: 8
+    adapt_buffer_count: 48        # training keyframe predictions kept
+    adapt_buffer_bytes: 134217728 # 128 MiB of image data, training and held-out together
+    adapt_iters: 4                # GRU iterations of a learner step
+    adapt_lr: 0.0001
+    adapt_steps_per_keyframe: 1   # riav-replay --adapt only: synchronous steps after each keyframe
+    adapt_seed: 0
+    adapt_checkpoint: ""          # where the adopted weights are saved; "" = nowhere
+    adapt_resume: true            # start from adapt_checkpoint when adaptation starts
