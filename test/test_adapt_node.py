@@ -7,12 +7,10 @@ validation score comes from an injected scorer with known values, so the adoptio
 from __future__ import annotations
 
 import copy
-import math
 import signal
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import rclpy
 import torch
@@ -242,3 +240,53 @@ def test_replay_with_adapt_and_a_seed_is_deterministic_and_differs_from_no_adapt
     assert first == second  # byte-identical depth maps with the same seed
     assert first[:2] == plain[:2]  # the first swap follows the 2nd prediction (the first held-out keyframe)
     assert first[2:] != plain[2:]  # from then on the adopted weights predict
+
+
+# -- the node over DDS ----------------------------------------------------------------------------------------
+
+@pytest.mark.ros
+@pytest.mark.timeout(300)
+def test_node_adapts_over_dds_reports_it_resets_and_sigterm_saves_a_loadable_checkpoint(
+        tiny_checkpoint, synthetic_stream, tmp_path):
+    from rclpy.context import Context
+
+    from test_node_dds import Tester, dds_node
+
+    checkpoint = tmp_path / "adapted.pt"
+    namespace = unique_namespace("riav_adapt")
+    proc = dds_node(tiny_checkpoint, "-p", "adapt:=true", "-p", f"adapt_checkpoint:={checkpoint}",
+                    "-p", "adapt_validate_every:=1", "-p", "adapt_holdout_every:=2", "-p", "adapt_iters:=1",
+                    "-p", "adapt_threads:=1", namespace=namespace)
+    ctx = Context()
+    rclpy.init(context=ctx)
+    tester = Tester(ctx, namespace)
+    try:
+        tester.wait_connected(proc)
+        assert tester.value("adaptation", "state") == "learning", proc.output
+        stream = synthetic_stream(t0=5000.0)
+        i = tester.start_sequence(stream)
+        for j in range(i, i + 3):
+            tester.send_and_wait_for_depth(stream, j)
+
+        def learnt() -> bool:
+            return int(tester.value("adaptation", "steps", "0")) >= 1 \
+                and int(tester.value("adaptation", "keyframes added", "0")) >= 4
+        assert tester.spin_until(learnt, 120.0), proc.output
+        assert tester.value("adaptation", "errors") == "0" and int(tester.value("adaptation", "held out")) >= 2
+
+        client = tester.node.create_client(Trigger, f"{tester.fqn}/adapt_reset")
+        assert tester.spin_until(client.service_is_ready, 20.0)
+        future = client.call_async(Trigger.Request())
+        assert tester.spin_until(future.done, 20.0)
+        assert future.result().success and "start weights" in future.result().message
+        assert tester.spin_until(lambda: tester.value("adaptation", "resets") == "1", 20.0), proc.output
+        assert proc.handles_sigterm()
+        assert proc.stop(signal.SIGTERM, timeout=60.0) == 0, proc.output
+    finally:
+        tester.close()
+        rclpy.try_shutdown(context=ctx)
+        proc.stop()
+    assert "clean exit" in proc.output, proc.output
+    assert is_adaptation_checkpoint(checkpoint)  # the reset changed the weights in use: saved at shutdown
+    loaded = riav_core.load_model(str(checkpoint))
+    assert loaded.state_dict().keys() == riav_core.load_model(str(tiny_checkpoint)).state_dict().keys()
