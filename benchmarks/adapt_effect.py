@@ -10,7 +10,8 @@ before each prediction the predictor takes the adopted weights (`slot.apply_if_n
 to the learner (`observe`) and the learner runs its steps (`step_now`, synchronous, seeded). Without
 adaptation the same predictions run on the packaged weights. Printed: abs-rel over the last third of the
 predictions (the part a robot sees after it has learnt for a while), over all of them, the learner's steps,
-swaps and validation scores, and the wall time of each run.
+swaps and validation scores, the wall time of each run, the median / p95 of a prediction and of a learner
+step (step_now, with its validations) in milliseconds.
 """
 from __future__ import annotations
 
@@ -73,7 +74,7 @@ def replay(sequence: synthetic.SyntheticSequence, predictions: list, iters: int,
     images_u8 = (sequence.images.clamp(0, 1) * 255).round().to(torch.uint8)
     K = sequence.K.float()
     accumulator = MetricsAccumulator(MetricsConfig())
-    abs_rel = []
+    abs_rel, predict_s, step_s = [], [], []
     started = time.monotonic()
     for reference, measurements in predictions:
         views = [reference, *measurements]
@@ -82,24 +83,37 @@ def replay(sequence: synthetic.SyntheticSequence, predictions: list, iters: int,
         images = images_u8[views].float().div(255.0)[None]
         intrinsics = K.expand(len(views), 3, 3)[None]
         poses = sequence.cam_to_world[views].float()[None]
+        tick = time.perf_counter()
         with torch.inference_mode():
             depth = model(images, intrinsics, poses, iters=iters, depth_range=depth_range)["depth"]
+        predict_s.append(time.perf_counter() - tick)
         scored = len(accumulator)
         accumulator.update(depth[0].float(), sequence.depths[reference])
         abs_rel.append(accumulator.frames[-1]["abs_rel"] if len(accumulator) > scored else float("nan"))
         if learner is not None:
             learner.observe(images_u8[views].permute(0, 2, 3, 1).numpy(), intrinsics[0].numpy(), poses[0].numpy())
-            learner.step_now()
+            tick = time.perf_counter()
+            if learner.step_now():
+                step_s.append(time.perf_counter() - tick)
     seconds = time.monotonic() - started
     values = np.array(abs_rel, dtype=np.float64)
     last_third = values[len(values) - max(1, len(values) // 3):]
     result = {"abs_rel_last_third": float(np.nanmean(last_third)), "abs_rel_all": float(np.nanmean(values)),
-              "predictions": len(values), "seconds": seconds}
+              "predictions": len(values), "seconds": seconds, "predict_ms": median_p95_ms(predict_s),
+              "step_ms": median_p95_ms(step_s)}
     if learner is not None:
         status = learner.snapshot()
         learner.close()
         result.update({k: status[k] for k in ("steps", "swaps", "validation_start", "validation_now", "errors")})
     return result
+
+
+def median_p95_ms(seconds: list[float]) -> tuple[float, float]:
+    """(median, p95) in milliseconds; NaN for none."""
+    if not seconds:
+        return float("nan"), float("nan")
+    values = np.asarray(seconds) * 1e3
+    return float(np.median(values)), float(np.percentile(values, 95))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,13 +134,15 @@ def main(argv: list[str] | None = None) -> int:
             "adapted online": replay(sequence, predictions, args.eval_iters, config)}
     print(measurement_stamp(args.threads))
     print(f"\n{len(predictions)} predictions, {args.eval_iters} GRU iterations; adaptation: {config}")
-    print("| run | abs-rel, last third | abs-rel, all | wall time (s) | steps | swaps | photometric start → now |")
-    print("|---|---|---|---|---|---|---|")
+    print("| run | abs-rel, last third | abs-rel, all | wall time (s) | prediction ms, median / p95 | "
+          "learner step ms, median / p95 | steps | swaps | photometric start → now |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, row in rows.items():
         learnt = (f"{row['steps']} | {row['swaps']} | {row['validation_start']:.4f} → {row['validation_now']:.4f}"
                   if "steps" in row else "– | – | –")
+        step = "–" if "steps" not in row else f"{row['step_ms'][0]:.0f} / {row['step_ms'][1]:.0f}"
         print(f"| {name} | {row['abs_rel_last_third']:.4f} | {row['abs_rel_all']:.4f} | {row['seconds']:.1f} | "
-              f"{learnt} |")
+              f"{row['predict_ms'][0]:.0f} / {row['predict_ms'][1]:.0f} | {step} | {learnt} |")
     return 0
 
 
