@@ -10,7 +10,7 @@
     torch_threads: 0              # torch CPU threads; 0 = torch's default
     backend: torch                # torch, onnxruntime (exported to ONNX on first use, cached)
     onnx_providers: "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider"
-    precision: fp32               # fp32, or bf16/fp16 where the device runs them natively (torch backend)
+    precision: fp32               # fp32, or bf16/fp16 where the device runs them natively (torch backend), or int8 (onnxruntime, cpu)
     inference_width: 320          # pixels, multiple of 32
     inference_height: 256
     # inference (changeable at runtime; applied to the next prediction)
@@ -36,6 +36,7 @@
     camera_frame: ""              # read-only; pose_source tf: frame looked up, "" = the image's header.frame_id
     tf_buffer_duration: 10.0      # read-only; pose_source tf: seconds of transforms kept
     # input streams (read-only unless marked)
+    cameras: []                   # e.g. [front, left]: one stream each (front/image, ... -> front/depth/image), one model
     image_transport: raw          # raw (Image on image) or compressed (CompressedImage on image/compressed)
     input_rectified: false        # true for image_rect streams: intrinsics from P, never undistort
     max_image_pixels: 0           # runtime; larger images are dropped (image_too_large); 0 = 4x camera_info's, 33 MP before any

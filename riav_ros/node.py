@@ -22,7 +22,7 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -31,12 +31,14 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
 from riav_ros.diagnostics import DiagnosticsBuilder
+from riav_ros.inference_worker import InferenceWorker
+from riav_ros.node_cli import wants_lifecycle
 from riav_ros.params import OUTPUT_KEYS, OUTPUT_TOPICS, NodeParams, ParamError, ParamSpec
 from riav_ros.pipeline import DepthPipeline
 from riav_ros.stop_signals import INTERRUPTED_EXIT_CODE, StopSignals
 from riav_ros.tf_live import TF_STATIC_TOPIC, TF_TOPIC, tf_message_type
 
-__all__ = ["DepthNode", "main", "NODE_NAME"]
+__all__ = ["DepthNode", "DepthCameras", "CameraStream", "declare_node_params", "main", "NODE_NAME"]
 
 NODE_NAME = "riav_depth_node"
 _OUTPUT_TYPES = {"depth": Image, "depth/camera_info": CameraInfo, "points": PointCloud2, "confidence": Image,
@@ -63,6 +65,8 @@ def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
         ptype = ParameterType.PARAMETER_DOUBLE
     elif isinstance(default, str):
         ptype = ParameterType.PARAMETER_STRING
+    elif spec.element is str:
+        ptype = ParameterType.PARAMETER_STRING_ARRAY
     else:
         ptype = ParameterType.PARAMETER_DOUBLE_ARRAY
     descriptor = ParameterDescriptor(name=spec.name, type=ptype, description=spec.description,
@@ -76,62 +80,101 @@ def _descriptor(spec: ParamSpec) -> ParameterDescriptor:
     return descriptor
 
 
-class DepthNode(Node):
-    """Subscribes image/camera_info/pose, publishes depth/image, depth/camera_info, points,
-    confidence/image, depth/image/compressedDepth, rgb/image_rect, rgb/camera_info (OUTPUT_TOPICS) and
-    /diagnostics.
+def _parameter_value(node: Node, spec: ParamSpec) -> Any:
+    """The parameter's value; an unset string array (no override, or ``[]`` in a params file) is its default."""
+    try:
+        return node.get_parameter(spec.name).value
+    except ParameterUninitializedException:
+        return spec.default
 
-    ``model`` (optional) injects an already built model; otherwise ``checkpoint``/``device`` are loaded.
-    Other keyword arguments go to rclpy's Node (context, parameter_overrides, namespace, ...).
+
+def declare_node_params(node: Node) -> NodeParams:
+    """Refuse unknown overrides, declare every NodeParams field not declared yet, and read them validated.
+
+    Shared by the plain node (at construction) and the lifecycle node (at each configure).
+    """
+    # rclpy keeps every -p / params-file value for this node here, declared or not (no public accessor).
+    NodeParams.refuse_unknown(node._parameter_overrides)
+    for spec in NodeParams.specs():
+        if node.has_parameter(spec.name):
+            continue
+        if spec.element is str:  # rclpy cannot type an empty default list: declare the type, unset
+            node.declare_parameter(spec.name, Parameter.Type.STRING_ARRAY, _descriptor(spec))
+        else:
+            node.declare_parameter(spec.name, spec.default, _descriptor(spec))
+    return NodeParams.from_dict({spec.name: _parameter_value(node, spec) for spec in NodeParams.specs()})
+
+
+class CameraStream:
+    """One camera: its DepthPipeline and, while open, its subscriptions and output publishers.
+
+    ``name`` "" is the unnamed stream at the node's namespace root (image, camera_info, pose, depth/image, ...);
+    a name ``front`` puts every topic under ``front/`` and the diagnostics under ``<node>/front``.
     """
 
-    def __init__(self, *, model: Any | None = None, node_name: str = NODE_NAME, **node_kwargs: Any) -> None:
-        super().__init__(node_name, **node_kwargs)
-        # rclpy keeps every -p / params-file value for this node here, declared or not (no public accessor).
-        NodeParams.refuse_unknown(self._parameter_overrides)
-        for spec in NodeParams.specs():
-            self.declare_parameter(spec.name, spec.default, _descriptor(spec))
-        params = NodeParams.from_dict({name: self.get_parameter(name).value for name in NodeParams.names()})
-        self._started = time.monotonic()
-        self.pipeline = DepthPipeline(params, self._publish_output, model=model, logger=self.get_logger())
+    def __init__(self, node: Node, name: str, params: NodeParams, model: Any | None,
+                 worker: InferenceWorker) -> None:
+        self.node, self.name = node, name
+        self._prefix = f"{name}/" if name else ""
+        logger = node.get_logger().get_child(name.replace("/", ".")) if name else node.get_logger()
+        self.pipeline = DepthPipeline(params, self._publish_output, model=model, logger=logger)
+        self.pipeline.use_worker(worker, name)
+        fqn = node.get_fully_qualified_name()
+        self.diagnostics = DiagnosticsBuilder(f"{fqn}/{name}" if name else fqn)
+        self.image_topic = self._resolve("image") + ("/compressed" if params.image_transport == "compressed" else "")
+        self._pose_topic = (f"{TF_TOPIC} + {TF_STATIC_TOPIC}" if params.pose_source == "tf"
+                            else self._resolve("pose"))
+        self._pose_type_warning = ""
+        self._publishers_by_key: dict[str, Any] = {}
+        self._subscriptions: list[Any] = []
+
+    def _resolve(self, topic: str) -> str:
+        return self.node.resolve_topic_name(self._prefix + topic)
+
+    @property
+    def is_open(self) -> bool:
+        return bool(self._publishers_by_key)
+
+    def open(self) -> None:
+        """Create the output publishers, then the input subscriptions (the outputs exist before any input)."""
+        if self.is_open:
+            return
+        node, params = self.node, self.pipeline.params
 
         def output_qos() -> QoSProfile:  # one object per entity: a qos_overrides parameter edits it in place
             return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                               depth=params.output_queue_depth, durability=DurabilityPolicy.VOLATILE)
-        self._publishers_by_key = {key: self.create_publisher(_OUTPUT_TYPES[key], OUTPUT_TOPICS[key], output_qos(),
-                                                              qos_overriding_options=QOS_OVERRIDES)
-                                   for key in OUTPUT_KEYS}
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._diagnostics = DiagnosticsBuilder(self.get_fully_qualified_name())
-
+        self._publishers_by_key = {
+            key: node.create_publisher(_OUTPUT_TYPES[key], self._prefix + OUTPUT_TOPICS[key], output_qos(),
+                                       qos_overriding_options=QOS_OVERRIDES) for key in OUTPUT_KEYS}
         reliability = (ReliabilityPolicy.BEST_EFFORT if params.input_reliability == "best_effort"
                        else ReliabilityPolicy.RELIABLE)
 
         def subscribe(msg_type: type, topic: str, callback: Any) -> None:
             qos = QoSProfile(reliability=reliability, history=HistoryPolicy.KEEP_LAST,
                              depth=params.input_queue_depth, durability=DurabilityPolicy.VOLATILE)
-            self.create_subscription(msg_type, topic, callback, qos, qos_overriding_options=QOS_OVERRIDES)
+            self._subscriptions.append(node.create_subscription(msg_type, topic, callback, qos,
+                                                                qos_overriding_options=QOS_OVERRIDES))
 
         if params.image_transport == "compressed":  # image_transport's convention: '<base topic>/compressed'
-            self.image_topic = self.resolve_topic_name("image") + "/compressed"
             subscribe(CompressedImage, self.image_topic, self._on_image)
         else:
-            self.image_topic = self.resolve_topic_name("image")
-            subscribe(Image, "image", self._on_image)
-        subscribe(CameraInfo, "camera_info", self.pipeline.on_camera_info)
+            subscribe(Image, self._prefix + "image", self._on_image)
+        subscribe(CameraInfo, self._prefix + "camera_info", self.pipeline.on_camera_info)
         if params.pose_source == "tf":
             self._subscribe_tf()
-            self._pose_topic = f"{TF_TOPIC} + {TF_STATIC_TOPIC}"
         else:
-            subscribe(_POSE_TYPES[params.pose_msg_type], "pose", self.pipeline.on_pose)
-            self._pose_topic = self.resolve_topic_name("pose")
-        self._pose_type_warning = ""
+            subscribe(_POSE_TYPES[params.pose_msg_type], self._prefix + "pose", self.pipeline.on_pose)
 
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.create_timer(params.diagnostics_period, self._publish_diagnostics)
-        self.pipeline.start_worker()
-        if not getattr(self.pipeline.model, "has_confidence", False):
-            self.get_logger().info("the model has no confidence head: 'confidence' is never published")
+    def close(self) -> None:
+        """Destroy the subscriptions and publishers (the pipeline, its keyframes and the model stay)."""
+        for subscription in self._subscriptions:
+            with contextlib.suppress(Exception):
+                self.node.destroy_subscription(subscription)
+        publishers, self._publishers_by_key, self._subscriptions = self._publishers_by_key, {}, []
+        for publisher in publishers.values():
+            with contextlib.suppress(Exception):
+                self.node.destroy_publisher(publisher)
 
     def _subscribe_tf(self) -> None:
         """/tf and /tf_static with tf2_ros's listener QoS (reliable, keep last 100; /tf_static transient local,
@@ -145,16 +188,16 @@ class DepthNode(Node):
             qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=100,
                              durability=durability)
             # the name, not a remapped one, tells the pipeline which transforms are static
-            self.create_subscription(tf_message, topic, lambda msg, name=topic: self.pipeline.on_transforms(msg, name),
-                                     qos, qos_overriding_options=QOS_OVERRIDES)
+            self._subscriptions.append(self.node.create_subscription(
+                tf_message, topic, lambda msg, name=topic: self.pipeline.on_transforms(msg, name), qos,
+                qos_overriding_options=QOS_OVERRIDES))
 
-    def log_ready(self) -> None:
-        """The start-up summary; main logs it once a signal would exit 0 (start-up is over)."""
-        info = self.pipeline.model_info
-        self.get_logger().info(
-            f"ready: model {info['model_variant']} on {info['device']} at {info['inference_size']}, "
-            f"image={self.image_topic} ({self.pipeline.params.image_transport}) pose={self._pose_topic} "
-            f"({self.pipeline.params.pose_msg_type}) depth={self.resolve_topic_name(OUTPUT_TOPICS['depth'])}")
+    def summary(self) -> str:
+        """Where this camera reads and writes, for the start-up line."""
+        params = self.pipeline.params
+        label = f"camera {self.name}: " if self.name else ""
+        return (f"{label}image={self.image_topic} ({params.image_transport}) pose={self._pose_topic} "
+                f"({params.pose_msg_type}) depth={self._resolve(OUTPUT_TOPICS['depth'])}")
 
     # -- callbacks (executor thread) -----------------------------------------------------------------
 
@@ -167,27 +210,15 @@ class DepthNode(Node):
     def _publish_output(self, key: str, msg: Any) -> None:
         self._publishers_by_key[key].publish(msg)  # called from the worker thread; rclpy publish is thread-safe
 
-    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        names = set(NodeParams.names())
-        changes = {p.name: p.value for p in parameters if p.name in names}
-        if not changes:
-            return SetParametersResult(successful=True)
-        try:
-            self.pipeline.update_params(self.pipeline.params.with_changes(changes))
-        except ParamError as err:
-            return SetParametersResult(successful=False, reason=str(err))
-        self.get_logger().info("parameters changed: " + ", ".join(f"{k}={v}" for k, v in changes.items()))
-        return SetParametersResult(successful=True)
-
-    def _publish_diagnostics(self) -> None:
+    def statuses(self, stamp: Any, uptime_s: float) -> list[Any]:
+        """This camera's diagnostic statuses (inputs, inference, outputs)."""
         warning = self._check_pose_publishers()
-        array = self._diagnostics.build(
-            self.pipeline.stats.snapshot(), stamp=self.get_clock().now().to_msg(),
-            model_info=self.pipeline.model_info, stale_timeout=self.pipeline.params.stale_input_timeout,
-            uptime_s=time.monotonic() - self._started,
-            input_warnings=([warning] if warning else []) + self.pipeline.input_warnings,
-            depth_wanted=self.pipeline.depth_wanted)
-        self._diagnostics_pub.publish(array)
+        pipeline = self.pipeline
+        return self.diagnostics.build(
+            pipeline.stats.snapshot(), stamp=stamp, model_info=pipeline.model_info,
+            stale_timeout=pipeline.params.stale_input_timeout, uptime_s=uptime_s,
+            input_warnings=([warning] if warning else []) + pipeline.input_warnings,
+            depth_wanted=pipeline.depth_wanted).status
 
     def _check_pose_publishers(self) -> str:
         """A warning when the pose topic has publishers of another type than ``pose_msg_type``, else "".
@@ -199,7 +230,7 @@ class DepthNode(Node):
             return ""
         expected_name = self.pipeline.params.pose_msg_type
         expected = _POSE_TYPE_NAMES[expected_name]
-        others = sorted({info.topic_type for info in self.get_publishers_info_by_topic(self._pose_topic)}
+        others = sorted({info.topic_type for info in self.node.get_publishers_info_by_topic(self._pose_topic)}
                         - {expected})
         warning = ""
         if others:
@@ -209,14 +240,127 @@ class DepthNode(Node):
                        f"{expected_name} ({expected}): their poses are not received{hint}")
         if warning != self._pose_type_warning:
             if warning:
-                self.get_logger().warning(warning)
+                self.node.get_logger().warning(warning)
             else:
-                self.get_logger().info(f"{self._pose_topic}: every publisher is {expected} again")
+                self.node.get_logger().info(f"{self._pose_topic}: every publisher is {expected} again")
             self._pose_type_warning = warning
         return warning
 
+
+class DepthCameras:
+    """Every camera of one node on one model copy and one inference worker (round-robin, latest-wins per
+    camera), plus /diagnostics: what the plain node and the lifecycle node both run.
+
+    ``model`` (optional) injects an already built model; otherwise ``checkpoint``/``device`` are loaded once.
+    """
+
+    def __init__(self, node: Node, params: NodeParams, model: Any | None = None) -> None:
+        self.node = node
+        self.worker = InferenceWorker()
+        names = params.cameras or ("",)
+        first = CameraStream(node, names[0], params, model, self.worker)
+        shared = first.pipeline.model  # the backend the first camera made: every other camera runs it
+        self.streams = [first] + [CameraStream(node, name, params, shared, self.worker) for name in names[1:]]
+        self._diagnostics_pub: Any | None = None
+        self._timer: Any | None = None
+        self._started = time.monotonic()
+
+    @property
+    def params(self) -> NodeParams:
+        return self.streams[0].pipeline.params
+
+    @property
+    def is_open(self) -> bool:
+        return self._timer is not None
+
+    def open(self) -> None:
+        """Publishers, subscriptions, the diagnostics timer, then the inference worker."""
+        if self.is_open:
+            return
+        for stream in self.streams:
+            stream.open()
+        self._diagnostics_pub = self.node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._timer = self.node.create_timer(self.params.diagnostics_period, self.publish_diagnostics)
+        for stream in self.streams:
+            stream.pipeline.start_worker()
+
+    def close(self, timeout: float = _WORKER_STOP_TIMEOUT_S) -> bool:
+        """Stop the worker (the prediction in progress is not published), then destroy the ROS entities.
+
+        Returns False when a prediction was still running after ``timeout`` seconds.
+        """
+        stopped = [stream.pipeline.stop_worker(timeout=timeout) for stream in self.streams]
+        if self._timer is not None:
+            with contextlib.suppress(Exception):
+                self.node.destroy_timer(self._timer)
+            with contextlib.suppress(Exception):
+                self.node.destroy_publisher(self._diagnostics_pub)
+        self._timer = self._diagnostics_pub = None
+        for stream in self.streams:
+            stream.close()
+        return all(stopped)
+
+    def summary(self) -> str:
+        info = self.streams[0].pipeline.model_info
+        return (f"model {info['model_variant']} on {info['device']} at {info['inference_size']}, "
+                + "; ".join(stream.summary() for stream in self.streams))
+
+    def on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """Validate a change once, then apply it to every camera (they share the parameters)."""
+        names = set(NodeParams.names())
+        changes = {p.name: p.value for p in parameters if p.name in names}
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            params = self.params.with_changes(changes)
+            for stream in self.streams:  # same model, same checks: a refusal comes from the first camera
+                stream.pipeline.update_params(params)
+        except ParamError as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        self.node.get_logger().info("parameters changed: " + ", ".join(f"{k}={v}" for k, v in changes.items()))
+        return SetParametersResult(successful=True)
+
+    def publish_diagnostics(self) -> None:
+        stamp = self.node.get_clock().now().to_msg()
+        uptime = time.monotonic() - self._started
+        array = DiagnosticArray()
+        array.header.stamp = stamp
+        array.status = [status for stream in self.streams for status in stream.statuses(stamp, uptime)]
+        self._diagnostics_pub.publish(array)
+
+
+class DepthNode(Node):
+    """Subscribes image/camera_info/pose, publishes depth/image, depth/camera_info, points,
+    confidence/image, depth/image/compressedDepth, rgb/image_rect, rgb/camera_info (OUTPUT_TOPICS) and
+    /diagnostics; with ``cameras`` set, the same under each camera's name.
+
+    ``model`` (optional) injects an already built model; otherwise ``checkpoint``/``device`` are loaded.
+    Other keyword arguments go to rclpy's Node (context, parameter_overrides, namespace, ...).
+    """
+
+    def __init__(self, *, model: Any | None = None, node_name: str = NODE_NAME, **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self.cameras = DepthCameras(self, declare_node_params(self), model)
+        self.add_on_set_parameters_callback(self.cameras.on_set_parameters)
+        self.cameras.open()
+        if not getattr(self.pipeline.model, "has_confidence", False):
+            self.get_logger().info("the model has no confidence head: 'confidence' is never published")
+
+    @property
+    def pipeline(self) -> DepthPipeline:
+        """The first camera's pipeline (the only one without ``cameras``)."""
+        return self.cameras.streams[0].pipeline
+
+    def log_ready(self) -> None:
+        """The start-up summary; main logs it once a signal would exit 0 (start-up is over)."""
+        self.get_logger().info(f"ready: {self.cameras.summary()}")
+
+    def stop_inference(self, timeout: float = _WORKER_STOP_TIMEOUT_S) -> bool:
+        """Stop the worker and the ROS entities; False when a prediction still ran after ``timeout``."""
+        return self.cameras.close(timeout)
+
     def destroy_node(self) -> None:
-        self.pipeline.stop_worker()
+        self.cameras.close()
         super().destroy_node()
 
 
@@ -227,17 +371,23 @@ def main(argv: list[str] | None = None, stop: StopSignals | None = None) -> int:
     diagnostics timer finding the context invalid) is part of that shutdown, not a failure.
     """
     stop = stop or StopSignals.install()
+    args = list(sys.argv if argv is None else argv)
     log = rclpy.logging.get_logger(NODE_NAME)
     context = rclpy.get_default_context()
-    node: DepthNode | None = None
+    node: Any | None = None  # DepthNode, or DepthLifecycleNode with --lifecycle
     executor: SingleThreadedExecutor | None = None
     initialised = ready = False
     code = 0
     try:
         try:
-            rclpy.init(args=sys.argv if argv is None else argv, context=context)
+            rclpy.init(args=args, context=context)
             initialised = True
-            node = DepthNode()
+            if wants_lifecycle(args):
+                from riav_ros.lifecycle_node import DepthLifecycleNode  # it builds on this module
+
+                node = DepthLifecycleNode()
+            else:
+                node = DepthNode()
             log = node.get_logger()  # the namespaced name ('robot1.riav_depth_node') for the lines below
             executor = SingleThreadedExecutor()
             executor.add_node(node)
@@ -272,7 +422,7 @@ def main(argv: list[str] | None = None, stop: StopSignals | None = None) -> int:
     return code
 
 
-def _release(executor: SingleThreadedExecutor | None, node: DepthNode | None) -> bool:
+def _release(executor: SingleThreadedExecutor | None, node: Any | None) -> bool:
     """Executor, inference worker, node and rclpy, in that order; each step runs even if one before failed.
 
     Failures here come from a context that a signal has already shut down, so they are not reported.
@@ -284,7 +434,7 @@ def _release(executor: SingleThreadedExecutor | None, node: DepthNode | None) ->
             executor.shutdown(timeout_sec=1.0)
     if node is not None:
         with contextlib.suppress(Exception):
-            worker_stopped = node.pipeline.stop_worker(timeout=_WORKER_STOP_TIMEOUT_S)
+            worker_stopped = node.stop_inference(timeout=_WORKER_STOP_TIMEOUT_S)
         with contextlib.suppress(Exception):
             node.destroy_node()
     with contextlib.suppress(Exception):

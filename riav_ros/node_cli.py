@@ -10,16 +10,22 @@ from typing import Sequence
 
 from riav_ros.param_table import parameter_rows
 
-__all__ = ["usage", "wants_help", "main"]
+__all__ = ["usage", "wants_help", "wants_lifecycle", "main"]
 
 USAGE = """\
-usage: riav-depth-node [--help] [--ros-args [-p NAME:=VALUE] [--params-file FILE] [-r FROM:=TO] ...]
+usage: riav-depth-node [--help] [--lifecycle] [--ros-args [-p NAME:=VALUE] [--params-file FILE] [-r FROM:=TO] ...]
 
 Live multi-view metric depth (RIAV-MVS) as a ROS 2 node.
+
+  --lifecycle  run as a managed (lifecycle) node: it starts unconfigured; configure loads the model,
+               activate subscribes and publishes, deactivate pauses, cleanup releases the model
+               (`ros2 lifecycle set /riav_depth_node configure`, then `... activate`)
 
   subscribes  image (sensor_msgs/Image; with image_transport:=compressed, image/compressed as
               sensor_msgs/CompressedImage), camera_info, pose (PoseStamped or Odometry)
   publishes   depth/image, depth/camera_info, points, confidence/image, /diagnostics
+  cameras     -p "cameras:=[front, left]" serves several cameras on one model: camera front reads
+              front/image, front/camera_info, front/pose and publishes front/depth/image, ...
 
 example:
   riav-depth-node --ros-args --params-file config/riav_node.yaml -p gru_iters:=8 \\
@@ -29,17 +35,27 @@ QoS: every input and output takes -p qos_overrides.<resolved topic>.subscription
   (policies: reliability, durability, history, depth), e.g.
   -p qos_overrides./camera/image_raw.subscription.reliability:=reliable
 
-Exit status: 0 on SIGINT/SIGTERM and for --help, 2 when a parameter (or the device) is refused at start-up.
+Exit status: 0 on SIGINT/SIGTERM and for --help, 2 when a parameter (or the device) is refused at start-up
+  (with --lifecycle a refusal fails the configure transition instead, and the node stays unconfigured).
 
 parameters (rw: changeable at runtime with `ros2 param set`; ro: read-only after start-up):"""
 
 
-def wants_help(argv: Sequence[str]) -> bool:
-    """``-h``/``--help`` among the node's own arguments (before ``--ros-args``)."""
+def _own_arguments(argv: Sequence[str]) -> list[str]:
+    """The node's own arguments: those before ``--ros-args`` (after it, everything is ROS's)."""
     own = list(argv[1:])
-    if "--ros-args" in own:
-        own = own[:own.index("--ros-args")]
+    return own[:own.index("--ros-args")] if "--ros-args" in own else own
+
+
+def wants_help(argv: Sequence[str]) -> bool:
+    """``-h``/``--help`` among the node's own arguments."""
+    own = _own_arguments(argv)
     return "-h" in own or "--help" in own
+
+
+def wants_lifecycle(argv: Sequence[str]) -> bool:
+    """``--lifecycle`` among the node's own arguments: the managed node instead of the plain one."""
+    return "--lifecycle" in _own_arguments(argv)
 
 
 def usage() -> str:

@@ -49,6 +49,7 @@ class ParamSpec:
     max: float | None = None
     step: float | None = None  # integer parameters only
     choices: tuple[str, ...] | None = None
+    element: type | None = None  # array parameters: the type of their items (float or str)
 
     @property
     def constraints(self) -> str:
@@ -64,10 +65,12 @@ class ParamSpec:
 
 
 def _p(default: Any, description: str, *, runtime: bool = False, min: float | None = None,
-       max: float | None = None, step: float | None = None, choices: tuple[str, ...] | None = None) -> Any:
+       max: float | None = None, step: float | None = None, choices: tuple[str, ...] | None = None,
+       element: type = float) -> Any:
     meta = {"description": description, "runtime": runtime, "min": min, "max": max, "step": step,
             "choices": choices}
     if isinstance(default, list):
+        meta["element"] = element
         return field(default_factory=lambda: tuple(default), metadata=meta)
     return field(default=default, metadata=meta)
 
@@ -77,6 +80,8 @@ ROS_OWNED_PARAMETERS = frozenset({"use_sim_time", "start_type_description_servic
 ROS_OWNED_PREFIXES = ("qos_overrides.",)
 
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
+_CAMERA_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*$")  # a relative ROS name
+MAX_CAMERAS = 16
 _PROVIDER = re.compile(r"^[A-Za-z]\w*ExecutionProvider$")
 
 
@@ -141,6 +146,9 @@ class NodeParams:
     tf_buffer_duration: float = _p(10.0, "pose_source tf: seconds of transforms kept behind each frame's newest "
                                    "(tf2's cache time)", min=0.1, max=3600.0)
     # -- input streams -----------------------------------------------------------------------------
+    cameras: tuple = _p([], "Camera names relative to the node's namespace, one stream each on one model (camera "
+                        "'front' reads front/image, front/camera_info, front/pose and publishes under front/); "
+                        "empty = one unnamed stream at the namespace root", element=str)
     image_transport: str = _p("raw", "Image input: raw (sensor_msgs/Image on 'image') or compressed "
                               "(sensor_msgs/CompressedImage on '<image>/compressed', JPEG or PNG)",
                               choices=("raw", "compressed"))
@@ -325,6 +333,7 @@ class NodeParams:
             raise ParamError("world_frame must name a frame when pose_source is tf")
         if self.pose_source == "tf" and self.camera_frame.lstrip("/") == self.world_frame.lstrip("/"):
             raise ParamError(f"camera_frame and world_frame are both {clip_repr(self.world_frame)}")
+        self._validate_cameras()
         values = self.camera_from_pose_frame
         if len(values) != 7 or not all(math.isfinite(v) for v in values):
             raise ParamError("camera_from_pose_frame must be 7 finite numbers [x y z qx qy qz qw]")
@@ -338,6 +347,18 @@ class NodeParams:
         reason = unsupported_reason(self.precision, self.device.split(":")[0])
         if reason is not None:
             raise ParamError(reason)
+
+    def _validate_cameras(self) -> None:
+        if len(self.cameras) > MAX_CAMERAS:
+            raise ParamError(f"cameras names {len(self.cameras)} cameras; at most {MAX_CAMERAS} are served")
+        for name in self.cameras:
+            if not _CAMERA_NAME.match(name):
+                raise ParamError(f"cameras: {clip_repr(name)} is not a relative ROS name (letters, digits, _ "
+                                 f"and /, starting with a letter)")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ParamError("cameras names a camera twice")
+
+
 def _coerce(spec: ParamSpec, value: Any) -> Any:
     """Value converted to the type of the spec's default, or ParamError naming both types."""
     default = spec.default
@@ -350,6 +371,9 @@ def _coerce(spec: ParamSpec, value: Any) -> Any:
         value = float(value) if ok else value
     elif isinstance(default, str):
         ok = isinstance(value, str)
+    elif spec.element is str:
+        ok = isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)
+        value = tuple(value) if ok else value
     else:  # float array
         try:
             value = tuple(float(v) for v in value)

@@ -21,10 +21,12 @@ TINY_NODE = {"inference_width": 96, "inference_height": 64, "gru_iters": 2, "n_m
 
 
 class NodeProcess:
-    """The console script with the packaged parameter file, TINY_NODE and `extra` ROS arguments after them."""
+    """The console script with the packaged parameter file, TINY_NODE and `extra` ROS arguments after them;
+    ``lifecycle`` runs the managed node (``--lifecycle``)."""
 
-    def __init__(self, checkpoint: Path, *extra: str, namespace: str, env: dict[str, str] | None = None) -> None:
-        cmd = [str(CONSOLE_SCRIPT), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
+    def __init__(self, checkpoint: Path, *extra: str, namespace: str, env: dict[str, str] | None = None,
+                 lifecycle: bool = False) -> None:
+        cmd = [str(CONSOLE_SCRIPT), *(["--lifecycle"] if lifecycle else []), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
                "-p", f"checkpoint:={checkpoint}", *[a for k, v in TINY_NODE.items() for a in ("-p", f"{k}:={v}")],
                "-r", f"__ns:={namespace}", *extra]
         self.namespace = namespace
