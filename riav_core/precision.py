@@ -11,10 +11,15 @@ import torch
 
 from .text import clip_repr
 
-__all__ = ["PRECISIONS", "PrecisionUnsupported", "autocast_dtype", "unsupported_reason"]
+__all__ = ["PRECISIONS", "ONNX_PRECISIONS", "ALL_PRECISIONS", "PrecisionUnsupported", "autocast_dtype",
+           "unsupported_reason", "backend_precision_reason"]
 
 #: Precision name -> autocast dtype (None: plain fp32, what parity with the authors' code is defined for).
 PRECISIONS: dict[str, torch.dtype | None] = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+#: What the onnxruntime backend runs: the exported graph, or its statically quantised int8 copy (CPU only).
+ONNX_PRECISIONS = ("fp32", "int8")
+#: Every precision a user can ask for (int8 with backend onnxruntime only).
+ALL_PRECISIONS = (*PRECISIONS, "int8")
 
 
 class PrecisionUnsupported(ValueError):
@@ -37,7 +42,11 @@ def cpu_has_native(precision: str) -> bool:
 
 
 def unsupported_reason(precision: str, device: torch.device | str) -> str | None:
-    """Why ``precision`` cannot run natively on ``device``, or None when it can (fp32 always can)."""
+    """Why ``precision`` cannot run natively on ``device`` in the torch model, or None when it can (fp32 always
+    can)."""
+    if precision == "int8":
+        return ("precision int8 is the statically quantised ONNX graph of the onnxruntime backend; the torch model "
+                "runs fp32, bf16 or fp16")
     if not isinstance(precision, str) or precision not in PRECISIONS:
         return f"precision must be one of {', '.join(PRECISIONS)}, got {clip_repr(precision)}"
     if precision == "fp32":
@@ -50,6 +59,25 @@ def unsupported_reason(precision: str, device: torch.device | str) -> str | None
                 "than fp32; use fp32 on this CPU")
     if kind == "cuda" and precision == "bf16" and not torch.cuda.is_bf16_supported(including_emulation=False):
         return "precision bf16 needs a CUDA device of compute capability 8.0 or newer; use fp16 or fp32"
+    return None
+
+
+def backend_precision_reason(precision: str, backend: str, device: str) -> str | None:
+    """Why ``precision`` cannot run with ``backend`` ("torch" or "onnxruntime") on ``device``, or None.
+
+    int8 is not emulated anywhere: it is onnxruntime's CPU provider running the quantised graph, so it needs
+    both backend onnxruntime and device cpu (the choice is explicit rather than implied, so a parameter file
+    always says which runtime serves the depth).
+    """
+    if backend != "onnxruntime":
+        if precision == "int8":
+            return "precision int8 needs backend onnxruntime (it runs the statically quantised ONNX graph)"
+        return unsupported_reason(precision, device)
+    if precision not in ONNX_PRECISIONS:
+        return (f"precision {clip_repr(precision)} needs backend torch: the onnxruntime graphs are "
+                f"{' or '.join(ONNX_PRECISIONS)}")
+    if precision == "int8" and torch.device(device).type != "cpu":
+        return f"precision int8 runs on the CPU (onnxruntime's CPU provider), not device {clip_repr(device)}"
     return None
 
 

@@ -74,6 +74,9 @@ def prediction_details(backend: DepthBackend, gru_iters: int, n_measurement_fram
     details: dict[str, Any] = {"gru_iters": run.used.iters, "n_measurement_frames": run.used.views - 1}
     if run.used != run.requested:
         state = "export failed, see the log" if run.requested in run.failed else "exporting, applies when done"
+        precision = "" if run.requested.precision == "fp32" else f", {run.requested.precision}"
         details["onnx_pending"] = (f"gru_iters {run.requested.iters}, {run.requested.views - 1} measurement "
-                                   f"frames ({state})")
+                                   f"frames{precision} ({state})")
+    if run.used.precision != "fp32":
+        details["precision_run"] = run.used.precision
     return details

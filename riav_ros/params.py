@@ -14,7 +14,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
-from riav_core.precision import unsupported_reason
+from riav_core.precision import ALL_PRECISIONS, backend_precision_reason
 from riav_core.text import clip_repr
 
 __all__ = ["ParamError", "ParamSpec", "NodeParams", "OUTPUT_KEYS", "OUTPUT_TOPICS", "ON_REQUEST_OUTPUTS"]
@@ -109,7 +109,9 @@ class NodeParams:
                           "for", runtime=True, min=0.0, max=100.0)
     precision: str = _p("fp32", "Numeric precision of inference: fp32, or bf16/fp16 autocast where the device runs "
                         "them natively (refused on a CPU without AVX512-BF16/AMX instead of running emulated; "
-                        "torch backend only)", runtime=True, choices=("fp32", "bf16", "fp16"))
+                        "torch backend only), or int8 (backend onnxruntime, device cpu: the statically quantised "
+                        "graph, calibrated on synthetic keyframes when first used)", runtime=True,
+                        choices=ALL_PRECISIONS)
     max_depth: float = _p(0.0, "Farthest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=1000.0)
     depth_range_mode: str = _p("fixed", "fixed: planes over min_depth-max_depth; auto: planes follow the previous "
@@ -342,9 +344,7 @@ class NodeParams:
             raise ParamError(f"camera_from_pose_frame quaternion has norm {norm:.4f}; it must be a unit quaternion")
 
 
-        if self.backend == "onnxruntime" and self.precision != "fp32":
-            raise ParamError(f"precision {self.precision} needs backend torch: the onnxruntime graphs are fp32")
-        reason = unsupported_reason(self.precision, self.device.split(":")[0])
+        reason = backend_precision_reason(self.precision, self.backend, self.device.split(":")[0])
         if reason is not None:
             raise ParamError(reason)
 

@@ -1,14 +1,16 @@
 """ONNX files exported on first use and kept, verified and bounded, under the user's cache directory.
 
     $XDG_CACHE_HOME/riav_ros/onnx/   (default ~/.cache/riav_ros/onnx/)
-      <variant>-<model key[:16]>-T<iters>-<W>x<H>-N<views>-opset<K>.onnx   the graph
+      <variant>-<model key[:16]>-T<iters>-<W>x<H>-N<views>-opset<K>.onnx   the graph (fp32)
+      <same stem>-int8-<calibration[:8]>.onnx                           its int8 copy (riav_core.export.quantize)
       <same stem>.json                                               its record: key fields, sha256, last use
       <same stem>.trt/                                               TensorRT engines built from this graph
 
 The model key is a sha256 over everything the graph depends on but the spec: the source of the riav_core
 modules the exported graph is built from (found by following their imports), the torch and onnx versions, the
-weights and the variant; the name adds the spec. A changed model source, exporter or weight therefore never
-reuses an old file.
+weights and the variant; the name adds the spec. An int8 graph's key adds its precision, the identity of its
+calibration set and of the quantiser (riav_core.export.quantize's source, the onnxruntime version). A changed
+model source, exporter, weight, calibration set or quantiser therefore never reuses an old file.
 
 On every load the record must name the expected key fields and the file's own sha256 (streamed) must match it;
 a file without a record, with another record or with other bytes is deleted (it carries this cache's name in
@@ -42,6 +44,7 @@ from ..atomic_file import write_bytes_atomically
 from ..model import RIAVMVS
 from ..text import clip_repr
 from .onnx_file import ExportSpec, export_onnx, file_sha256
+from .quantize import CalibrationSet, quantize_graph, quantizer_sha256
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +52,7 @@ log = logging.getLogger(__name__)
 RECORD_FORMAT = 1
 #: The modules whose code the exported graph is traced from; their riav_core imports are followed from here.
 GRAPH_ROOT_MODULES = ("riav_core.export.graph", "riav_core.export.onnx_file")
-_ENTRY_NAME = re.compile(r"^[a-z0-9_]+-[0-9a-f]{16}-T\d+-\d+x\d+-N\d+-opset\d+$")
+_ENTRY_NAME = re.compile(r"^[a-z0-9_]+-[0-9a-f]{16}-T\d+-\d+x\d+-N\d+-opset\d+(-int8-[0-9a-f]{8})?$")
 _MAX_RECORD_BYTES = 64 * 1024
 
 
@@ -166,6 +169,9 @@ def entry_fields(variant: str, weights_hash: str, spec: ExportSpec) -> dict[str,
         "onnx": _onnx_version(), "weights_sha256": weights_hash, "variant": variant}
     fields["model_key"] = _json_sha256(fields)
     fields.update(iters=spec.iters, width=spec.width, height=spec.height, views=spec.views, opset=spec.opset)
+    if spec.precision != "fp32":  # fp32 records keep the fields (and names) they have always had
+        fields.update(precision=spec.precision, calibration=(spec.calibration or CalibrationSet()).identity(),
+                      quantizer=quantizer_sha256())
     fields["key"] = _json_sha256(fields)
     return fields
 
@@ -176,8 +182,11 @@ def _json_sha256(values: dict[str, Any]) -> str:
 
 def entry_stem(fields: dict[str, Any]) -> str:
     """The file name (without extension): the model key's start and the spec, readable in a listing."""
-    return (f"{fields['variant']}-{fields['model_key'][:16]}-T{fields['iters']}-{fields['width']}x"
+    stem = (f"{fields['variant']}-{fields['model_key'][:16]}-T{fields['iters']}-{fields['width']}x"
             f"{fields['height']}-N{fields['views']}-opset{fields['opset']}")
+    if "precision" in fields:
+        stem += f"-{fields['precision']}-{fields['calibration'][:8]}"
+    return stem
 
 
 # -------------------------------------------------------------------------------------------- the files
@@ -224,14 +233,18 @@ class OnnxCache:
         """The verified entry for (model, spec), exported now when missing or not valid.
 
         exporter: called like export_onnx (default); riav_core.export.child_export.export_in_child exports in
-        a child process.
+        a child process. Without one, an int8 spec whose fp32 graph is cached is quantised from that graph.
         """
         entry = self.entry(model.variant, weights_hash, spec)
         if self.lookup(entry):
             return entry
         started = time.monotonic()
-        (exporter or export_onnx)(model, entry.onnx, spec, checkpoint_sha256=checkpoint_sha256,
-                                  weights_hash=weights_hash)
+        source = self.entry(model.variant, weights_hash, spec.float_spec) if spec.precision != "fp32" else None
+        if source is not None and exporter is None and self.lookup(source):  # quantise the cached fp32 graph
+            quantize_graph(source.onnx, entry.onnx, spec.calibration or CalibrationSet())
+        else:
+            (exporter or export_onnx)(model, entry.onnx, spec, checkpoint_sha256=checkpoint_sha256,
+                                      weights_hash=weights_hash)
         self.record(entry)
         log.info("exported %s in %.1f s", entry.onnx, time.monotonic() - started)
         self.evict(keep=entry)

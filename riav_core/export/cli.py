@@ -1,10 +1,13 @@
 """riav-export-onnx: one checkpoint, one GRU iteration count, one size, one view count -> one ONNX file.
 
     riav-export-onnx CHECKPOINT -o OUT.onnx --iters 12 --size 320x256 --views 3 [--opset 17] [--overwrite]
+                     [--precision int8 [--calibration-sequences 4] [--calibration-folder FOLDER]]
 
 CHECKPOINT is any file riav_core.load_model reads (official releases, project checkpoints) or `default` for the
 packaged weights. Inputs of the file: images [1,N,3,H,W] in [0,1], intrinsics [1,N,3,3] pixels, cam_to_world
 [1,N,4,4], depth_range [2] metres; outputs depth [1,1,H,W] metres (+ confidence [1,1,H,W] for the full variant).
+--precision int8 writes the statically quantised copy (QDQ convolutions, riav_core.export.quantize) calibrated on
+keyframes of synthetic training sequences and, with --calibration-folder, of a real recording (frames 0-1499).
 Exit status: 0 written, 1 checkpoint or export problem, 2 usage error (including an existing OUT without
 --overwrite).
 """
@@ -16,7 +19,8 @@ import time
 from pathlib import Path
 
 from ..checkpoint import DEFAULT_WEIGHTS, CheckpointError, load_model
-from .onnx_file import DEFAULT_OPSET, OPSETS, ExportSpec, export_onnx, file_sha256
+from .onnx_file import DEFAULT_OPSET, GRAPH_PRECISIONS, OPSETS, ExportSpec, export_onnx, file_sha256
+from .quantize import CalibrationSet
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -36,13 +40,24 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--opset", type=int, default=DEFAULT_OPSET,
                         help=f"ONNX opset, {OPSETS.start}..{OPSETS.stop - 1} (default {DEFAULT_OPSET})")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    parser.add_argument("--precision", choices=GRAPH_PRECISIONS, default="fp32",
+                        help="fp32 (default) or int8 (statically quantised convolutions, for the CPU)")
+    parser.add_argument("--calibration-sequences", type=int, default=CalibrationSet.synthetic_sequences,
+                        help="int8: synthetic sequences whose keyframes calibrate the activation ranges "
+                             f"(default {CalibrationSet.synthetic_sequences})")
+    parser.add_argument("--calibration-folder", default="",
+                        help="int8: a recording folder (riav-eval --data layout) adding real keyframes")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    spec = ExportSpec(args.iters, *args.size, args.views, args.opset)
     try:
+        calibration = None
+        if args.precision == "int8":
+            calibration = CalibrationSet(synthetic_sequences=args.calibration_sequences,
+                                         real_folder=args.calibration_folder)
+        spec = ExportSpec(args.iters, *args.size, args.views, args.opset, args.precision, calibration)
         spec.validate()
     except ValueError as err:
         print(f"riav-export-onnx: {err}", file=sys.stderr)
@@ -64,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"riav-export-onnx: export failed: {type(err).__name__}: {str(err)[:500]}", file=sys.stderr)
         return 1
     print(f"wrote {args.output} ({model.variant}, T={spec.iters}, {spec.width}x{spec.height}, {spec.views} views, "
-          f"opset {spec.opset}) in {time.monotonic() - started:.1f} s")
+          f"opset {spec.opset}, {spec.precision}) in {time.monotonic() - started:.1f} s")
     return 0
 
 

@@ -8,13 +8,15 @@ file is written next to its destination and renamed into place, so a reader neve
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import os
 import secrets
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import metadata as importlib_metadata
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -24,18 +26,23 @@ from .graph import INPUT_NAMES, FixedIterationForward, output_names
 #: GridSample needs opset 16; TensorRT 8.6 (JetPack 6) parses up to 17, newer TensorRT releases more.
 DEFAULT_OPSET = 17
 OPSETS = range(16, 21)
+#: fp32: the traced graph; int8: its statically quantised copy (riav_core.export.quantize).
+GRAPH_PRECISIONS = ("fp32", "int8")
 META_PREFIX = "riav."
 
 
 @dataclass(frozen=True)
 class ExportSpec:
-    """What one ONNX file is fixed to: GRU iterations, input size in pixels, number of views, ONNX opset."""
+    """What one ONNX file is fixed to: GRU iterations, input size in pixels, number of views, ONNX opset, and
+    its precision (int8: with the calibration set its activation ranges come from; None = CalibrationSet())."""
 
     iters: int
     width: int
     height: int
     views: int
     opset: int = DEFAULT_OPSET
+    precision: str = "fp32"
+    calibration: Any = None  # a riav_core.export.quantize.CalibrationSet, for int8 only
 
     def validate(self) -> None:
         if self.iters < 1:
@@ -46,6 +53,17 @@ class ExportSpec:
             raise ValueError(f"views must be >= 2 (a reference and a source), got {self.views}")
         if self.opset not in OPSETS:
             raise ValueError(f"opset must be in {OPSETS.start}..{OPSETS.stop - 1}, got {self.opset}")
+        if self.precision not in GRAPH_PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(GRAPH_PRECISIONS)}, got {self.precision!r:.40}")
+        if self.precision == "fp32" and self.calibration is not None:
+            raise ValueError("a calibration set belongs to an int8 graph, not an fp32 one")
+        if self.calibration is not None:
+            self.calibration.validate()
+
+    @property
+    def float_spec(self) -> "ExportSpec":
+        """The fp32 graph this one is (or would be) quantised from."""
+        return replace(self, precision="fp32", calibration=None)
 
 
 def project_version() -> str:
@@ -90,13 +108,22 @@ def export_onnx(model: RIAVMVS, path: str | Path, spec: ExportSpec, checkpoint_s
     """Write `model` at `spec` to `path` (checked with onnx.checker, metadata attached); returns the path.
 
     `checkpoint_sha256` is the hash of the file the weights came from (empty for an in-memory model);
-    `weights_hash` is weights_sha256(model), computed when not given.
+    `weights_hash` is weights_sha256(model), computed when not given. An int8 spec exports the fp32 graph
+    beside `path` under a temporary name, quantises it into `path` (calibration included) and removes it.
     """
     import onnx
 
     spec.validate()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if spec.precision == "int8":
+        source = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.fp32.partial")
+        try:
+            export_onnx(model, source, spec.float_spec, checkpoint_sha256, weights_hash)
+            quantize = _quantizer()
+            return quantize.quantize_graph(source, path, spec.calibration or quantize.CalibrationSet())
+        finally:
+            source.unlink(missing_ok=True)
     was_training = model.training
     graph = FixedIterationForward(model.eval(), spec.iters).eval()
     tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.partial")
@@ -124,6 +151,13 @@ def export_onnx(model: RIAVMVS, path: str | Path, spec: ExportSpec, checkpoint_s
         tmp.unlink(missing_ok=True)
         model.train(was_training)
     return path
+
+
+def _quantizer() -> Any:
+    """riav_core.export.quantize, imported by name: the quantiser is no part of the traced graph, so it must not
+    enter the fp32 graph's code identity (riav_core.export.cache follows import statements from this module);
+    int8 cache keys name it and its calibration set separately."""
+    return importlib.import_module(f"{__package__}.quantize")
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:

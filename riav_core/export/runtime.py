@@ -3,17 +3,18 @@
     model = OnnxRuntimeModel(riav_core.load_model(path), device="cpu")
     out = model(images, intrinsics, cam_to_world, iters=12, depth_range=(0.25, 20.0))   # out["depth"], ...
 
-One onnxruntime InferenceSession per (iters, width, height, views), created from the verified cached export
-(riav_core.export.cache) the first time that combination is asked for; exports and session builds (a TensorRT
-engine build takes minutes) run one at a time.
+One onnxruntime InferenceSession per (iters, width, height, views, precision), created from the verified cached
+export (riav_core.export.cache) the first time that combination is asked for; exports, int8 quantisations and
+session builds (a TensorRT engine build takes minutes) run one at a time. ``precision="int8"`` runs the statically
+quantised copy of the graph (riav_core.export.quantize; CPU only), calibrated on ``calibration``.
 
 - ``background_exports = False`` (default: tools, replay): the call prepares its graph in the calling thread
   and waits, so every call runs exactly the iteration count and views it asked for.
 - ``background_exports = True`` (the live node): a call whose graph is not ready starts its preparation on a
   background thread (the export itself in a child process, see child_export) and runs the most recently used
   ready graph of the same size with at most as many views (the first views of the input: the reference and
-  the best measurement frames); ``last_run`` says what ran. Only when no such graph exists does the call wait.
-  A preparation that failed is not retried in this mode.
+  the best measurement frames), one of the requested precision first; ``last_run`` says what ran. Only when
+  no such graph exists does the call wait. A preparation that failed is not retried in this mode.
 
 Execution providers are tried in the given order (default TensorRT, CUDA, CPU) among those this onnxruntime
 build has; with a CUDA device an InferenceSession that would run on the CPU is an error, never a silent fallback.
@@ -38,7 +39,8 @@ from ..text import clip_repr
 from .cache import CacheEntry, CacheLimits, OnnxCache
 from .child_export import export_in_child
 from .graph import INPUT_NAMES, output_names
-from .onnx_file import DEFAULT_OPSET, ExportSpec, weights_sha256
+from .onnx_file import DEFAULT_OPSET, GRAPH_PRECISIONS, ExportSpec, weights_sha256
+from .quantize import CalibrationSet
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +111,8 @@ class OnnxRuntimeModel:
 
     def __init__(self, model: RIAVMVS, *, device: str = "cpu", providers: Sequence[str] = DEFAULT_PROVIDERS,
                  cache_dir: str | Path | None = None, threads: int | None = None, max_graphs: int = 4,
-                 opset: int = DEFAULT_OPSET, cache_limits: CacheLimits = CacheLimits()) -> None:
+                 opset: int = DEFAULT_OPSET, cache_limits: CacheLimits = CacheLimits(),
+                 calibration: CalibrationSet = CalibrationSet()) -> None:
         self._ort = import_onnxruntime()
         self.model = model
         self.device = device
@@ -119,6 +122,8 @@ class OnnxRuntimeModel:
         self.threads = threads
         self.max_graphs = max_graphs
         self.opset = opset
+        #: the keyframes that calibrate int8 graphs (part of their cache key)
+        self.calibration = calibration
         #: True: a graph that is not ready is prepared in the background meanwhile (see the module docstring)
         self.background_exports = False
         #: How background mode exports: in a child process (called like export_onnx)
@@ -208,6 +213,8 @@ class OnnxRuntimeModel:
         options = self._ort.SessionOptions()
         threads = self.threads if self.threads is not None else torch.get_num_threads()
         options.intra_op_num_threads = threads
+        options.graph_optimization_level = self._ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.execution_mode = self._ort.ExecutionMode.ORT_SEQUENTIAL
         options.inter_op_num_threads = 1
         with _session_builds:
             if _exiting.is_set():
@@ -245,11 +252,11 @@ class OnnxRuntimeModel:
         with self._lock:
             if spec in self._graphs:  # became ready just now
                 return spec, self._graphs[spec]
-            stand_ins = [(s.views, order, s) for order, s in enumerate(self._graphs)
+            stand_ins = [(s.precision == spec.precision, s.views, order, s) for order, s in enumerate(self._graphs)
                          if (s.width, s.height, s.opset) == (spec.width, spec.height, spec.opset)
                          and s.views <= spec.views]
             if stand_ins:
-                used = max(stand_ins)[2]
+                used = max(stand_ins)[-1]
                 self._graphs.move_to_end(used)
                 return used, self._graphs[used]
         return spec, future.result()  # nothing to run meanwhile; raises when the preparation failed
@@ -257,8 +264,12 @@ class OnnxRuntimeModel:
     def __call__(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                  iters: int | None = None, depth_range: tuple[float, float] | None = None,
                  precision: str = "fp32") -> dict[str, torch.Tensor]:
-        if precision != "fp32":  # the exported graphs are fp32; the same call as the torch model otherwise
-            raise ValueError(f"the onnxruntime backend runs fp32 graphs only, not {clip_repr(precision)}")
+        if precision not in GRAPH_PRECISIONS:  # the same call as the torch model otherwise
+            raise ValueError(f"the onnxruntime backend runs {' or '.join(GRAPH_PRECISIONS)} graphs, not "
+                             f"{clip_repr(precision)}")
+        if precision == "int8" and self.device != "cpu":
+            raise ValueError(f"int8 graphs are calibrated for onnxruntime's CPU provider; device={self.device} "
+                             "runs fp32")
         config = self.model.config
         iters = config.default_iters if iters is None else int(iters)
         depth_range = (config.min_depth, config.max_depth) if depth_range is None else depth_range
@@ -267,7 +278,8 @@ class OnnxRuntimeModel:
         if images.shape[0] != 1:
             raise ValueError(f"the ONNX graph takes one sample (batch 1), got a batch of {images.shape[0]}")
         n, _, height, width = images.shape[1:]
-        requested = ExportSpec(iters, width, height, n, self.opset)
+        requested = ExportSpec(iters, width, height, n, self.opset, precision,
+                               self.calibration if precision == "int8" else None)
         used, graph = self._session_for(requested)
         views = used.views  # a stand-in with fewer views runs the reference and the first (best) sources
         feeds = dict(zip(INPUT_NAMES, (_numpy(images[:, :views]), _numpy(intrinsics[:, :views]),
@@ -286,7 +298,7 @@ class OnnxRuntimeModel:
 
 
 def _describe(spec: ExportSpec) -> str:
-    return f"T={spec.iters}, {spec.views} views, {spec.width}x{spec.height}"
+    return f"T={spec.iters}, {spec.views} views, {spec.width}x{spec.height}, {spec.precision}"
 
 
 def _numpy(tensor: torch.Tensor) -> np.ndarray:
