@@ -504,6 +504,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--held-out", type=int, default=10, help="further pairs to score on only (default 10)")
     p.add_argument("--points", type=int, default=FitConfig.points_per_pair, help="depth points per pair")
     p.add_argument("--iterations", type=int, default=120, help="Adam iterations per coarse-to-fine stage")
+    p.add_argument("--refine-iterations", type=int, default=0,
+                   help="L-BFGS polish after Adam (default 0: on RedKitchen it drifts along the flat valley of "
+                        "focal length against depth offset without lowering the loss)")
     p.add_argument("--initial-focal", type=float, help="colour focal length to start from (default: depth fx)")
     p.add_argument("--fit-principal-point", action="store_true", help="fit cx, cy too (default: fixed)")
     p.add_argument("--frame-range", metavar="START:END", help="only frames START..END-1 (frame numbers)")
@@ -519,6 +522,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     config = FitConfig(points_per_pair=args.points, fit_principal_point=args.fit_principal_point,
+                       refine_iterations=args.refine_iterations,
                        stages=tuple((sigma, args.iterations) for sigma, _ in FitConfig.stages))
     try:
         record = fit_folder(args.folder, args.pairs, args.held_out, args.initial_focal, config,
