@@ -15,6 +15,7 @@ from typing import Any, Iterable
 
 import numpy as np
 from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
@@ -30,7 +31,7 @@ __all__ = [
     "camera_info_to_camera", "make_camera_info",
     "depth_to_pointcloud", "pointcloud_to_numpy", "pack_rgb", "unpack_rgb",
     "quaternion_to_matrix", "matrix_to_quaternion", "transform_from_xyz_quat",
-    "check_rigid_transform", "pose_msg_to_cam_to_world",
+    "check_rigid_transform", "pose_msg_to_cam_to_world", "cam_to_world_to_pose_msg",
 ]
 
 
@@ -486,3 +487,12 @@ def pose_msg_to_cam_to_world(msg: Any, pose_from_camera: np.ndarray | None = Non
     if pose_from_camera is not None:
         T = T @ pose_from_camera
     return T
+
+
+def cam_to_world_to_pose_msg(cam_to_world: np.ndarray, header: Header) -> PoseStamped:
+    """4x4 camera-to-world -> PoseStamped in ``header``'s frame (the inverse of pose_msg_to_cam_to_world)."""
+    msg = PoseStamped(header=header)
+    p, o = msg.pose.position, msg.pose.orientation
+    p.x, p.y, p.z = (float(v) for v in cam_to_world[:3, 3])
+    o.x, o.y, o.z, o.w = (float(v) for v in matrix_to_quaternion(np.asarray(cam_to_world)[:3, :3]))
+    return msg

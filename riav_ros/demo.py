@@ -30,7 +30,6 @@ from typing import Any, Sequence, TextIO
 import numpy as np
 import torch
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import PoseStamped
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from std_msgs.msg import Header
 
@@ -38,7 +37,7 @@ from riav_core.checkpoint import DEFAULT_WEIGHTS
 from riav_core.data.synthetic import NoiseConfig, make_sequence
 from riav_core.evaluation.metrics import METRIC_NAMES
 from riav_ros.bag import BagWriter
-from riav_ros.conversions import depth_to_image, make_camera_info, matrix_to_quaternion, numpy_to_image
+from riav_ros.conversions import cam_to_world_to_pose_msg, depth_to_image, make_camera_info, numpy_to_image
 from riav_ros.params import ParamError
 from riav_ros.replay import ReplaySummary, ReplayTopics, make_params, parse_overrides, replay
 
@@ -78,14 +77,6 @@ def _stamp_ns(index: int, fps: float) -> int:
     return START_NS + int(round(index * 1e9 / fps))
 
 
-def _pose_msg(header: Header, cam_to_world: np.ndarray) -> PoseStamped:
-    msg = PoseStamped(header=header)
-    p, o = msg.pose.position, msg.pose.orientation
-    p.x, p.y, p.z = (float(v) for v in cam_to_world[:3, 3])
-    o.x, o.y, o.z, o.w = (float(v) for v in matrix_to_quaternion(cam_to_world[:3, :3]))
-    return msg
-
-
 def make_demo_bag(output: str | Path, *, seed: int = DEMO_SEED, frames: int = 150, width: int = 320,
                   height: int = 256, fps: float = 15.0, pose_noise_deg: float = 0.0, pose_noise_m: float = 0.0,
                   topics: ReplayTopics = DEMO_TOPICS, overwrite: bool = False, batch: int = 8,
@@ -122,7 +113,7 @@ def make_demo_bag(output: str | Path, *, seed: int = DEMO_SEED, frames: int = 15
                 camera = Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=CAMERA_FRAME)
                 world = Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=WORLD_FRAME)
                 writer.write(topics.camera_info, make_camera_info(camera, K, width, height), t_ns)
-                writer.write(topics.pose, _pose_msg(world, poses[j]), t_ns)
+                writer.write(topics.pose, cam_to_world_to_pose_msg(poses[j], world), t_ns)
                 if topics.gt_depth:
                     gt = np.where(depth[j] > 0, depth[j], np.float32(np.nan))
                     writer.write(topics.gt_depth, depth_to_image(gt, camera), t_ns)

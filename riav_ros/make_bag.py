@@ -37,11 +37,12 @@ from sensor_msgs.msg import CompressedImage
 from std_msgs.msg import Header
 
 from riav_core.data.rgbd_folder import (
-    FrameRange, RepeatConfig, RgbdFolder, load_depth_mm, parse_frame_range, read_rgbd_folder,
+    CameraRegistration, FrameRange, RepeatConfig, RgbdFolder, parse_frame_range, read_registration,
+    read_rgbd_folder,
 )
 from riav_ros.bag import BagWriter
-from riav_ros.conversions import make_camera_info, numpy_to_image
-from riav_ros.demo import CAMERA_FRAME, DEMO_TOPICS, START_NS, _pose_msg
+from riav_ros.conversions import cam_to_world_to_pose_msg, make_camera_info, numpy_to_image
+from riav_ros.demo import CAMERA_FRAME, DEMO_TOPICS, START_NS
 
 __all__ = ["MadeBag", "make_bag", "main", "WORLD_FRAME", "COMPRESSED_IMAGE_TOPIC"]
 
@@ -121,9 +122,10 @@ def _write_frames(writer: BagWriter, folder: RgbdFolder, fps: float, raw_images:
         t_ns = stamp_ns(number, fps)
         camera = _header(t_ns, CAMERA_FRAME)
         writer.write(info_topic, make_camera_info(camera, folder.K, *size), t_ns)
-        writer.write(pose_topic, _pose_msg(_header(t_ns, WORLD_FRAME), folder.cam_to_world[index]), t_ns)
-        if folder.depth_paths is not None:
-            writer.write(depth_topic, numpy_to_image(load_depth_mm(folder.depth_paths[index]), "16UC1", camera), t_ns)
+        writer.write(pose_topic, cam_to_world_to_pose_msg(folder.cam_to_world[index], _header(t_ns, WORLD_FRAME)), t_ns)
+        if folder.depth_paths is not None:  # millimetres again, registered into the colour camera if asked
+            depth_mm = np.rint(folder.load_depth(index) * np.float32(1000.0)).astype(np.uint16)
+            writer.write(depth_topic, numpy_to_image(depth_mm, "16UC1", camera), t_ns)
         if raw_images:
             writer.write(image_topic, numpy_to_image(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), "rgb8", camera), t_ns)
         else:
@@ -138,13 +140,14 @@ def _write_frames(writer: BagWriter, folder: RgbdFolder, fps: float, raw_images:
 
 def make_bag(folder: str | Path, output: str | Path, *, fps: float = 30.0, frames: FrameRange | None = None,
              raw_images: bool = False, keep_repeats: bool = False, overwrite: bool = False,
-             progress: TextIO | None = None) -> MadeBag:
+             registration: CameraRegistration | None = None, progress: TextIO | None = None) -> MadeBag:
     """Write ``folder`` as the bare MCAP ``output`` (layout in the module docstring); atomic (temp + rename)."""
     if not fps > 0:
         raise MakeBagError(f"fps must be > 0, got {fps}")
     output = Path(output)
     _check_output(output, overwrite)
-    source = read_rgbd_folder(folder, frames, repeats=None if keep_repeats else RepeatConfig())
+    source = read_rgbd_folder(folder, frames, repeats=None if keep_repeats else RepeatConfig(),
+                              registration=registration)
     output.parent.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix=f".{output.name}.", dir=output.parent))
     try:
@@ -167,11 +170,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--raw-images", action="store_true", help="rgb8 Image messages instead of the files' bytes")
     ap.add_argument("--keep-repeats", action="store_true", help="keep frames that repeat the previous one")
     ap.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it is an existing regular file")
+    ap.add_argument("--registration", type=Path, metavar="JSON",
+                    help="depth-to-colour registration (riav-fit-registration): depth registered into the colour "
+                         "camera, colour K and colour-camera poses")
     args = ap.parse_args(argv)
     try:
+        registration = None if args.registration is None else read_registration(args.registration)
         bag = make_bag(args.folder, args.output, fps=args.fps, frames=parse_frame_range(args.frame_range),
                        raw_images=args.raw_images, keep_repeats=args.keep_repeats, overwrite=args.overwrite,
-                       progress=sys.stderr)
+                       registration=registration, progress=sys.stderr)
     except (OSError, ValueError) as err:  # missing/unreadable files, bad pose, refused output, full disk
         print(f"riav-make-bag: {err}", file=sys.stderr)
         return 1

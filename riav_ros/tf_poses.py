@@ -17,10 +17,12 @@ from typing import Any
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped
+from std_msgs.msg import Header
 
 from riav_core.text import clip_repr
 from riav_ros.bag import BagReader
-from riav_ros.conversions import ConversionError, matrix_to_quaternion, stamp_to_seconds, transform_from_xyz_quat
+from riav_ros.conversions import (ConversionError, cam_to_world_to_pose_msg, stamp_to_seconds,
+                                  transform_from_xyz_quat)
 from riav_ros.tf_tree import TransformLookupError, TransformTree
 
 __all__ = ["TF_TYPE", "TF_TOPICS", "add_tf_message", "pose_stamped", "load_transform_tree", "TfPoses",
@@ -74,13 +76,8 @@ def add_tf_message(tree: TransformTree, msg: Any, topic: str) -> int:
 
 def pose_stamped(world_from_camera: np.ndarray, stamp: Any, world: str) -> PoseStamped:
     """A looked-up pose as the PoseStamped the pipeline takes: ``stamp`` (a Time) copied, frame ``world``."""
-    msg = PoseStamped()
-    msg.header.stamp = Time(sec=int(stamp.sec), nanosec=int(stamp.nanosec))
-    msg.header.frame_id = world
-    p, o = msg.pose.position, msg.pose.orientation
-    p.x, p.y, p.z = (float(v) for v in world_from_camera[:3, 3])
-    o.x, o.y, o.z, o.w = (float(v) for v in matrix_to_quaternion(world_from_camera[:3, :3]))
-    return msg
+    header = Header(stamp=Time(sec=int(stamp.sec), nanosec=int(stamp.nanosec)), frame_id=world)
+    return cam_to_world_to_pose_msg(world_from_camera, header)
 
 
 def load_transform_tree(reader: BagReader, topics: list[str],

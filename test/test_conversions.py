@@ -279,3 +279,16 @@ def test_an_unbounded_encoding_string_is_echoed_cut_short():
         cv.image_to_rgb8(msg)
     assert err.value.reason == "unknown_encoding" and "'yuvyuv" in err.value.detail
     assert len(err.value.detail) < 150, len(err.value.detail)
+
+
+def test_a_pose_message_round_trips_a_camera_to_world_matrix():
+    from std_msgs.msg import Header
+
+    c, s = np.cos(0.3), np.sin(0.3)
+    T = np.array([[c, 0.0, s, 1.5], [0.0, 1.0, 0.0, -0.25], [-s, 0.0, c, 2.0], [0.0, 0.0, 0.0, 1.0]])
+    msg = cv.cam_to_world_to_pose_msg(T, Header(frame_id="map"))
+    assert msg.header.frame_id == "map"
+    assert (msg.pose.position.x, msg.pose.position.y, msg.pose.position.z) == (1.5, -0.25, 2.0)
+    q = msg.pose.orientation  # a rotation of 0.3 rad about y: (0, sin 0.15, 0, cos 0.15)
+    np.testing.assert_allclose([q.x, q.y, q.z, q.w], [0.0, np.sin(0.15), 0.0, np.cos(0.15)], atol=1e-12)
+    np.testing.assert_allclose(cv.pose_msg_to_cam_to_world(msg), T, atol=1e-12)

@@ -122,3 +122,29 @@ def test_a_bad_folder_writes_nothing(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["seq"]  # neither the bag nor a temporary file
     with pytest.raises(ValueError, match=".mcap"):
         make_bag(root, tmp_path / "out.bag")
+
+
+def test_a_registration_gives_colour_camera_poses_and_registered_depth(tmp_path):
+    """Colour camera 2 cm to the right of the depth camera (x), same K: poses move by -2 cm along the camera's
+    x axis, and every registered depth value is one of the recorded ones (a sideways shift keeps z)."""
+    from riav_core.data.rgbd_folder import CameraRegistration
+
+    root = write_folder(tmp_path / "seq", count=3)
+    color_from_depth = np.eye(4)
+    color_from_depth[0, 3] = 0.02
+    registration = CameraRegistration(color_K=K, depth_K=K, color_from_depth=color_from_depth)
+    out = tmp_path / "registered.mcap"
+    make_bag(root, out, fps=FPS, registration=registration)
+    reader = BagReader(out)
+    poses = [m.msg for m in reader.messages(["/camera/pose"])]
+    depths = [m.msg for m in reader.messages(["/camera/depth/ground_truth"])]
+    assert len(poses) == len(depths) == 3
+    for number, (pose_msg, depth_msg) in enumerate(zip(poses, depths)):
+        depth_pose = pose(number * 0.04, 0.3 * number)
+        expected = depth_pose[:3, 3] - 0.02 * depth_pose[:3, 0]
+        np.testing.assert_allclose(pose_msg_to_cam_to_world(pose_msg)[:3, 3], expected, atol=1e-9)
+        registered = np.frombuffer(bytes(depth_msg.data), "<u2").reshape(HEIGHT, WIDTH)
+        recorded = depth_mm(number)
+        assert 0.5 * np.count_nonzero(recorded) < np.count_nonzero(registered) <= np.count_nonzero(recorded)
+        assert set(np.unique(registered[registered > 0])) <= set(np.unique(recorded[recorded > 0]))
+        assert not np.array_equal(registered, recorded)  # the depth did move into the colour camera
