@@ -29,6 +29,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from std_srvs.srv import Trigger
 
 from riav_ros.diagnostics import DiagnosticsBuilder
 from riav_ros.inference_worker import InferenceWorker
@@ -218,7 +219,7 @@ class CameraStream:
             pipeline.stats.snapshot(), stamp=stamp, model_info=pipeline.model_info,
             stale_timeout=pipeline.params.stale_input_timeout, uptime_s=uptime_s,
             input_warnings=([warning] if warning else []) + pipeline.input_warnings,
-            depth_wanted=pipeline.depth_wanted).status
+            depth_wanted=pipeline.depth_wanted, adaptation=pipeline.adaptation_status() or {}).status
 
     def _check_pose_publishers(self) -> str:
         """A warning when the pose topic has publishers of another type than ``pose_msg_type``, else "".
@@ -320,6 +321,13 @@ class DepthCameras:
         self.node.get_logger().info("parameters changed: " + ", ".join(f"{k}={v}" for k, v in changes.items()))
         return SetParametersResult(successful=True)
 
+    def on_adapt_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """~/adapt_reset (std_srvs/Trigger): online adaptation's start weights back in use."""
+        response.message = "; ".join(stream.pipeline.reset_adaptation() for stream in self.streams)
+        response.success = True
+        self.node.get_logger().info(f"adapt_reset: {response.message}")
+        return response
+
     def publish_diagnostics(self) -> None:
         stamp = self.node.get_clock().now().to_msg()
         uptime = time.monotonic() - self._started
@@ -342,6 +350,7 @@ class DepthNode(Node):
         super().__init__(node_name, **node_kwargs)
         self.cameras = DepthCameras(self, declare_node_params(self), model)
         self.add_on_set_parameters_callback(self.cameras.on_set_parameters)
+        self.create_service(Trigger, "~/adapt_reset", self.cameras.on_adapt_reset)
         self.cameras.open()
         if not getattr(self.pipeline.model, "has_confidence", False):
             self.get_logger().info("the model has no confidence head: 'confidence' is never published")
