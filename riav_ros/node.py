@@ -323,7 +323,9 @@ class DepthCameras:
 
     def on_adapt_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         """~/adapt_reset (std_srvs/Trigger): online adaptation's start weights back in use."""
-        response.message = "; ".join(stream.pipeline.reset_adaptation() for stream in self.streams)
+        # the cameras run one model and so share its learner: one reset per learner, not per camera
+        pipelines = {id(stream.pipeline.learner): stream.pipeline for stream in self.streams}
+        response.message = "; ".join(pipeline.reset_adaptation() for pipeline in pipelines.values())
         response.success = True
         self.node.get_logger().info(f"adapt_reset: {response.message}")
         return response

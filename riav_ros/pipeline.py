@@ -22,7 +22,9 @@ is first turned on (a pipeline that never adapts pays nothing). Before every pre
 newest adopted weights (``slot.apply_if_newer``: never mid-prediction); after a keyframe prediction its views
 go to the learner's buffer. With a worker the learner trains on its own thread and, on a CPU, only while no
 job waits in the slot; without one (replay) ``adapt_steps_per_keyframe`` synchronous steps follow each
-prediction, so a replay with adaptation is as deterministic as one without.
+prediction, so a replay with adaptation is as deterministic as one without. Pipelines that run one model
+(several cameras, ``use_worker``) share one learner: one set of adopted weights reaches the model, trained on
+every camera's keyframes, and it yields while any of them has a job waiting.
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ import math
 import threading
 import time
 import traceback
+import weakref
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, NamedTuple
@@ -316,6 +319,23 @@ def load_model_for(params: NodeParams) -> Any:
 
 # -------------------------------------------------------------------------------------------- pipeline
 
+class _SharedLearner:
+    """The online learner of one predicting model and the pipelines that run that model (several cameras)."""
+
+    def __init__(self, learner: OnlineLearner) -> None:
+        self.learner = learner
+        self.pipelines: weakref.WeakSet[DepthPipeline] = weakref.WeakSet()
+
+    def should_yield(self) -> bool:
+        """Any of the pipelines is stopping or has a keyframe waiting for the model."""
+        return any(pipeline._wants_the_cpu() for pipeline in list(self.pipelines))
+
+
+#: One learner per predicting model (weakly keyed: it goes with the model), so cameras sharing a model never
+#: write two learners' weights into it, and its weights are copied once.
+_SHARED_LEARNERS: "weakref.WeakKeyDictionary[Any, _SharedLearner]" = weakref.WeakKeyDictionary()
+
+
 class DepthPipeline:
     """Sync -> keyframes -> model -> output messages; see the module docstring for the threading model."""
 
@@ -362,6 +382,7 @@ class DepthPipeline:
         self._adapt_scorer = adapt_scorer
         self._adapt_log = logger or logging.getLogger("riav_ros.pipeline")
         self._learner: OnlineLearner | None = None
+        self._shared_learner: _SharedLearner | None = None
         self._sync_learner(params)
 
     # -- configuration -----------------------------------------------------------------------------
@@ -443,17 +464,25 @@ class DepthPipeline:
         return self._learner
 
     def _sync_learner(self, params: NodeParams) -> None:
-        """Create the learner at the first ``adapt`` true; pause or resume it; start its thread beside a worker."""
+        """Create (or join) the model's learner at the first ``adapt`` true; pause or resume it; start its
+        thread beside a worker."""
         if params.adapt and self._learner is None:
-            self._learner = OnlineLearner(self.model, params.adapt_config(), log=self._adapt_log.warning,  # type: ignore[arg-type]
-                                          scorer=self._adapt_scorer, clock=self._clock)
+            shared = _SHARED_LEARNERS.get(self.model)
+            if shared is None:
+                shared = _SharedLearner(OnlineLearner(self.model, params.adapt_config(),  # type: ignore[arg-type]
+                                                      log=self._adapt_log.warning, scorer=self._adapt_scorer,
+                                                      clock=self._clock))
+                _SHARED_LEARNERS[self.model] = shared
+            shared.pipelines.add(self)
+            self._learner = shared.learner
+            self._shared_learner = shared
         if self._learner is None:
             return
         self._learner.set_paused(not params.adapt)
         if self._worker is not None and not self._learner.running:
-            self._learner.start(self._learner_should_yield)
+            self._learner.start(self._shared_learner.should_yield)
 
-    def _learner_should_yield(self) -> bool:
+    def _wants_the_cpu(self) -> bool:
         """Stopping, or (on a CPU) a keyframe waiting for inference: the learner leaves the cores to it."""
         return self._stopping or (self.device.type == "cpu" and self._slot is not None)
 

@@ -185,6 +185,26 @@ def test_a_learner_fault_is_counted_and_reported_and_the_worker_keeps_predicting
     assert _same(_state(saved), pipeline.learner.slot.current()[1])
 
 
+def test_cameras_on_one_model_share_one_learner_that_yields_to_any_waiting_keyframe(
+        tiny_checkpoint, tiny_model, synthetic_stream):
+    front = Run(tiny_checkpoint, tiny_model, synthetic_stream(), CandidateScorer(), adapt_validate_every=1000)
+    model = front.pipeline.model
+    params = front.pipeline.params
+    side = DepthPipeline(params, lambda key, msg: None, model=model)  # a second camera on the same model
+    shared = front.pipeline._shared_learner
+    assert side.learner is front.pipeline.learner and shared is side._shared_learner
+    front.feed(range(2))  # one prediction and one synchronous step on the front camera
+    stream = synthetic_stream(t0=3000.0)
+    for i in range(2):  # the side camera's keyframe stays queued: no process_pending
+        side.on_camera_info(stream.camera_info(i))
+        side.on_pose(stream.pose(i))
+        side.on_image(stream.image(i))
+    assert side._slot is not None and shared.should_yield()  # a keyframe of any camera waits
+    assert side.process_pending() == 1 and not shared.should_yield()
+    learner = side.learner
+    assert learner.buffer.added == 2 and learner.steps == 2  # both cameras' keyframes, one buffer
+
+
 def test_adapt_parameters_map_onto_the_learner_config_and_onnxruntime_is_refused():
     config = NodeParams.from_dict({"adapt": True, "adapt_threads": 1, "adapt_validate_every": 7,
                                    "adapt_buffer_count": 9, "adapt_buffer_bytes": 12345, "adapt_seed": 3,
