@@ -11,7 +11,7 @@ repeats interleaved, median reported; timing starts only once the 1-minute load 
 (the machine may be shared) and the load before and after is printed. Accuracy: abs-rel against ground truth
 on --sequences synthetic benchmark sequences (capped at --predictions) and, with --real, on --real-predictions
 keyframe predictions of frames --real-frames of that recording (the int8 calibration never sees them: it uses
-synthetic training sequences and, with --calibration-folder, frames 0-1499). Graph exports and quantisations
+synthetic training sequences and, with --calibration-folder, frames 0-499). Graph exports and quantisations
 (first use, cached under --cache-dir) are timed apart.
 """
 from __future__ import annotations
@@ -134,9 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sequences", type=int, default=2, help="synthetic benchmark sequences scored")
     parser.add_argument("--predictions", type=int, default=8, help="cap on synthetic predictions scored")
     parser.add_argument("--real", type=Path, help="a real recording folder (riav-eval --data layout)")
-    parser.add_argument("--real-frames", default="1500:3000", help="its frames scored (START:END)")
+    parser.add_argument("--real-frames", default="500:1000", help="its frames scored (START:END)")
     parser.add_argument("--real-predictions", type=int, default=8)
-    parser.add_argument("--calibration-folder", default="", help="real keyframes (frames 0-1499) join calibration")
+    parser.add_argument("--calibration-folder", default="", help="real keyframes (frames 0-499) join calibration")
     parser.add_argument("--cache-dir", type=Path, default=default_cache_dir())
     parser.add_argument("--max-load", type=float, default=1.0, help="time only below this 1-minute load")
     parser.add_argument("--wait", type=float, default=600.0, help="seconds to wait for that load at most")
@@ -164,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             row["load_before"] = wait_for_quiet(args.max_load, args.wait)
             row["seconds"] = time_methods(runs, sample, args.repeats)
             row["load_after"] = os.getloadavg()[0]
+            print(json.dumps(row), file=sys.stderr, flush=True)  # the timing survives a later failure
             if not args.no_accuracy:
                 row["abs_rel_synthetic"] = abs_rel(runs, bench)
                 row["synthetic_predictions"] = len(bench)

@@ -7,7 +7,7 @@ CHECKPOINT is any file riav_core.load_model reads (official releases, project ch
 packaged weights. Inputs of the file: images [1,N,3,H,W] in [0,1], intrinsics [1,N,3,3] pixels, cam_to_world
 [1,N,4,4], depth_range [2] metres; outputs depth [1,1,H,W] metres (+ confidence [1,1,H,W] for the full variant).
 --precision int8 writes the statically quantised copy (QDQ convolutions, riav_core.export.quantize) calibrated on
-keyframes of synthetic training sequences and, with --calibration-folder, of a real recording (frames 0-1499).
+keyframes of synthetic training sequences and, with --calibration-folder, of a real recording (frames 0-499).
 Exit status: 0 written, 1 checkpoint or export problem, 2 usage error (including an existing OUT without
 --overwrite).
 """

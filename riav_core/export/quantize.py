@@ -52,7 +52,7 @@ class CalibrationSet:
     first_seed: int = 0
     num_frames: int = 120
     real_folder: str = ""
-    real_frames: str = "0:1500"  # frame numbers of real_folder the keyframes are drawn from (END excluded)
+    real_frames: str = "0:500"  # frame numbers of real_folder the keyframes are drawn from (END excluded)
     real_predictions: int = 4
 
     def validate(self) -> None:
