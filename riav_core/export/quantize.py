@@ -140,9 +140,6 @@ class _Reader:
         self.count += feed is not None
         return feed
 
-    def rewind(self) -> None:  # part of the protocol; MinMax calibration reads the set once
-        raise NotImplementedError
-
 
 def quantize_graph(source: str | Path, destination: str | Path, calibration: CalibrationSet = CalibrationSet()) -> Path:
     """Write the int8 copy of the fp32 graph `source` to `destination` (riav_core.atomic_file: whole or absent).
