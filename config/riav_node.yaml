@@ -10,7 +10,7 @@
     torch_threads: 0              # torch CPU threads; 0 = torch's default
     backend: torch                # torch, onnxruntime (exported to ONNX on first use, cached)
     onnx_providers: "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider"
-    precision: fp32               # fp32, or bf16/fp16 where the device runs them natively (torch backend), or int8 (onnxruntime, cpu), or int8 (onnxruntime, cpu)
+    precision: fp32               # fp32, or bf16/fp16 where the device runs them natively (torch backend), or int8 (onnxruntime, cpu)
     inference_width: 320          # pixels, multiple of 32
     inference_height: 256
     # inference (changeable at runtime; applied to the next prediction)

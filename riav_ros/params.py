@@ -100,6 +100,11 @@ class NodeParams:
     onnx_providers: str = _p("TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider",
                              "onnxruntime execution providers in order of preference, comma-separated (those the "
                              "installed build lacks are skipped; GPU ones are used only with a cuda device)")
+    precision: str = _p("fp32", "Numeric precision of inference: fp32, or bf16/fp16 autocast where the device runs "
+                        "them natively (refused on a CPU without AVX512-BF16/AMX instead of running emulated; "
+                        "torch backend only), or int8 (backend onnxruntime, device cpu: the statically quantised "
+                        "graph, calibrated on synthetic keyframes when first used)", runtime=True,
+                        choices=ALL_PRECISIONS)
     inference_width: int = _p(320, "Model input width in pixels (images are resized to it; multiple of 32)",
                               min=32, max=2048, step=32)
     inference_height: int = _p(256, "Model input height in pixels (multiple of 32)", min=32, max=2048, step=32)
@@ -107,11 +112,6 @@ class NodeParams:
                         runtime=True, min=1, max=64, step=1)
     min_depth: float = _p(0.0, "Nearest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=100.0)
-    precision: str = _p("fp32", "Numeric precision of inference: fp32, or bf16/fp16 autocast where the device runs "
-                        "them natively (refused on a CPU without AVX512-BF16/AMX instead of running emulated; "
-                        "torch backend only), or int8 (backend onnxruntime, device cpu: the statically quantised "
-                        "graph, calibrated on synthetic keyframes when first used)", runtime=True,
-                        choices=ALL_PRECISIONS)
     max_depth: float = _p(0.0, "Farthest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=1000.0)
     depth_range_mode: str = _p("fixed", "fixed: planes over min_depth-max_depth; auto: planes follow the previous "
@@ -323,6 +323,9 @@ class NodeParams:
                              f"onnxruntime provider names such as CUDAExecutionProvider")
         if self.backend == "onnxruntime" and self.device == "mps":
             raise ParamError("backend onnxruntime runs on cpu or cuda, not mps")
+        reason = backend_precision_reason(self.precision, self.backend, self.device.split(":")[0])
+        if reason is not None:
+            raise ParamError(reason)
         if self.adapt and self.backend != "torch":
             raise ParamError(f"adapt needs backend torch (the learner trains the torch model), not "
                              f"{clip_repr(self.backend)}")
@@ -343,10 +346,6 @@ class NodeParams:
         if abs(norm - 1.0) > 1e-2:
             raise ParamError(f"camera_from_pose_frame quaternion has norm {norm:.4f}; it must be a unit quaternion")
 
-
-        reason = backend_precision_reason(self.precision, self.backend, self.device.split(":")[0])
-        if reason is not None:
-            raise ParamError(reason)
 
     def _validate_cameras(self) -> None:
         if len(self.cameras) > MAX_CAMERAS:
