@@ -52,7 +52,8 @@ class Mutant:
 MUTANTS: tuple[Mutant, ...] = (
     # -- geometry reaching the model ------------------------------------------------------------------------
     Mutant("w2c_poses", "pipeline", "riav_ros/pipeline.py",
-           "np.stack([v.cam_to_world for v in views])", "np.stack([np.linalg.inv(v.cam_to_world) for v in views])",
+           "poses = torch.from_numpy(np.stack([v.cam_to_world for v in views])",
+           "poses = torch.from_numpy(np.stack([np.linalg.inv(v.cam_to_world) for v in views])",
            (KNOWN, "-k", "odometry or replay_of")),
     Mutant("relative_pose_inverted", "geometry", "riav_core/geometry.py",
            "    return affine_inverse(cam_to_world[:, 1:]) @ cam_to_world[:, :1]",
