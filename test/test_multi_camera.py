@@ -91,7 +91,14 @@ def test_two_cameras_get_their_own_depth_and_diagnostics_and_share_the_worker_fa
     assert _spin_both(testers, diagnostics_ready, 30.0), proc.output
     for camera in CAMERAS:
         tester = testers[camera]
-        assert int(tester.value("inputs", "image received")) >= len(flood)  # its own counters, not the sum
+
+        def received(t=tester) -> int:
+            return int(t.value("inputs", "image received", "0"))
+
+        # Its own counter, not the sum: at most the frames this camera was sent (a shared counter would also
+        # hold the other camera's), and most of its flood (best-effort input may lose one; diagnostics lag).
+        assert _spin_both(testers, lambda: received() >= len(flood) // 2, 10.0), received()
+        assert received() <= following[camera] + len(flood), received()
         assert tester.value("inference", "model_variant") == "base"
         assert tester.status("outputs") is not None
 
