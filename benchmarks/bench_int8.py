@@ -106,11 +106,11 @@ def profile_int8(runtime: OnnxRuntimeModel, sample, iters: int, top: int = 12) -
             options.intra_op_num_threads = runtime.threads or torch.get_num_threads()
             options.enable_profiling = True
             options.profile_file_prefix = str(Path(work) / "profile")
-            session = ort.InferenceSession(str(entry.onnx), options, providers=["CPUExecutionProvider"])
+            profiled = ort.InferenceSession(str(entry.onnx), options, providers=["CPUExecutionProvider"])
             feeds = graph_feeds(sample.images.numpy(), sample.intrinsics.numpy(), sample.cam_to_world.numpy(),
                            (runtime.config.min_depth, runtime.config.max_depth))
-            session.run(None, feeds)
-            events = json.loads(Path(session.end_profiling()).read_text())
+            profiled.run(None, feeds)
+            events = json.loads(Path(profiled.end_profiling()).read_text())
         by_op = collections.Counter()
         for event in events:
             if event.get("cat") == "Node" and event["name"].endswith("_kernel_time"):

@@ -25,7 +25,7 @@ def export_in_child(model: Any, path: str | Path, spec: ExportSpec, checkpoint_s
                     weights_hash: str | None = None, *, build_providers: list[Any] | None = None) -> Path:
     """export_onnx(model, path, spec, ...) in a child process; RuntimeError with the child's reason on failure.
 
-    build_providers: onnxruntime providers (with options) of a session the child creates on the finished file
+    build_providers: onnxruntime providers (with options) of an InferenceSession the child creates on the finished file
     (TensorRT builds and caches its engines then); None for none.
     """
     context = multiprocessing.get_context("spawn")  # no fork of a process with CUDA and ROS threads

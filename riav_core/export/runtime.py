@@ -5,7 +5,7 @@
 
 One onnxruntime InferenceSession per (iters, width, height, views, precision), created from the verified cached
 export (riav_core.export.cache) the first time that combination is asked for; exports, int8 quantisations and
-session builds (a TensorRT engine build takes minutes) run one at a time. ``precision="int8"`` runs the statically
+InferenceSession builds (a TensorRT engine build takes minutes) run one at a time. ``precision="int8"`` runs the statically
 quantised copy of the graph (riav_core.export.quantize; CPU only), calibrated on ``calibration``.
 
 - ``background_exports = False`` (default: tools, replay): the call prepares its graph in the calling thread
@@ -48,7 +48,7 @@ DEFAULT_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUE
 GPU_PROVIDERS = frozenset({"TensorrtExecutionProvider", "CUDAExecutionProvider"})
 
 
-# Session builds run on daemon threads, which Python ends mid-C++ at exit (aborting the process): at exit,
+# InferenceSession builds run on daemon threads, which Python ends mid-C++ at exit (aborting the process): at exit,
 # the build in progress finishes and no new one starts.
 _session_builds = threading.Lock()
 _exiting = threading.Event()
@@ -130,7 +130,7 @@ class OnnxRuntimeModel:
         self.background_exporter: Callable[..., Any] = export_in_child
         self._weights_hash = weights_sha256(model)
         self._lock = threading.Lock()  # guards _graphs and _preparing
-        self._one_export = threading.Lock()  # exports and session builds run one at a time
+        self._one_export = threading.Lock()  # exports and InferenceSession builds run one at a time
         self._graphs: OrderedDict[ExportSpec, Any] = OrderedDict()
         self._preparing: dict[ExportSpec, Future] = {}  # in flight, or failed (done with an exception)
         #: the providers of the most recently created InferenceSession, best first (empty before the first call)
@@ -241,7 +241,7 @@ class OnnxRuntimeModel:
         return out
 
     def _session_for(self, spec: ExportSpec) -> tuple[ExportSpec, Any]:
-        """(the spec that runs, its session): `spec`'s own, or in background mode a ready stand-in."""
+        """(the spec that runs, its InferenceSession): `spec`'s own, or in background mode a ready stand-in."""
         with self._lock:
             if spec in self._graphs:
                 self._graphs.move_to_end(spec)
