@@ -17,7 +17,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from riav_core import load_model  # noqa: E402
-from riav_core.depth_range import AutoDepthRange, AutoRangeConfig  # noqa: E402
+from riav_core.auto_plane_range import AutoDepthRange, AutoRangeConfig  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.metrics import MetricsAccumulator  # noqa: E402
 

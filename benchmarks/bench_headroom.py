@@ -24,9 +24,9 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import riav_core.depth_net as depth_net  # noqa: E402
+import riav_core.model.depth_net as depth_net  # noqa: E402
 from riav_core import build_model  # noqa: E402
-from riav_core.update_block import ConvGRU  # noqa: E402
+from riav_core.model.update_block import ConvGRU  # noqa: E402
 from bench_model import inputs  # noqa: E402
 
 

@@ -4,7 +4,7 @@ Usage: PYTHONPATH=. .venv/bin/python benchmarks/bench_inputs.py [--repeats 200] 
 
 Images are a rendered 640x480 frame of the synthetic scene (riav_core's renderer, the demo seed), encoded
 with OpenCV as image_transport does (JPEG quality 95 = compressed_image_transport's default, PNG level 3 =
-its default); "decode" is riav_ros.image_codec (bytes -> RGB array), what the pipeline pays per image
+its default); "decode" is riav_ros.messages.image_codec (bytes -> RGB array), what the pipeline pays per image
 before anything else. TF: a map->odom->base_link->camera_optical chain with odom->base_link at 100 Hz over
 60 s (6000 stamped transforms) and two static links; a lookup between stamps interpolates (slerp) one link.
 """
@@ -20,10 +20,10 @@ import torch
 from sensor_msgs.msg import CompressedImage
 
 from riav_core.data.synthetic import make_sequence
-from riav_ros.conversions import image_to_rgb8, numpy_to_image
-from riav_ros.demo import DEMO_SEED
-from riav_ros.image_codec import compressed_depth_to_metres, compressed_to_rgb8
-from riav_ros.tf_tree import TransformTree
+from riav_ros.messages.conversions import image_to_rgb8, numpy_to_image
+from riav_ros.tools.demo import DEMO_SEED
+from riav_ros.messages.image_codec import compressed_depth_to_metres, compressed_to_rgb8
+from riav_ros.inputs.tf_tree import TransformTree
 
 
 def _timed(fn, repeats: int) -> tuple[float, float]:

@@ -30,7 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from riav_core.checkpoint import DEFAULT_WEIGHTS, load_model  # noqa: E402
+from riav_core.model.checkpoint import DEFAULT_WEIGHTS, load_model  # noqa: E402
 from riav_core.data.rgbd_folder import parse_frame_range  # noqa: E402
 from riav_core.evaluation.benchmark import BenchmarkConfig, build_benchmark, evaluate_method  # noqa: E402
 from riav_core.evaluation.datasets_eval import DatasetEvalConfig, SceneBenchmark  # noqa: E402

@@ -61,7 +61,7 @@ def inputs(height: int, width: int, device: str):
 def naive_forward(model, images, K, c2w, iters):
     """The authors' order: every pass from scratch, full softmax over planes, whole attention matrix."""
     from riav_core.geometry import pyramid_intrinsics, relative_poses, warp_with_depth
-    from riav_core.pose_net import residual_pose
+    from riav_core.model.pose_net import residual_pose
 
     depth_net = model.depth
     bins, fine = model.bins((0.25, 20.0), images.device)

@@ -83,7 +83,7 @@ class Stream:
         from geometry_msgs.msg import PoseStamped
         from sensor_msgs.msg import CameraInfo
 
-        from riav_ros import conversions as cv
+        from riav_ros.messages import conversions as cv
 
         stamp = cv.seconds_to_stamp(self.t0 + 0.1 * i)
         shift = int(self.fx * 0.12 * i / 2.0) % (self.texture.shape[1] - self.width)

@@ -26,7 +26,7 @@ from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 
 from riav_ros.bag import BagReader
-from riav_ros.demo import make_demo_bag
+from riav_ros.tools.demo import make_demo_bag
 
 HEADER_END = 45  # magic + the Header record of a riav_ros.bag file: where the first chunk starts
 

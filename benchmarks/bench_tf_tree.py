@@ -1,4 +1,4 @@
-"""Cost of TransformTree lookups and inserts against chain depth (riav_ros.tf_tree).
+"""Cost of TransformTree lookups and inserts against chain depth (riav_ros.inputs.tf_tree).
 
     python benchmarks/bench_tf_tree.py [--stamps 20000] [--lookups 2000]
 
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from riav_ros.tf_tree import TransformTree
+from riav_ros.inputs.tf_tree import TransformTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from stamp import measurement_stamp  # noqa: E402

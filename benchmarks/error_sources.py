@@ -35,7 +35,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from riav_core import load_model  # noqa: E402
-from riav_core.depth_head import sample_bins  # noqa: E402
+from riav_core.model.depth_head import sample_bins  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.metrics import MetricsAccumulator  # noqa: E402
 

@@ -132,7 +132,7 @@ def compressed_image(fmt: str, payload: bytes) -> Any:
 
 def synchroniser_outcome(msg: Any, max_image_pixels: int = 0) -> str:
     """Feed one image to the node's FrameSynchronizer (no camera_info yet): the drop it reports, or that it waits."""
-    from riav_ros.sync import FrameSynchronizer
+    from riav_ros.inputs.sync import FrameSynchronizer
 
     drops: list[tuple[str, str]] = []
     sync = FrameSynchronizer(max_image_pixels=max_image_pixels, on_drop=lambda reason, detail: drops.append(
@@ -145,7 +145,7 @@ def synchroniser_outcome(msg: Any, max_image_pixels: int = 0) -> str:
 
 def _image_case(build: Callable[[], Any], max_image_pixels: int = 0) -> Callable[[Path, Probe], Result]:
     def run(tmp: Path, probe: Probe) -> Result:
-        import riav_ros.sync  # noqa: F401 - the synchroniser and its decoders, imported before the baseline
+        import riav_ros.inputs.sync  # noqa: F401 - the synchroniser and its decoders, imported before the baseline
 
         msg = build()
         probe.feeding()
@@ -165,8 +165,8 @@ def _other_format(ext: str) -> Callable[[], Any]:
 
 def case_compressed_depth_bomb(tmp: Path, probe: Probe) -> Result:
     """A compressedDepth ground-truth image: the 12-byte header, then a 16-bit PNG claiming 60000x60000."""
-    from riav_ros.conversions import ConversionError
-    from riav_ros.evaluate import ground_truth_metres
+    from riav_ros.messages.conversions import ConversionError
+    from riav_ros.tools.evaluate import ground_truth_metres
 
     msg = compressed_image("16UC1; compressedDepth png", struct.pack("<iff", 0, 0.5, -1.0)
                            + png_claiming(60000, 60000, bit_depth=16))
@@ -415,7 +415,7 @@ def _shifted(x: float) -> Any:
 
 def case_tf_cycle(tmp: Path, probe: Probe) -> Result:
     """map -> odom -> camera, then camera -> map: the transform that closes the loop."""
-    from riav_ros.tf_tree import TransformRefusedError, TransformTree
+    from riav_ros.inputs.tf_tree import TransformRefusedError, TransformTree
 
     tree = TransformTree()
     tree.add("map", "odom", _shifted(1.0), 1.0)
@@ -432,7 +432,7 @@ def case_tf_cycle(tmp: Path, probe: Probe) -> Result:
 
 def case_tf_chain(tmp: Path, probe: Probe) -> Result:
     """A chain f0 -> f1 -> ... -> f8000 added root first, then a lookup from the leaf to the root."""
-    from riav_ros.tf_tree import TransformLookupError, TransformRefusedError, TransformTree
+    from riav_ros.inputs.tf_tree import TransformLookupError, TransformRefusedError, TransformTree
 
     tree = TransformTree()
     T = _shifted(1.0)
@@ -457,7 +457,7 @@ def _tf_out_of_order(window: float) -> Callable[[Path, Probe], Result]:
     def run(tmp: Path, probe: Probe) -> Result:
         import numpy as np
 
-        from riav_ros.tf_tree import TransformRefusedError, TransformTree
+        from riav_ros.inputs.tf_tree import TransformRefusedError, TransformTree
 
         n = 200_000
         order = np.arange(n).reshape(-1, 1000)
@@ -511,8 +511,8 @@ def case_planted_last_pt(tmp: Path, probe: Probe) -> Result:
     import torch
 
     from riav_core.train.trainer import TRAIN_STATE_FORMAT
-    from riav_ros import finetune
-    from riav_ros.demo import make_demo_bag
+    from riav_ros.tools import finetune
+    from riav_ros.tools.demo import make_demo_bag
 
     marker = tmp / "MARKER"
     torch.save({"format": TRAIN_STATE_FORMAT, "step": 7, "note": _TouchesWhenUnpickled(marker)}, tmp / "probe.pt")
@@ -619,8 +619,8 @@ def case_replay_png_bomb(tmp: Path, probe: Probe) -> Result:
     import numpy as np
 
     from riav_ros.bag import BagReader, BagWriter
-    from riav_ros.demo import DEMO_TOPICS, make_demo_bag
-    from riav_ros.replay import main as replay_main
+    from riav_ros.tools.demo import DEMO_TOPICS, make_demo_bag
+    from riav_ros.tools.replay import main as replay_main
 
     demo = make_demo_bag(tmp / "demo.mcap", frames=6, width=96, height=64, fps=3.0).path
     bag = tmp / "hostile.mcap"

@@ -59,7 +59,7 @@ class WallStream:
         from geometry_msgs.msg import PoseStamped
         from sensor_msgs.msg import CameraInfo
 
-        from riav_ros import conversions as cv
+        from riav_ros.messages import conversions as cv
 
         stamp = cv.seconds_to_stamp(self.t0 + i * self.dt)
         x = self.x(i)

@@ -1,4 +1,4 @@
-# riav-depth-node parameters: the defaults of riav_ros/params.py::NodeParams (test_params.py checks they agree).
+# riav-depth-node parameters: the defaults of riav_ros/pipeline/params.py::NodeParams (test_params.py checks they agree).
 #   riav-depth-node --ros-args --params-file config/riav_node.yaml [-p name:=value ...]   (later -p wins)
 # The wildcard key applies to the node whatever its name or namespace (-r __ns:=/robot, -r __node:=...).
 # Floating-point parameters must be written with a decimal point (ROS refuses an integer for a double).

@@ -94,7 +94,7 @@ class SyntheticStream:
     def image(self, i: int, encoding: str = "rgb8"):
         import numpy as np
 
-        from riav_ros import conversions as cv
+        from riav_ros.messages import conversions as cv
 
         shift = int(round(self.fx * i * self.step / self.wall_depth))
         rgb = np.ascontiguousarray(np.roll(self._texture, -shift, axis=1)[:, : self.width])
@@ -109,7 +109,7 @@ class SyntheticStream:
 
         from sensor_msgs.msg import CameraInfo
 
-        from riav_ros import conversions as cv
+        from riav_ros.messages import conversions as cv
 
         msg = CameraInfo(width=width or self.width, height=self.height, distortion_model=model)
         msg.header.stamp = cv.seconds_to_stamp(self.stamp(i))
@@ -121,7 +121,7 @@ class SyntheticStream:
     def pose(self, i: float, T=None):
         from geometry_msgs.msg import PoseStamped
 
-        from riav_ros import conversions as cv
+        from riav_ros.messages import conversions as cv
 
         T = self.cam_to_world(i) if T is None else T
         msg = PoseStamped()

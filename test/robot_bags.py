@@ -21,8 +21,8 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from riav_core.data.synthetic import make_sequence
-from riav_ros.conversions import matrix_to_quaternion, quaternion_to_matrix
-from riav_ros.demo import DEMO_SEED, START_NS
+from riav_ros.messages.conversions import matrix_to_quaternion, quaternion_to_matrix
+from riav_ros.tools.demo import DEMO_SEED, START_NS
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
 T = STORE.types

@@ -21,12 +21,12 @@ import riav_core
 from riav_core.adapt import is_adaptation_checkpoint
 from riav_core.adapt import learner as learner_module
 from riav_ros.bag import BagReader
-from riav_ros.demo import DEMO_TOPICS, make_demo_bag
-from riav_ros.diagnostics import DiagnosticsBuilder, values_of
-from riav_ros.params import NodeParams, ParamError
-from riav_ros.pipeline import DepthPipeline
-from riav_ros.replay import main as replay_main
-from riav_ros import conversions as cv
+from riav_ros.tools.demo import DEMO_TOPICS, make_demo_bag
+from riav_ros.node.diagnostics import DiagnosticsBuilder, values_of
+from riav_ros.pipeline.params import NodeParams, ParamError
+from riav_ros.pipeline.depth_pipeline import DepthPipeline
+from riav_ros.tools.replay import main as replay_main
+from riav_ros.messages import conversions as cv
 
 from conftest import unique_namespace
 

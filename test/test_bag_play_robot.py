@@ -9,7 +9,7 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
 from riav_ros.bag import BagReader, message_class
-from riav_ros.demo import make_demo_bag_main
+from riav_ros.tools.demo import make_demo_bag_main
 
 from robot_bags import write_robot_bag
 from test_bag_play import _log, _unpad, node, player, spin_until  # noqa: F401 - fixtures

@@ -23,7 +23,7 @@ from sensor_msgs.msg import Image
 from riav_ros.bag import BagReader, BagWriter
 from riav_ros.bag import repair as repair_module
 from riav_ros.bag.repair import main as repair_main
-from riav_ros.replay import ReplaySummary
+from riav_ros.tools.replay import ReplaySummary
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

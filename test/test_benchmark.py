@@ -239,8 +239,8 @@ def test_cli_sweeps_the_checkpoints_planes_for_both_methods(tmp_path, capsys):
 
 
 def test_cli_bag_delegates_to_the_replay(tiny_checkpoint, tmp_path, capsys, monkeypatch):
-    demo = pytest.importorskip("riav_ros.demo")
-    from riav_ros import eval_cli
+    demo = pytest.importorskip("riav_ros.tools.demo")
+    from riav_ros.tools import eval_cli
 
     bag = demo.make_demo_bag(tmp_path / "demo.mcap", frames=4, width=96, height=64, fps=5.0).path
     args = ["--bag", str(bag), "--gt-topic", demo.DEMO_TOPICS.gt_depth, "--checkpoint", str(tiny_checkpoint),
@@ -250,8 +250,8 @@ def test_cli_bag_delegates_to_the_replay(tiny_checkpoint, tmp_path, capsys, monk
     assert len(lines) == 3 and lines[2].startswith("| model |")
     report = json.loads((tmp_path / "bag.json").read_text())["model"]
     assert report["overall"]["predictions"] >= 1 and report["setup"]["params"]["gru_iters"] == 1
-    monkeypatch.setitem(sys.modules, "riav_ros.replay", None)  # as if the ROS layer were not installed
-    with pytest.raises(SystemExit, match="riav_ros.replay"):
+    monkeypatch.setitem(sys.modules, "riav_ros.tools.replay", None)  # as if the ROS layer were not installed
+    with pytest.raises(SystemExit, match="riav_ros.tools.replay"):
         eval_cli.main(args)
 
 

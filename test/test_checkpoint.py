@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from riav_core import CheckpointError, build_model, load_model, save_checkpoint
-from riav_core.checkpoint import infer_variant
+from riav_core.model.checkpoint import infer_variant
 from test_model_api import small_inputs
 
 

@@ -53,8 +53,8 @@ def test_colcon_build_installs_the_ros_package(tmp_path):
     site = next((install / "lib").glob("python3*/site-packages"))
     weights = site / "riav_core" / "weights" / "riav_default.pt"
     assert weights.stat().st_size == (REPO / "riav_core" / "weights" / "riav_default.pt").stat().st_size
-    found = subprocess.run([sys.executable, "-c", "import riav_ros.params, riav_core.config; "
-                            "print(riav_ros.params.__file__)"], env={**env, "PYTHONPATH": str(site)},
+    found = subprocess.run([sys.executable, "-c", "import riav_ros.pipeline.params, riav_core.model.config; "
+                            "print(riav_ros.pipeline.params.__file__)"], env={**env, "PYTHONPATH": str(site)},
                            cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert found.returncode == 0, found.stderr
     assert Path(found.stdout.strip()).is_relative_to(site)  # the install space, not the checkout

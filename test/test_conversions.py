@@ -1,4 +1,4 @@
-"""Known-answer and round-trip tests of riav_ros.conversions (no DDS)."""
+"""Known-answer and round-trip tests of riav_ros.messages.conversions (no DDS)."""
 from __future__ import annotations
 
 import array
@@ -12,7 +12,7 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Header
 
 from riav_core.geometry import resize_intrinsics
-from riav_ros import conversions as cv
+from riav_ros.messages import conversions as cv
 
 HEADER = Header(frame_id="cam_optical")
 HEADER.stamp.sec, HEADER.stamp.nanosec = 1_700_000_000, 123_456_789

@@ -31,5 +31,5 @@ def test_core_module_imports_no_ros(module):
 
 def test_the_check_sees_dynamic_imports(tmp_path):
     probe = tmp_path / "probe.py"
-    probe.write_text("import importlib\nimportlib.import_module('riav_ros.replay')\nfrom rclpy.node import Node\n")
+    probe.write_text("import importlib\nimportlib.import_module('riav_ros.tools.replay')\nfrom rclpy.node import Node\n")
     assert _imported_packages(probe) >= {"riav_ros", "rclpy"}

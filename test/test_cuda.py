@@ -13,7 +13,7 @@ from depth_parity import DEPTH_TOL_M, near_integer, off_boundary_error
 
 from riav_core import build_model
 from riav_core.geometry import pose_from_axis_angle
-from riav_core.model import validate_inputs
+from riav_core.model.riavmvs import validate_inputs
 
 pytestmark = [pytest.mark.cuda,
               pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from riav_core import load_model
-from riav_core.checkpoint import DEFAULT_WEIGHTS
+from riav_core.model.checkpoint import DEFAULT_WEIGHTS
 from riav_core.evaluation import benchmark as bm
 from riav_core.evaluation.metrics import MetricsAccumulator
 

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from riav_core.data.synthetic import default_intrinsics, make_sequence
-from riav_ros import conversions as cv
-from riav_ros import demo
+from riav_ros.messages import conversions as cv
+from riav_ros.tools import demo
 from riav_ros.bag import BagReader
 
 FRAMES, WIDTH, HEIGHT, FPS, SEED = 6, 64, 48, 5.0, demo.DEMO_SEED

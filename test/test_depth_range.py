@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from riav_core.depth_range import AutoDepthRange, AutoRangeConfig
+from riav_core.auto_plane_range import AutoDepthRange, AutoRangeConfig
 
 OUTER = (0.4, 10.0)
 NARROW = AutoRangeConfig(near_margin=0.7, far_margin=1.5, min_ratio=4.0)

@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 import rclpy.logging
 
-from riav_ros.params import NodeParams
-from riav_ros.pipeline import DepthPipeline
+from riav_ros.pipeline.params import NodeParams
+from riav_ros.pipeline.depth_pipeline import DepthPipeline
 
 from node_process import NodeProcess
 
@@ -111,7 +111,7 @@ def test_a_frame_that_cannot_be_prepared_leaves_the_keyframe_buffer_as_it_was(ti
     from the keyframes before the failure: the failure costs one frame, not the buffer's history."""
     import numpy as np
 
-    from riav_ros import conversions as cv
+    from riav_ros.messages import conversions as cv
 
     outputs: list = []
     pipeline = _pipeline(tiny_checkpoint, tiny_model, outputs)
@@ -140,7 +140,7 @@ def test_executor_survives_a_preprocess_error_after_a_warning(tiny_checkpoint, t
     """OpenCV cannot remap images 32,767 px or wider: a distorted 33,000 x 2 frame fails in preparation."""
     import numpy as np
 
-    from riav_ros import conversions as cv
+    from riav_ros.messages import conversions as cv
 
     outputs: list = []
     pipeline = _pipeline(tiny_checkpoint, tiny_model, outputs)

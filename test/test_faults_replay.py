@@ -29,8 +29,8 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from riav_ros.bag import BagReader, BagWriter
-from riav_ros.demo import DEMO_TOPICS, make_demo_bag
-from riav_ros.replay import main as replay_main
+from riav_ros.tools.demo import DEMO_TOPICS, make_demo_bag
+from riav_ros.tools.replay import main as replay_main
 
 BIN = Path(sys.executable).parent
 FRAMES, WIDTH, HEIGHT, FPS = 10, 96, 64, 3.0

@@ -19,9 +19,9 @@ from riav_core import keyframes
 from riav_core.data import synthetic
 from riav_core.train.finetune import FinetuneConfig, prepare
 from riav_core.train.trainer import TRAIN_STATE_FORMAT
-from riav_ros import finetune as cli
-from riav_ros.demo import DEMO_TOPICS, START_NS, make_demo_bag
-from riav_ros.params import NodeParams
+from riav_ros.tools import finetune as cli
+from riav_ros.tools.demo import DEMO_TOPICS, START_NS, make_demo_bag
+from riav_ros.pipeline.params import NodeParams
 
 SEED, FRAMES, FPS, WIDTH, HEIGHT = 10**6 + 5001, 45, 15.0, 96, 64
 PARAMS = NodeParams(inference_width=WIDTH, inference_height=HEIGHT, gru_iters=1)

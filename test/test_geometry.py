@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from riav_core.depth_head import convex_upsample, sample_bins
+from riav_core.model.depth_head import convex_upsample, sample_bins
 from riav_core.geometry import (affine_inverse, axis_angle_to_matrix, inverse_depth_bins, pose_from_axis_angle,
                                 project_to_grid, projection_matrices, relative_poses)
 

@@ -375,7 +375,7 @@ def test_a_bag_directory_listing_such_a_file_is_refused(tmp_path: Path) -> None:
 
 
 def test_riav_replay_passes_its_budget_flag_to_the_reader(tmp_path: Path, monkeypatch) -> None:
-    from riav_ros import replay as replay_module
+    from riav_ros.tools import replay as replay_module
 
     seen: dict[str, object] = {}
 

@@ -20,8 +20,8 @@ from riav_core.data import synthetic
 from riav_core.export import file_sha256
 from riav_core.train.finetune import FinetuneConfig, PosedSequence, RunStateError, prepare
 from riav_core.train.trainer import TRAIN_STATE_FORMAT, load_train_state
-from riav_ros import finetune as cli
-from riav_ros.demo import make_demo_bag
+from riav_ros.tools import finetune as cli
+from riav_ros.tools.demo import make_demo_bag
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 

@@ -21,15 +21,15 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from sensor_msgs.msg import CompressedImage
 
 from riav_core.data.synthetic import make_sequence
-from riav_ros import image_codec as ic
+from riav_ros.messages import image_codec as ic
 from riav_ros.bag import BagReader
-from riav_ros.conversions import ConversionError, image_to_rgb8, matrix_to_quaternion, numpy_to_image
-from riav_ros.demo import DEMO_SEED, START_NS
-from riav_ros.evaluate import ground_truth_metres
-from riav_ros.params import NodeParams
-from riav_ros.pipeline import DepthPipeline
-from riav_ros.replay import main as replay_main
-from riav_ros.sync import FrameSynchronizer
+from riav_ros.messages.conversions import ConversionError, image_to_rgb8, matrix_to_quaternion, numpy_to_image
+from riav_ros.tools.demo import DEMO_SEED, START_NS
+from riav_ros.tools.evaluate import ground_truth_metres
+from riav_ros.pipeline.params import NodeParams
+from riav_ros.pipeline.depth_pipeline import DepthPipeline
+from riav_ros.tools.replay import main as replay_main
+from riav_ros.inputs.sync import FrameSynchronizer
 
 from conftest import SyntheticStream, unique_namespace
 from robot_bags import STORE, T, camera_info as bag_camera_info

@@ -1,4 +1,4 @@
-"""CompressedImage decoding (riav_ros.image_codec): JPEG/PNG colour as image_transport writes it, and
+"""CompressedImage decoding (riav_ros.messages.image_codec): JPEG/PNG colour as image_transport writes it, and
 compressedDepth ground truth, against pixels encoded here with OpenCV and the codec's documented formulas."""
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from sensor_msgs.msg import CompressedImage
 
-from riav_ros import image_codec as ic
-from riav_ros.conversions import ConversionError, numpy_to_image
-from riav_ros.evaluate import ground_truth_metres
-from riav_ros.sync import FrameSynchronizer
+from riav_ros.messages import image_codec as ic
+from riav_ros.messages.conversions import ConversionError, numpy_to_image
+from riav_ros.tools.evaluate import ground_truth_metres
+from riav_ros.inputs.sync import FrameSynchronizer
 
 
 def _scene(h: int = 48, w: int = 64) -> np.ndarray:

@@ -8,7 +8,7 @@ import threading
 
 import pytest
 
-from riav_ros.inference_worker import InferenceWorker
+from riav_ros.pipeline.inference_worker import InferenceWorker
 
 WAIT_S = 10.0  # generous bound for a thread to reach a point; a pass never waits for it
 

@@ -18,8 +18,8 @@ from riav_core.export.cli import main as export_main
 from riav_core.export.onnx_file import ExportSpec, read_metadata
 from riav_core.export.quantize import FLOAT_CONV_SCOPES, CalibrationSet
 from riav_core.export.runtime import OnnxRuntimeModel
-from riav_core.precision import PrecisionUnsupported
-from riav_ros.params import NodeParams, ParamError
+from riav_core.model.precision import PrecisionUnsupported
+from riav_ros.pipeline.params import NodeParams, ParamError
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
@@ -138,10 +138,10 @@ def test_the_cli_refuses_a_missing_calibration_folder(tiny_checkpoint, tmp_path,
 @pytest.mark.slow
 def test_replay_with_precision_int8_gives_the_fp32_depths_within_tolerance(tmp_path, monkeypatch):
     """The packaged full-variant weights through riav-replay: onnxruntime int8 against torch fp32."""
-    from riav_ros import conversions as cv
+    from riav_ros.messages import conversions as cv
     from riav_ros.bag import BagReader
-    from riav_ros.demo import DEMO_TOPICS, make_demo_bag
-    from riav_ros.replay import make_params, replay
+    from riav_ros.tools.demo import DEMO_TOPICS, make_demo_bag
+    from riav_ros.tools.replay import make_params, replay
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     bag = make_demo_bag(tmp_path / "in.mcap", frames=6, width=160, height=128, fps=3.0).path

@@ -18,10 +18,10 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CameraInfo
 
-from riav_core.depth_head import PlaneLogits, depth_confidence
-from riav_ros import conversions as cv
-from riav_ros.params import NodeParams
-from riav_ros.pipeline import DepthPipeline
+from riav_core.model.depth_head import PlaneLogits, depth_confidence
+from riav_ros.messages import conversions as cv
+from riav_ros.pipeline.params import NodeParams
+from riav_ros.pipeline.depth_pipeline import DepthPipeline
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
@@ -298,7 +298,7 @@ def test_confidence_is_the_sum_of_the_four_plane_probabilities_around_the_index(
 def _distort_bag(source: Path, target: Path, d: tuple[float, ...]) -> None:
     """The demo bag as a plumb_bob camera with coefficients ``d`` would have seen it (depth truth unchanged)."""
     from riav_ros.bag import BagReader, BagWriter
-    from riav_ros.demo import DEMO_TOPICS
+    from riav_ros.tools.demo import DEMO_TOPICS
 
     maps: tuple[np.ndarray, np.ndarray] | None = None
     with BagReader(source) as reader, BagWriter(target) as writer:
@@ -337,8 +337,8 @@ CONFIDENCE_BOUND = 0.58
 @pytest.mark.timeout(300)
 def test_replay_of_a_distorted_resized_demo_bag_with_the_packaged_weights_is_accurate(tmp_path):
     import riav_core
-    from riav_ros.demo import DEMO_TOPICS, make_demo_bag
-    from riav_ros.replay import make_params, replay
+    from riav_ros.tools.demo import DEMO_TOPICS, make_demo_bag
+    from riav_ros.tools.replay import make_params, replay
 
     clean = make_demo_bag(tmp_path / "clean.mcap", frames=FRAMES, width=WIDTH, height=HEIGHT, fps=FPS).path
     distorted = tmp_path / "distorted.mcap"

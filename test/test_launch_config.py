@@ -11,7 +11,7 @@ from pathlib import Path
 
 import yaml
 
-from riav_ros.params import ON_REQUEST_OUTPUTS, OUTPUT_TOPICS, NodeParams
+from riav_ros.pipeline.params import ON_REQUEST_OUTPUTS, OUTPUT_TOPICS, NodeParams
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH = REPO / "launch" / "riav_depth.launch.py"

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from riav_ros.bag import BagReader
-from riav_ros.conversions import pose_msg_to_cam_to_world
-from riav_ros.demo import START_NS
-from riav_ros.evaluate import ground_truth_metres
-from riav_ros.image_codec import any_image_to_rgb8
-from riav_ros.make_bag import COMPRESSED_IMAGE_TOPIC, main, make_bag
-from riav_ros.replay_inputs import ReplayTopics, resolve_topics
+from riav_ros.messages.conversions import pose_msg_to_cam_to_world
+from riav_ros.tools.demo import START_NS
+from riav_ros.tools.evaluate import ground_truth_metres
+from riav_ros.messages.image_codec import any_image_to_rgb8
+from riav_ros.tools.make_bag import COMPRESSED_IMAGE_TOPIC, main, make_bag
+from riav_ros.tools.replay_inputs import ReplayTopics, resolve_topics
 from rgbd_folders import HEIGHT, WIDTH, K, colour, depth_mm, pose, write_folder
 
 KEPT = (0, 1, 2, 4, 5)  # frame 3 repeats frame 2

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from riav_core.checkpoint import build_model
+from riav_core.model.checkpoint import build_model
 from riav_core.geometry import inverse_depth_bins
 from riav_core.train.matching import matching_loss, plane_position, quarter_resolution_depth, two_hot_targets
 

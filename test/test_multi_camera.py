@@ -106,7 +106,7 @@ def test_two_cameras_get_their_own_depth_and_diagnostics_and_share_the_worker_fa
 @pytest.mark.ros
 @pytest.mark.timeout(60)
 def test_cameras_share_one_model_and_one_worker_in_process(tiny_model):
-    from riav_ros.node import DepthNode
+    from riav_ros.node.depth_node import DepthNode
 
     ctx = Context()
     rclpy.init(context=ctx)
@@ -131,7 +131,7 @@ def test_cameras_share_one_model_and_one_worker_in_process(tiny_model):
 
 
 def test_camera_names_are_validated():
-    from riav_ros.params import NodeParams, ParamError
+    from riav_ros.pipeline.params import NodeParams, ParamError
 
     assert NodeParams.from_dict({"cameras": ["front", "arm/wrist"]}).cameras == ("front", "arm/wrist")
     for bad, message in ((["front", "front"], "twice"), (["/front"], "not a relative ROS name"),

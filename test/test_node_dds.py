@@ -26,9 +26,9 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
-from riav_ros import conversions as cv
-from riav_ros.image_codec import compressed_depth_to_metres
-from riav_ros.params import OUTPUT_TOPICS
+from riav_ros.messages import conversions as cv
+from riav_ros.messages.image_codec import compressed_depth_to_metres
+from riav_ros.pipeline.params import OUTPUT_TOPICS
 
 from conftest import unique_namespace
 from node_process import NodeProcess

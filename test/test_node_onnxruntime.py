@@ -11,7 +11,7 @@ import pytest
 import rclpy
 from rclpy.context import Context
 
-from riav_ros import conversions as cv
+from riav_ros.messages import conversions as cv
 from conftest import unique_namespace
 from test_node_dds import Tester, dds_node
 

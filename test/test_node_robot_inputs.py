@@ -12,7 +12,7 @@ import pytest
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from sensor_msgs.msg import CompressedImage
 
-from riav_ros import conversions as cv
+from riav_ros.messages import conversions as cv
 
 from node_process import CONSOLE_SCRIPT
 from test_node_dds import NAMESPACE, dds_node, make_tester, stream, tester  # noqa: F401 - fixtures

@@ -21,7 +21,7 @@ import riav_core.export.cache as cache_module
 from riav_core.export import (CacheError, CacheLimits, ExportSpec, OnnxCache, OnnxRuntimeModel, export_onnx,
                               weights_sha256)
 from riav_core.export.cache import graph_source_files, sources_sha256
-from riav_ros.backend import prediction_details
+from riav_ros.pipeline.backend import prediction_details
 
 ort = pytest.importorskip("onnxruntime")
 pytest.importorskip("onnx")
@@ -72,12 +72,12 @@ def clock(monkeypatch):
 def test_the_key_covers_the_graph_source_and_a_changed_source_gives_another_key(tmp_path, monkeypatch):
     files = graph_source_files()
     names = {f"{p.parent.name}/{p.name}" for p in files}
-    for needed in ("riav_core/model.py", "riav_core/depth_net.py", "riav_core/update_block.py",
-                   "riav_core/depth_head.py", "riav_core/feature_net.py", "riav_core/attention.py",
-                   "riav_core/cost_volume.py", "riav_core/context_net.py", "riav_core/pose_net.py",
-                   "riav_core/geometry.py", "riav_core/config.py", "export/graph.py", "export/onnx_file.py"):
+    for needed in ("riav_core/model/riavmvs.py", "riav_core/model/depth_net.py", "riav_core/model/update_block.py",
+                   "riav_core/model/depth_head.py", "riav_core/model/feature_net.py", "riav_core/model/attention.py",
+                   "riav_core/model/cost_volume.py", "riav_core/model/context_net.py", "riav_core/model/pose_net.py",
+                   "riav_core/geometry.py", "riav_core/model/config.py", "export/graph.py", "export/onnx_file.py"):
         assert needed in names
-    assert "riav_core/keyframes.py" not in names and "riav_core/checkpoint.py" not in names
+    assert "riav_core/keyframes.py" not in names and "riav_core/model/checkpoint.py" not in names
 
     copies = []
     for path in files:
@@ -266,8 +266,8 @@ def test_with_background_exports_a_call_runs_the_ready_graph_while_its_own_expor
 
 def test_the_live_worker_prepares_graphs_in_the_background_and_replay_waits(tiny_checkpoint, tiny_model,
                                                                             monkeypatch, tmp_path):
-    from riav_ros.params import NodeParams
-    from riav_ros.pipeline import DepthPipeline
+    from riav_ros.pipeline.params import NodeParams
+    from riav_ros.pipeline.depth_pipeline import DepthPipeline
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     params = NodeParams.from_dict(dict(checkpoint=str(tiny_checkpoint), inference_width=96, inference_height=64,

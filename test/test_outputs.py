@@ -17,13 +17,13 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from std_msgs.msg import Header
 
 import riav_core
-from riav_ros import conversions as cv
-from riav_ros.diagnostics import DiagnosticsBuilder, values_of
-from riav_ros.image_codec import compressed_depth_to_metres, depth_to_compressed_depth
-from riav_ros.params import NodeParams, ParamError
-from riav_ros.pipeline import DepthPipeline, mask_low_confidence
-from riav_ros.replay import replay
-from riav_ros.demo import DEMO_TOPICS, make_demo_bag
+from riav_ros.messages import conversions as cv
+from riav_ros.node.diagnostics import DiagnosticsBuilder, values_of
+from riav_ros.messages.image_codec import compressed_depth_to_metres, depth_to_compressed_depth
+from riav_ros.pipeline.params import NodeParams, ParamError
+from riav_ros.pipeline.depth_pipeline import DepthPipeline, mask_low_confidence
+from riav_ros.tools.replay import replay
+from riav_ros.tools.demo import DEMO_TOPICS, make_demo_bag
 from riav_ros.bag import BagReader
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
@@ -287,7 +287,7 @@ def test_replay_writes_the_on_request_outputs_only_when_asked(tmp_path, tiny_che
 
 def test_evaluation_reads_a_16uc1_prediction_as_millimetres():
     from riav_core.evaluation.metrics import MetricsConfig
-    from riav_ros.evaluate import DepthEvaluator
+    from riav_ros.tools.evaluate import DepthEvaluator
 
     header = Header(frame_id="cam")
     header.stamp.sec = 5

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from riav_ros.param_table import BEGIN_MARKER, END_MARKER, markdown_table, replace_block
-from riav_ros.params import NodeParams
+from riav_ros.node.param_table import BEGIN_MARKER, END_MARKER, markdown_table, replace_block
+from riav_ros.pipeline.params import NodeParams
 
 NODE_DOC = Path(__file__).resolve().parents[1] / "docs" / "node.md"
 
@@ -16,7 +16,7 @@ def test_docs_node_md_holds_the_generated_parameter_table():
     text = NODE_DOC.read_text(encoding="utf-8")
     block = text[text.index(BEGIN_MARKER) + len(BEGIN_MARKER): text.index(END_MARKER)]
     assert block == "\n" + markdown_table(), (
-        "docs/node.md is out of date: run `python -m riav_ros.param_table --write docs/node.md`")
+        "docs/node.md is out of date: run `python -m riav_ros.node.param_table --write docs/node.md`")
 
 
 def test_table_has_one_row_per_parameter_with_its_default_and_range():

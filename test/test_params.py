@@ -7,8 +7,8 @@ import pytest
 import yaml
 from rcl_interfaces.msg import ParameterType
 
-from riav_ros.node import _descriptor
-from riav_ros.params import NodeParams, ParamError
+from riav_ros.node.depth_node import _descriptor
+from riav_ros.pipeline.params import NodeParams, ParamError
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "riav_node.yaml"
 
@@ -112,7 +112,7 @@ def _alias_bomb_params_file(path: Path, name: str, levels: int = 6, width: int =
 
 @pytest.mark.parametrize("name", ["camera_from_pose_frame", "pose_msg_type", "gru_iters"])
 def test_errors_never_echo_a_whole_alias_bomb(tmp_path, name):
-    from riav_ros.replay import load_params_file
+    from riav_ros.tools.replay import load_params_file
 
     path = _alias_bomb_params_file(tmp_path / "bomb.yaml", name)
     assert path.stat().st_size < 600

@@ -9,10 +9,10 @@ import pytest
 import torch
 from diagnostic_msgs.msg import DiagnosticStatus
 
-from riav_ros import conversions as cv
-from riav_ros.diagnostics import DiagnosticsBuilder, values_of
-from riav_ros.params import NodeParams, ParamError
-from riav_ros.pipeline import DepthPipeline, load_model_for
+from riav_ros.messages import conversions as cv
+from riav_ros.node.diagnostics import DiagnosticsBuilder, values_of
+from riav_ros.pipeline.params import NodeParams, ParamError
+from riav_ros.pipeline.depth_pipeline import DepthPipeline, load_model_for
 
 
 class RecordingModel:
@@ -310,7 +310,7 @@ def test_full_variant_publishes_confidence_like_depth(tiny_checkpoint, synthetic
 
 
 def test_undistorter_is_identity_without_distortion_and_remaps_with_it(synthetic_stream):
-    from riav_ros.pipeline import Undistorter
+    from riav_ros.pipeline.depth_pipeline import Undistorter
 
     s = synthetic_stream()
     rgb = cv.image_to_rgb8(s.image(0))

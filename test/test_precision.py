@@ -5,8 +5,8 @@ import pytest
 import torch
 
 import riav_core
-import riav_core.precision as precision_module
-from riav_core.precision import PrecisionUnsupported, autocast_dtype, unsupported_reason
+import riav_core.model.precision as precision_module
+from riav_core.model.precision import PrecisionUnsupported, autocast_dtype, unsupported_reason
 
 
 def _tiny_inputs():
@@ -52,7 +52,7 @@ def test_the_probe_reads_this_cpus_features():
 # -- the node parameter ------------------------------------------------------------------------------------
 
 def test_the_node_parameter_refuses_an_emulated_precision_at_start_up_and_at_runtime(monkeypatch):
-    from riav_ros.params import NodeParams, ParamError
+    from riav_ros.pipeline.params import NodeParams, ParamError
 
     monkeypatch.setattr(precision_module, "cpu_has_native", lambda name: False)
     with pytest.raises(ParamError, match="precision bf16 needs AVX512-BF16 or AMX"):

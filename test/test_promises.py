@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import torch
 
-from riav_ros import conversions as cv
+from riav_ros.messages import conversions as cv
 from riav_ros.bag import BagReader, BagWriter
-from riav_ros.demo import DEMO_TOPICS, make_demo_bag
-from riav_ros.params import NodeParams
-from riav_ros.pipeline import DepthPipeline
-from riav_ros.replay import main as replay_main, make_params, replay
+from riav_ros.tools.demo import DEMO_TOPICS, make_demo_bag
+from riav_ros.pipeline.params import NodeParams
+from riav_ros.pipeline.depth_pipeline import DepthPipeline
+from riav_ros.tools.replay import main as replay_main, make_params, replay
 
 from conftest import stop_process_group, unique_namespace
 from node_process import TINY_NODE, NodeProcess
@@ -291,9 +291,9 @@ def packaged_run():
 @pytest.mark.parametrize("precision", ["bf16", "fp16"])
 def test_reduced_precision_stays_close_to_fp32(packaged_run, precision, monkeypatch):
     """The autocast numerics, on any CPU: the native-support probe is told yes, so the emulated path runs."""
-    import riav_core.precision
+    import riav_core.model.precision
 
-    monkeypatch.setattr(riav_core.precision, "cpu_has_native", lambda name: True)
+    monkeypatch.setattr(riav_core.model.precision, "cpu_has_native", lambda name: True)
     model, inputs, reference = packaged_run
     with torch.inference_mode():
         reduced = model(*inputs, iters=1, precision=precision)
@@ -326,7 +326,7 @@ def ros_context():
 def _in_process_node(ctx, model, namespace: str, **overrides):
     from rclpy.parameter import Parameter
 
-    from riav_ros.node import DepthNode
+    from riav_ros.node.depth_node import DepthNode
 
     values = {**TINY_NODE, "diagnostics_period": 0.2, **overrides}
     return DepthNode(model=model, context=ctx, namespace=namespace,

@@ -1,7 +1,7 @@
 """riav-replay: the live node's DepthPipeline over a bag, offline; its evaluation; and the live node itself
 fed the same messages over DDS for comparison.
 
-The input is a tiny demo bag (riav_ros.demo.make_demo_bag: 10 frames, 96x64, 3 fps so most frames are
+The input is a tiny demo bag (riav_ros.tools.demo.make_demo_bag: 10 frames, 96x64, 3 fps so most frames are
 keyframes) with small MCAP chunks so that a truncated copy keeps a readable prefix; the model is the tiny
 random-weight base checkpoint of conftest.py at 96x64 with 2 GRU iterations. Torch runs on one thread in
 these tests: on a shared 2-core machine two OpenMP threads are many times slower, not faster.
@@ -23,11 +23,11 @@ from builtin_interfaces.msg import Time
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from riav_ros import conversions as cv
+from riav_ros.messages import conversions as cv
 from riav_ros.bag import BagReader, BagWriter
-from riav_ros.demo import DEMO_TOPICS, make_demo_bag
-from riav_ros.evaluate import DepthEvaluator, write_results
-from riav_ros.replay import ReplayTopics, main as replay_main, make_params, replay
+from riav_ros.tools.demo import DEMO_TOPICS, make_demo_bag
+from riav_ros.tools.evaluate import DepthEvaluator, write_results
+from riav_ros.tools.replay import ReplayTopics, main as replay_main, make_params, replay
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 
 from conftest import stop_process_group, unique_namespace
@@ -420,7 +420,7 @@ def test_a_stop_request_whose_interrupt_was_swallowed_still_stops_the_read_loop(
                                                                                 tiny_model):
     """The CLI's signal handler sets a flag besides raising KeyboardInterrupt: if CPython drops the exception
     (it happens inside some internal callbacks), the next message still ends the replay, output finished."""
-    from riav_ros import replay as replay_module
+    from riav_ros.tools import replay as replay_module
 
     out = bag_dir / "flagged.mcap"
 

@@ -13,8 +13,8 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from riav_ros.bag import BagError, BagReader
 from riav_ros.bag.rosbags_reader import RosbagsReader
-from riav_ros.demo import DEMO_TOPICS, START_NS, make_demo_bag
-from riav_ros.replay import ReplayError, ReplayTopics, main as replay_main, make_params, replay
+from riav_ros.tools.demo import DEMO_TOPICS, START_NS, make_demo_bag
+from riav_ros.tools.replay import ReplayError, ReplayTopics, main as replay_main, make_params, replay
 
 from robot_bags import BASE_FROM_CAMERA, STORE, T, camera_info, write_robot_bag
 
@@ -241,7 +241,7 @@ def test_image_topic_choice_never_takes_depth_and_refuses_ambiguity(tmp_path, ti
 
 @pytest.mark.slow
 def test_riav_eval_scores_a_sqlite3_bag_with_tf_poses(bags, tmp_path, capsys):
-    from riav_ros import eval_cli  # riav-eval: riav_core's evaluation CLI plus --bag
+    from riav_ros.tools import eval_cli  # riav-eval: riav_core's evaluation CLI plus --bag
     sqlite3 = bags["sqlite3"]
     code = eval_cli.main(["--bag", str(sqlite3.path), "--gt-topic", sqlite3.topics["gt"], "--pose-frames", *TF_FRAMES,
                      "--size", "96x64", "--iters", "2", "--quiet", "--json", str(tmp_path / "eval.json")])

@@ -1,4 +1,4 @@
-"""riav_ros.sync: interpolation, bounded buffers, image <-> camera_info <-> pose matching, time jumps (no DDS)."""
+"""riav_ros.inputs.sync: interpolation, bounded buffers, image <-> camera_info <-> pose matching, time jumps (no DDS)."""
 from __future__ import annotations
 
 import math
@@ -9,8 +9,8 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CameraInfo
 
-from riav_ros import conversions as cv
-from riav_ros.sync import (CameraInfoCache, FrameSynchronizer, PoseBuffer, PoseLookupError, TimeJumpDetector,
+from riav_ros.messages import conversions as cv
+from riav_ros.inputs.sync import (CameraInfoCache, FrameSynchronizer, PoseBuffer, PoseLookupError, TimeJumpDetector,
                            interpolate_pose, slerp)
 
 

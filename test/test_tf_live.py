@@ -21,11 +21,11 @@ from geometry_msgs.msg import TransformStamped  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
-from riav_ros import conversions as cv  # noqa: E402
-from riav_ros.frame_checks import POSE_CHILD_FRAME, POSE_FRAME_CHANGED, PoseFrameCheck  # noqa: E402
-from riav_ros.sync import FrameSynchronizer  # noqa: E402
-from riav_ros.tf_live import LiveTransforms  # noqa: E402
-from riav_ros.tf_poses import TfPoses  # noqa: E402
+from riav_ros.messages import conversions as cv  # noqa: E402
+from riav_ros.inputs.frame_checks import POSE_CHILD_FRAME, POSE_FRAME_CHANGED, PoseFrameCheck  # noqa: E402
+from riav_ros.inputs.sync import FrameSynchronizer  # noqa: E402
+from riav_ros.inputs.tf_live import LiveTransforms  # noqa: E402
+from riav_ros.inputs.tf_poses import TfPoses  # noqa: E402
 
 from conftest import unique_namespace  # noqa: E402
 from test_node_dds import Tester, dds_node  # noqa: E402

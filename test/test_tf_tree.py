@@ -1,4 +1,4 @@
-"""riav_ros.tf_tree: chains, static and dynamic links, interpolation and the gap rule, with hand-made answers."""
+"""riav_ros.inputs.tf_tree: chains, static and dynamic links, interpolation and the gap rule, with hand-made answers."""
 from __future__ import annotations
 
 import math
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from riav_ros.bag import BagReader, BagWriter
-from riav_ros.tf_poses import load_transform_tree
-from riav_ros.tf_tree import MAX_DEPTH, TransformLookupError, TransformRefusedError, TransformTree
+from riav_ros.inputs.tf_poses import load_transform_tree
+from riav_ros.inputs.tf_tree import MAX_DEPTH, TransformLookupError, TransformRefusedError, TransformTree
 
 
 def _T(x=0.0, y=0.0, z=0.0, yaw_deg=0.0) -> np.ndarray:

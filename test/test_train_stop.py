@@ -10,7 +10,7 @@ from torch.optim.optimizer import register_optimizer_step_pre_hook
 
 from riav_core import load_model
 from riav_core.train import cli
-from riav_core.train.stopping import INTERRUPTED_EXIT_CODE
+from riav_core.stop_signal import INTERRUPTED_EXIT_CODE
 from riav_core.train.trainer import load_train_state
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..text import clip_repr
-from ..train.finetune import TRAINABLE, FinetuneConfig
+from riav_core.text import clip_repr
+from riav_core.train.finetune import TRAINABLE, FinetuneConfig
 
 #: Default cap on the bytes of image data the buffer holds (training and held-out samples together).
 DEFAULT_BUFFER_BYTES = 128 * 2**20

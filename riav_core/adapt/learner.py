@@ -53,14 +53,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..text import clip_repr
-from ..train.finetune import UNBOUNDED_STEPS, FinetuneConfig, FinetuneTrainer
-from ..train.trainer import _first_line  # an exception's first line, at most 200 characters
-from ..train.self_supervised import SelfSupervisedConfig, validation_photometric_error
-from .buffer import AdaptationBuffer, AdaptSample, make_sample
-from .config import AdaptConfig
-from .persist import is_adaptation_checkpoint, load_adaptation_checkpoint, save_adaptation_checkpoint
-from .slot import WeightsSlot
+from riav_core.text import clip_repr
+from riav_core.train.finetune import UNBOUNDED_STEPS, FinetuneConfig, FinetuneTrainer
+from riav_core.train.trainer import _first_line  # an exception's first line, at most 200 characters
+from riav_core.train.self_supervised import SelfSupervisedConfig, validation_photometric_error
+from riav_core.adapt.buffer import AdaptationBuffer, AdaptSample, make_sample
+from riav_core.adapt.config import AdaptConfig
+from riav_core.adapt.persist import is_adaptation_checkpoint, load_adaptation_checkpoint, save_adaptation_checkpoint
+from riav_core.adapt.slot import WeightsSlot
 
 __all__ = ["OnlineLearner", "Scorer", "adopts", "photometric_scorer"]
 

@@ -16,10 +16,10 @@ from typing import Any, Mapping
 
 import torch
 
-from ..checkpoint import FORMAT, load_model, save_checkpoint
-from ..config import ModelConfig
-from ..model import RIAVMVS
-from ..text import clip_repr
+from riav_core.model.checkpoint import FORMAT, load_model, save_checkpoint
+from riav_core.model.config import ModelConfig
+from riav_core.model.riavmvs import RIAVMVS
+from riav_core.text import clip_repr
 
 __all__ = ["ADAPTATION_KEY", "is_adaptation_checkpoint", "load_adaptation_checkpoint", "save_adaptation_checkpoint"]
 

@@ -27,8 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..geometry import pixel_grid
-from . import synthetic
+from riav_core.geometry import pixel_grid
+from riav_core.data import synthetic
 
 
 @dataclass(frozen=True)

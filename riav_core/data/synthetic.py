@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..text import clip_repr
+from riav_core.text import clip_repr
 
 _NO_HIT = float("inf")
 

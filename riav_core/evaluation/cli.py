@@ -5,7 +5,7 @@
 
 stdout gets only the markdown table (method x metrics, median seconds per prediction, number of scored
 predictions, relative abs-rel gain over the plane sweep); progress goes to stderr. The installed `riav-eval`
-is `riav_ros.eval_cli`, which adds `--bag` (a recorded bag through the node's replay) on top of this module.
+is `riav_ros.tools.eval_cli`, which adds `--bag` (a recorded bag through the node's replay) on top of this module.
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from typing import Any, Callable
 
 import torch
 
-from riav_core.checkpoint import DEFAULT_WEIGHTS, load_model
+from riav_core.model.checkpoint import DEFAULT_WEIGHTS, load_model
 from riav_core.data.rgbd_folder import FrameRange, parse_frame_range, read_registration
 from riav_core.evaluation.benchmark import (
     DEFAULT_CACHE_DIR, BenchmarkConfig, EvalSet, build_benchmark, evaluate_method, metrics_by_baseline,

@@ -40,11 +40,11 @@ from typing import Any, Callable, Iterable
 
 import torch
 
-from ..atomic_file import write_bytes_atomically
-from ..model import RIAVMVS
-from ..text import clip_repr
-from .onnx_file import ExportSpec, export_onnx, file_sha256
-from .quantize import CalibrationSet, quantize_graph, quantizer_sha256
+from riav_core.atomic_file import write_bytes_atomically
+from riav_core.model.riavmvs import RIAVMVS
+from riav_core.text import clip_repr
+from riav_core.export.onnx_file import ExportSpec, export_onnx, file_sha256
+from riav_core.export.quantize import CalibrationSet, quantize_graph, quantizer_sha256
 
 log = logging.getLogger(__name__)
 

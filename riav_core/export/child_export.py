@@ -17,8 +17,8 @@ from typing import Any
 
 import torch
 
-from ..text import clip_repr
-from .onnx_file import ExportSpec, export_onnx, weights_sha256
+from riav_core.text import clip_repr
+from riav_core.export.onnx_file import ExportSpec, export_onnx, weights_sha256
 
 
 def export_in_child(model: Any, path: str | Path, spec: ExportSpec, checkpoint_sha256: str = "",
@@ -54,8 +54,8 @@ def _export_child(config: dict[str, Any], state: dict[str, torch.Tensor], path: 
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # unwinds export_onnx, which removes its partial file
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the whole group: the parent decides
     try:
-        from ..config import ModelConfig
-        from ..model import RIAVMVS
+        from riav_core.model.config import ModelConfig
+        from riav_core.model.riavmvs import RIAVMVS
 
         torch.set_num_threads(1)  # leave the cores to the inference that goes on meanwhile
         model = RIAVMVS(ModelConfig.from_dict(config))

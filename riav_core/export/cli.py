@@ -18,9 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-from ..checkpoint import DEFAULT_WEIGHTS, CheckpointError, load_model
-from .onnx_file import DEFAULT_OPSET, GRAPH_PRECISIONS, OPSETS, ExportSpec, export_onnx, file_sha256
-from .quantize import CalibrationSet
+from riav_core.model.checkpoint import DEFAULT_WEIGHTS, CheckpointError, load_model
+from riav_core.export.onnx_file import DEFAULT_OPSET, GRAPH_PRECISIONS, OPSETS, ExportSpec, export_onnx, file_sha256
+from riav_core.export.quantize import CalibrationSet
 
 
 def parse_size(text: str) -> tuple[int, int]:

@@ -9,8 +9,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..geometry import inverse_depth_bins
-from ..model import RIAVMVS
+from riav_core.geometry import inverse_depth_bins
+from riav_core.model.riavmvs import RIAVMVS
 
 INPUT_NAMES = ("images", "intrinsics", "cam_to_world", "depth_range")
 

@@ -20,8 +20,8 @@ from typing import Any
 
 import torch
 
-from ..model import SIZE_MULTIPLE, RIAVMVS
-from .graph import INPUT_NAMES, FixedIterationForward, output_names
+from riav_core.model.riavmvs import SIZE_MULTIPLE, RIAVMVS
+from riav_core.export.graph import INPUT_NAMES, FixedIterationForward, output_names
 
 #: GridSample needs opset 16; TensorRT 8.6 (JetPack 6) parses up to 17, newer TensorRT releases more.
 DEFAULT_OPSET = 17

@@ -24,12 +24,12 @@ from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
-from ..atomic_file import replace_file
-from ..text import clip_repr
-from .graph import INPUT_NAMES
+from riav_core.atomic_file import replace_file
+from riav_core.text import clip_repr
+from riav_core.export.graph import INPUT_NAMES
 
 if TYPE_CHECKING:
-    from .onnx_file import ExportSpec
+    from riav_core.export.onnx_file import ExportSpec
 
 __all__ = ["CalibrationSet", "FLOAT_CONV_SCOPES", "QUANTIZED_OP_TYPES", "calibration_feeds", "float_conv_nodes",
            "graph_feeds", "quantize_graph", "quantizer_sha256"]
@@ -66,7 +66,7 @@ class CalibrationSet:
     def identity(self) -> str:
         """sha256 of the fields, the synthetic renderer and keyframe selection sources, and (for a real folder)
         the names and sizes of its files: a changed recipe or folder never reuses an old int8 file."""
-        from ..evaluation.benchmark import renderer_fingerprint, selection_fingerprint
+        from riav_core.evaluation.benchmark import renderer_fingerprint, selection_fingerprint
 
         digest = hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode())
         digest.update(f"{renderer_fingerprint()}:{selection_fingerprint()}".encode())
@@ -95,8 +95,8 @@ def graph_feeds(images: Any, intrinsics: Any, cam_to_world: Any,
 def calibration_feeds(calibration: CalibrationSet, spec: ExportSpec,
                       depth_range: tuple[float, float]) -> Iterator[dict[str, np.ndarray]]:
     """The graph inputs of the calibration keyframes at `spec`'s size and view count, in a fixed order."""
-    from ..data import synthetic
-    from ..evaluation.benchmark import select_predictions
+    from riav_core.data import synthetic
+    from riav_core.evaluation.benchmark import select_predictions
 
     calibration.validate()
     for k in range(calibration.synthetic_sequences):
@@ -111,8 +111,8 @@ def calibration_feeds(calibration: CalibrationSet, spec: ExportSpec,
             intrinsics = seq.K.expand(len(frames), 3, 3)[None].numpy()
             yield graph_feeds(images, intrinsics, seq.cam_to_world_noisy[None].numpy(), depth_range)
     if calibration.real_folder and calibration.real_predictions:
-        from ..data.rgbd_folder import parse_frame_range
-        from ..evaluation.datasets_eval import DatasetEvalConfig, SceneBenchmark
+        from riav_core.data.rgbd_folder import parse_frame_range
+        from riav_core.evaluation.datasets_eval import DatasetEvalConfig, SceneBenchmark
 
         config = DatasetEvalConfig(height=spec.height, width=spec.width, n_measurement_frames=spec.views - 1,
                                    max_predictions=calibration.real_predictions,
@@ -150,7 +150,7 @@ def quantize_graph(source: str | Path, destination: str | Path, calibration: Cal
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
-    from .onnx_file import META_PREFIX, ExportSpec, read_metadata
+    from riav_core.export.onnx_file import META_PREFIX, ExportSpec, read_metadata
 
     source, destination = Path(source), Path(destination)
     meta = read_metadata(source)

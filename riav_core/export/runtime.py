@@ -34,13 +34,13 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from ..model import RIAVMVS, validate_inputs, validate_iters
-from ..text import clip_repr
-from .cache import CacheEntry, CacheLimits, OnnxCache
-from .child_export import export_in_child
-from .graph import INPUT_NAMES, output_names
-from .onnx_file import DEFAULT_OPSET, GRAPH_PRECISIONS, ExportSpec, weights_sha256
-from .quantize import CalibrationSet
+from riav_core.model.riavmvs import RIAVMVS, validate_inputs, validate_iters
+from riav_core.text import clip_repr
+from riav_core.export.cache import CacheEntry, CacheLimits, OnnxCache
+from riav_core.export.child_export import export_in_child
+from riav_core.export.graph import INPUT_NAMES, output_names
+from riav_core.export.onnx_file import DEFAULT_OPSET, GRAPH_PRECISIONS, ExportSpec, weights_sha256
+from riav_core.export.quantize import CalibrationSet
 
 log = logging.getLogger(__name__)
 

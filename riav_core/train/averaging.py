@@ -17,9 +17,9 @@ from typing import Mapping, Sequence
 
 import torch
 
-from ..checkpoint import CheckpointError, load_model, save_checkpoint
-from ..model import RIAVMVS
-from ..text import clip_repr
+from riav_core.model.checkpoint import CheckpointError, load_model, save_checkpoint
+from riav_core.model.riavmvs import RIAVMVS
+from riav_core.text import clip_repr
 
 
 class WeightAverage:

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import yaml
 
-from ..data import datasets
-from ..text import clip_repr
-from .stopping import INTERRUPTED_EXIT_CODE, StopRequest
-from .trainer import TrainConfig, Trainer, build_dataset
+from riav_core.data import datasets
+from riav_core.text import clip_repr
+from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
+from riav_core.train.trainer import TrainConfig, Trainer, build_dataset
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"riav-train: {len(dataset)} triplets from {len(dataset.scenes)} folder(s), "
               f"{skipped} repeated frames skipped", flush=True)
     # SIGINT and SIGTERM (kill, a scheduler's stop; background jobs ignore SIGINT) end the run after the
-    # current optimiser step, through the trainer's save of last.pt and model.pt (riav_core.train.stopping).
+    # current optimiser step, through the trainer's save of last.pt and model.pt (riav_core.stop_signal).
     stop = StopRequest()
     try:
         with stop.installed():

@@ -42,16 +42,16 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from .. import keyframes
-from ..checkpoint import DEFAULT_WEIGHTS, load_model, save_checkpoint
-from ..data import datasets
-from ..evaluation.metrics import MetricsAccumulator, MetricsConfig
-from ..export.onnx_file import file_sha256
-from ..geometry import resize_intrinsics
-from ..text import clip_repr
-from .augment import color_augment
-from .self_supervised import SelfSupervisedConfig, self_supervised_loss, validation_photometric_error
-from .trainer import RUN_FILES, TRAIN_STATE_FORMAT, TrainConfig, Trainer, load_train_state
+from riav_core import keyframes
+from riav_core.model.checkpoint import DEFAULT_WEIGHTS, load_model, save_checkpoint
+from riav_core.data import datasets
+from riav_core.evaluation.metrics import MetricsAccumulator, MetricsConfig
+from riav_core.export.onnx_file import file_sha256
+from riav_core.geometry import resize_intrinsics
+from riav_core.text import clip_repr
+from riav_core.train.augment import color_augment
+from riav_core.train.self_supervised import SelfSupervisedConfig, self_supervised_loss, validation_photometric_error
+from riav_core.train.trainer import RUN_FILES, TRAIN_STATE_FORMAT, TrainConfig, Trainer, load_train_state
 
 SUPERVISION = ("auto", "supervised", "self_supervised")
 #: What `output` holds: "best" = the lowest validation score so far; "latest" = the newest validated weights

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from ..geometry import homogeneous_intrinsics, inverse_depth_bins
-from .matching import matching_loss
+from riav_core.geometry import homogeneous_intrinsics, inverse_depth_bins
+from riav_core.train.matching import matching_loss
 
 
 @dataclass(frozen=True)

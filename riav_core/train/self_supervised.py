@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .losses import photometric_error, sequence_weights, warp_for_loss
+from riav_core.train.losses import photometric_error, sequence_weights, warp_for_loss
 
 #: The error given to a pixel a source does not see, so the per-pixel minimum picks a source that does.
 _UNSEEN_ERROR = 1e3

@@ -29,15 +29,15 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
-from ..atomic_file import torch_save_atomically
-from ..checkpoint import build_model, load_model, save_checkpoint
-from ..model import RIAVMVS
-from ..text import clip_repr
-from .augment import color_augment, scale_augment
-from .averaging import WeightAverage
-from .batchnorm import recalibrate_batchnorm, set_batchnorm_momentum
-from .losses import LossConfig, total_loss
-from .matching import matching_loss
+from riav_core.atomic_file import torch_save_atomically
+from riav_core.model.checkpoint import build_model, load_model, save_checkpoint
+from riav_core.model.riavmvs import RIAVMVS
+from riav_core.text import clip_repr
+from riav_core.train.augment import color_augment, scale_augment
+from riav_core.train.averaging import WeightAverage
+from riav_core.train.batchnorm import recalibrate_batchnorm, set_batchnorm_momentum
+from riav_core.train.losses import LossConfig, total_loss
+from riav_core.train.matching import matching_loss
 
 TRAIN_STATE_FORMAT = "riav_ros.train_state/1"
 #: The files a run writes in `out_dir` (previews aside): what starting a run afresh may remove, nothing else.
@@ -160,8 +160,8 @@ def build_dataset(config: TrainConfig) -> Dataset:
     Synthetic seeds must stay below the benchmark's first seed, or the held-out figures would be scored on
     training scenes; an offset override that reaches it is refused rather than trained on.
     """
-    from ..data import datasets, realism, synthetic
-    from ..evaluation.benchmark import TRAINING_SEED_LIMIT
+    from riav_core.data import datasets, realism, synthetic
+    from riav_core.evaluation.benchmark import TRAINING_SEED_LIMIT
 
     sample = datasets.SampleConfig(height=config.height, width=config.width)
     if config.data == "synthetic":
@@ -287,7 +287,7 @@ class Trainer:
         self.average: WeightAverage | None = WeightAverage() if config.average_start is not None else None
         self._averaged_step = -1                #: the step last added to `average` (never add one twice)
         #: Set to stop: the loop ends after the current step, then saves. ``stop_event`` is the same request from
-        #: a signal handler or another thread (riav_core.train.stopping.StopRequest.event).
+        #: a signal handler or another thread (riav_core.stop_signal.StopRequest.event).
         self.stop_requested = False
         self.stop_event: threading.Event | None = None
         #: Called with every step's row (loss parts, seconds, step) after the step: progress bars, monitors.
@@ -522,7 +522,7 @@ class Trainer:
         return writer
 
     def _preview(self) -> None:
-        from ..evaluation.preview import save_preview
+        from riav_core.evaluation.preview import save_preview
 
         batch, depth = self._last
         save_preview(self.out_dir / "previews" / f"step_{self.step:06d}.png", batch["images"][0, 0],

@@ -69,15 +69,15 @@ and a symlink at an output path is replaced, never written through.
 """
 from __future__ import annotations
 
-from .limits import BagLimits
-from .qos import playback_qos, qos_to_dicts
-from .reader import BagMessage, BagReader, RawMessage, TopicInfo
-from .schema import message_class, message_definition, normalize_type_name, type_hash
-from .writer import BagWriteError, BagWriter
+from riav_ros.bag.limits import BagLimits
+from riav_ros.bag.qos import playback_qos, qos_to_dicts
+from riav_ros.bag.reader import BagMessage, BagReader, RawMessage, TopicInfo
+from riav_ros.bag.schema import message_class, message_definition, normalize_type_name, type_hash
+from riav_ros.bag.writer import BagWriteError, BagWriter
 
 # Public too, though (as before the split) outside __all__:
-from .reader import BagError  # noqa: F401
-from .writer import LIBRARY, METADATA_VERSION, ROS_DISTRO  # noqa: F401
+from riav_ros.bag.reader import BagError  # noqa: F401
+from riav_ros.bag.writer import LIBRARY, METADATA_VERSION, ROS_DISTRO  # noqa: F401
 
 __all__ = ["BagWriter", "BagWriteError", "BagReader", "BagLimits", "BagMessage", "RawMessage", "TopicInfo", "message_definition",
            "type_hash", "message_class", "normalize_type_name", "qos_to_dicts", "playback_qos"]

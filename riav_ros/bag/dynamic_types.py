@@ -25,7 +25,7 @@ from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_
 
 from riav_core.text import clip_repr
 
-from .limits import BagLimits
+from riav_ros.bag.limits import BagLimits
 
 __all__ = ["SchemaDecoders", "Decoder", "DecodeLimit", "ObjectBound", "object_bound"]
 

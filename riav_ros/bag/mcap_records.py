@@ -20,7 +20,7 @@ from mcap.opcode import Opcode
 from mcap.reader import FOOTER_SIZE
 from mcap.records import Channel, Chunk, Footer, McapRecord, Message, MessageIndex, Metadata, Schema
 
-from .limits import BagLimits
+from riav_ros.bag.limits import BagLimits
 
 MAGIC = b"\x89MCAP0\r\n"
 DATA_END_HEADER = bytes([Opcode.DATA_END]) + (4).to_bytes(8, "little")  # opcode and length of DataEnd

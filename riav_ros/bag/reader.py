@@ -21,12 +21,12 @@ from rclpy.serialization import deserialize_message
 
 from riav_core.text import clip_repr
 
-from .mcap_records import (CHUNK_HEADER_MAX, DATA_END_HEADER, FOOTER_SIZE, MAGIC, Corrupt, DecompressionLimit,
+from riav_ros.bag.mcap_records import (CHUNK_HEADER_MAX, DATA_END_HEADER, FOOTER_SIZE, MAGIC, Corrupt, DecompressionLimit,
                            chunk_header, chunk_records, is_opcode, read_record)
-from .dynamic_types import DecodeLimit, SchemaDecoders
-from .limits import BagLimits
-from .qos import _parse_qos
-from .schema import message_class
+from riav_ros.bag.dynamic_types import DecodeLimit, SchemaDecoders
+from riav_ros.bag.limits import BagLimits
+from riav_ros.bag.qos import _parse_qos
+from riav_ros.bag.schema import message_class
 
 log = logging.getLogger("riav_ros.bag")  # the package's one documented logger
 
@@ -181,7 +181,7 @@ class BagReader:
     def __new__(cls, path: str | os.PathLike, *args: Any, **kwargs: Any) -> "BagReader":
         """``BagReader(path)`` opens a sqlite3 bag too: it returns a RosbagsReader (riav_ros.bag.rosbags_reader)."""
         if cls is BagReader:
-            from .rosbags_reader import RosbagsReader, is_sqlite3_bag
+            from riav_ros.bag.rosbags_reader import RosbagsReader, is_sqlite3_bag
             if is_sqlite3_bag(Path(path)):
                 return super().__new__(RosbagsReader)
         return super().__new__(cls)

@@ -52,8 +52,8 @@ from mcap.writer import CompressionType, Writer
 from riav_core.atomic_file import place_file
 from riav_core.text import clip_repr
 
-from .mcap_records import FOOTER_SIZE, MAGIC, Corrupt, chunk_header, chunk_records, is_opcode, read_record
-from .output_safety import refuse_overlap
+from riav_ros.bag.mcap_records import FOOTER_SIZE, MAGIC, Corrupt, chunk_header, chunk_records, is_opcode, read_record
+from riav_ros.bag.output_safety import refuse_overlap
 
 __all__ = ["RepairError", "VerificationError", "Scan", "is_complete", "repair", "main"]
 

@@ -28,10 +28,10 @@ from rosbags.rosbag2 import Reader, ReaderError
 
 from riav_core.text import clip_repr
 
-from .limits import BagLimits
-from .mcap_records import DecompressionLimit, bounded_decompress
-from .qos import qos_to_dicts
-from .reader import BagError, BagReader, RawMessage, TopicInfo, log
+from riav_ros.bag.limits import BagLimits
+from riav_ros.bag.mcap_records import DecompressionLimit, bounded_decompress
+from riav_ros.bag.qos import qos_to_dicts
+from riav_ros.bag.reader import BagError, BagReader, RawMessage, TopicInfo, log
 
 __all__ = ["RosbagsReader", "is_sqlite3_bag"]
 

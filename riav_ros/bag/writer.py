@@ -21,9 +21,9 @@ from rclpy.serialization import serialize_message
 
 from riav_core.text import clip_repr
 
-from .output_safety import bag_files, check_bag_output, write_atomically
-from .qos import _dump_qos, qos_to_dicts
-from .schema import message_class, message_definition, normalize_type_name, type_hash
+from riav_ros.bag.output_safety import bag_files, check_bag_output, write_atomically
+from riav_ros.bag.qos import _dump_qos, qos_to_dicts
+from riav_ros.bag.schema import message_class, message_definition, normalize_type_name, type_hash
 
 log = logging.getLogger("riav_ros.bag")  # the package's one documented logger
 

@@ -1,0 +1,1 @@
+"""ROS messages <-> arrays: images, camera models, poses, depth outputs (pure, no rclpy)."""

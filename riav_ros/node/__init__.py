@@ -1,0 +1,1 @@
+"""The live ROS 2 node: entry point, plain and lifecycle nodes, diagnostics, parameter table."""

@@ -1,0 +1,1 @@
+"""Offline tools: replay, evaluation, fine-tuning, demo, bag play, folder-to-bag conversion."""
