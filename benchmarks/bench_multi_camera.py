@@ -22,8 +22,9 @@ os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(REPO / "config" / "fastdds_lo
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT"
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from soak_node import WallStream, rss_mb  # noqa: E402
+from soak_node import rss_mb  # noqa: E402
 from stamp import measurement_stamp  # noqa: E402
+from synthetic_publisher import WallStream, stream_publishers  # noqa: E402
 
 NODE_NAME = "riav_multi_camera_bench"
 
@@ -41,8 +42,7 @@ def measure(cameras: list[str], frames: int, threads: int, timeout_s: float) -> 
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from geometry_msgs.msg import PoseStamped
-    from sensor_msgs.msg import CameraInfo, Image
+    from sensor_msgs.msg import Image
 
     cmd = [str(Path(sys.executable).parent / "riav-depth-node"), "--ros-args", "--params-file",
            str(REPO / "config" / "riav_node.yaml"), "-r", f"__node:={NODE_NAME}",
@@ -59,9 +59,7 @@ def measure(cameras: list[str], frames: int, threads: int, timeout_s: float) -> 
     depth: dict[str, int] = {camera: 0 for camera in cameras}
     pubs = {}
     for camera in cameras:
-        pubs[camera] = (node.create_publisher(CameraInfo, f"/{camera}/camera_info", 5),
-                        node.create_publisher(PoseStamped, f"/{camera}/pose", 5),
-                        node.create_publisher(Image, f"/{camera}/image", 5))
+        pubs[camera] = stream_publishers(node, f"/{camera}/")
         node.create_subscription(Image, f"/{camera}/depth/image",
                                  lambda msg, c=camera: depth.__setitem__(c, depth[c] + 1),
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))

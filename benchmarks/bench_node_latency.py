@@ -37,6 +37,9 @@ import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from stamp import measurement_stamp  # noqa: E402
+from synthetic_publisher import WallStream, stream_publishers  # noqa: E402
+
+STEP_M = 0.12  # camera travel between frames: every frame a keyframe
 
 
 def _summary(seconds: list[float]) -> str:
@@ -69,44 +72,13 @@ class BareModel:
         return self._worker.submit(self._forward).result(), self._forward()
 
 
-class Stream:
-    """640x480 camera sliding 0.12 m per frame in front of a textured wall (every frame a keyframe)."""
-
-    def __init__(self, width: int = 640, height: int = 480) -> None:
-        rng = np.random.default_rng(0)
-        coarse = rng.integers(0, 256, size=(height // 8 + 1, 2000, 3), dtype=np.uint8)
-        self.texture = np.repeat(np.repeat(coarse, 8, axis=0), 8, axis=1)[:height]
-        self.width, self.height, self.fx = width, height, 0.8 * width
-        self.t0 = 100.0
-
-    def messages(self, i: int):
-        from geometry_msgs.msg import PoseStamped
-        from sensor_msgs.msg import CameraInfo
-
-        from riav_ros.messages import conversions as cv
-
-        stamp = cv.seconds_to_stamp(self.t0 + 0.1 * i)
-        shift = int(self.fx * 0.12 * i / 2.0) % (self.texture.shape[1] - self.width)
-        image = cv.numpy_to_image(np.ascontiguousarray(self.texture[:, shift:shift + self.width]), "rgb8")
-        image.header.stamp, image.header.frame_id = stamp, "camera_optical"
-        info = CameraInfo(width=self.width, height=self.height, distortion_model="plumb_bob")
-        info.header = image.header
-        info.k = np.array([self.fx, 0, (self.width - 1) / 2, 0, self.fx, (self.height - 1) / 2, 0, 0, 1.0])
-        pose = PoseStamped()
-        pose.header.stamp, pose.header.frame_id = stamp, "map"
-        pose.pose.position.x = 0.12 * i
-        pose.pose.orientation.w = 1.0
-        return info, pose, image
-
-
 def node_latency(checkpoint: Path, args, bare: BareModel) -> tuple[list[float], list[tuple[float, float]],
                                                                   dict[str, str], str]:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseStamped
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import CameraInfo, Image
+    from sensor_msgs.msg import Image
 
     cmd = [str(Path(sys.executable).parent / "riav-depth-node"), "--ros-args",
            "--params-file", str(REPO / "config" / "riav_node.yaml"), "-p", f"checkpoint:={checkpoint}",
@@ -130,10 +102,9 @@ def node_latency(checkpoint: Path, args, bare: BareModel) -> tuple[list[float], 
             if status.name.endswith("riav_bench_node: inference"):
                 diagnostics.update({kv.key: kv.value for kv in status.values})
 
-    pub_image = node.create_publisher(Image, "image", 5)
-    pub_info = node.create_publisher(CameraInfo, "camera_info", 5)
-    pub_pose = node.create_publisher(PoseStamped, "pose", 5)
-    node.create_subscription(Image, "depth", on_depth, QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+    pub_info, pub_pose, pub_image = stream_publishers(node)
+    node.create_subscription(Image, "depth/image", on_depth,
+                             QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
 
     def spin_until(predicate, timeout: float) -> bool:
@@ -146,9 +117,10 @@ def node_latency(checkpoint: Path, args, bare: BareModel) -> tuple[list[float], 
         if not spin_until(lambda: pub_image.get_subscription_count() > 0 and bool(diagnostics), 120.0):
             raise RuntimeError("the node did not come up")
         spin_until(lambda: False, 0.5)
-        stream = Stream()
+        frames = args.warmup + args.frames + 1
+        stream = WallStream(rate_hz=10.0, speed=10.0 * STEP_M, travel=STEP_M * frames)  # one way, never back
         latencies, bare_times = [], []
-        for i in range(args.warmup + args.frames + 1):
+        for i in range(frames):
             if i > 0:
                 bare_seconds = bare()  # the node is idle now (closed loop)
             info, pose, image = stream.messages(i)

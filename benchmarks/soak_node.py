@@ -29,51 +29,13 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(REPO / "config" / "fastdds_localhost.xml")
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import numpy as np  # noqa: E402
+from synthetic_publisher import WallStream, stream_publishers  # noqa: E402
 
 NODE_NAME = "riav_soak_node"
 COLUMNS = ("elapsed_s", "rss_mb", "frames_sent", "image_rate_hz", "keyframes", "predictions",
            "depth_received", "e2e_median_ms", "e2e_p95_ms", "model_median_ms", "drops_total", "drops")
-
-
-class WallStream:
-    """A 640x480 camera sliding along x in front of a textured wall ``depth`` m away, back and forth."""
-
-    def __init__(self, rate_hz: float, speed: float, width: int = 640, height: int = 480, depth: float = 2.0,
-                 travel: float = 2.0) -> None:
-        rng = np.random.default_rng(0)
-        self.width, self.height, self.fx, self.depth = width, height, 0.8 * width, depth
-        span = width + int(self.fx * travel / depth) + 8
-        coarse = rng.integers(0, 256, size=(height // 8 + 1, span // 8 + 1, 3), dtype=np.uint8)
-        self.texture = np.repeat(np.repeat(coarse, 8, axis=0), 8, axis=1)[:height]
-        self.dt, self.speed, self.travel = 1.0 / rate_hz, speed, travel
-        self.t0 = 1000.0
-
-    def x(self, i: int) -> float:
-        """Camera position in metres: a triangle wave between 0 and ``travel``."""
-        distance = (self.speed * i * self.dt) % (2 * self.travel)
-        return distance if distance <= self.travel else 2 * self.travel - distance
-
-    def messages(self, i: int):
-        from geometry_msgs.msg import PoseStamped
-        from sensor_msgs.msg import CameraInfo
-
-        from riav_ros.messages import conversions as cv
-
-        stamp = cv.seconds_to_stamp(self.t0 + i * self.dt)
-        x = self.x(i)
-        shift = int(round(self.fx * x / self.depth))
-        image = cv.numpy_to_image(np.ascontiguousarray(self.texture[:, shift:shift + self.width]), "rgb8")
-        image.header.stamp, image.header.frame_id = stamp, "camera_optical"
-        info = CameraInfo(width=self.width, height=self.height, distortion_model="plumb_bob")
-        info.header = image.header
-        info.k = np.array([self.fx, 0, (self.width - 1) / 2, 0, self.fx, (self.height - 1) / 2, 0, 0, 1.0])
-        pose = PoseStamped()
-        pose.header.stamp, pose.header.frame_id = stamp, "map"
-        pose.pose.position.x = x
-        pose.pose.orientation.w = 1.0
-        return info, pose, image
 
 
 def rss_mb(pid: int) -> float:
@@ -91,12 +53,8 @@ class Publisher(threading.Thread):
     """Publishes the stream at its rate on its own thread (camera_info and pose just before each image)."""
 
     def __init__(self, node, stream: WallStream) -> None:
-        from geometry_msgs.msg import PoseStamped
-        from sensor_msgs.msg import CameraInfo, Image
-
         super().__init__(daemon=True)
-        self.pubs = (node.create_publisher(CameraInfo, "camera_info", 5),
-                     node.create_publisher(PoseStamped, "pose", 5), node.create_publisher(Image, "image", 5))
+        self.pubs = stream_publishers(node)
         self.stream = stream
         self.sent = 0
         self.stop = threading.Event()
