@@ -14,7 +14,7 @@
     inference_width: 320          # pixels, multiple of 32
     inference_height: 256
     # inference (changeable at runtime; applied to the next prediction)
-    gru_iters: 12                 # 1..64
+    gru_iters: 12                 # 1..64; 12 = riav_core.model.config.DEFAULT_ITERS, the model's own default
     min_depth: 0.0                # metres; 0 = the checkpoint's trained range (official ScanNet: 0.25-20; packaged: 0.4-10)
     max_depth: 0.0
     depth_range_mode: fixed       # fixed | auto (planes follow the previous prediction within min..max)

@@ -40,6 +40,7 @@ from riav_core import keyframes
 from riav_core.data import realism, synthetic
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsAccumulator, MetricsConfig
 from riav_core.evaluation.plane_sweep import plane_sweep_depth
+from riav_core.model.config import DEFAULT_ITERS
 
 TRAINING_SEED_LIMIT = 10**6  # synthetic training draws seeds below this; the benchmark only at or above it
 CACHE_VERSION = 1  # bump when rendering or the stored layout changes, so stale caches are not reused
@@ -65,7 +66,7 @@ class BenchmarkConfig:
     pose_rotation_deg: float = 0.0  # std of the rotation error of each given pose
     pose_translation_m: float = 0.0  # std per axis of the camera-centre error of each given pose
     image_noise_std: float = 0.0  # additive pixel noise (images in [0, 1])
-    iters: int = 12  # GRU iterations the learned model is evaluated with (not part of the frames)
+    iters: int = DEFAULT_ITERS  # GRU iterations the learned model is evaluated with (not part of the frames)
     max_predictions: int | None = None  # cap, taken round-robin over sequences
     #: Keep only predictions whose largest true baseline (m) lies in [lo, hi), before the cap: a validation set
     #: that samples the rare little-parallax predictions densely enough to tell two checkpoints apart there.
@@ -279,7 +280,7 @@ def _sequence_from_dict(d: dict) -> RenderedSequence:
 # --------------------------------------------------------------------------------------------------------
 
 
-def model_method(model: torch.nn.Module, iters: int = 12, depth_range: tuple[float, float] | None = None,
+def model_method(model: torch.nn.Module, iters: int = DEFAULT_ITERS, depth_range: tuple[float, float] | None = None,
                  precision: str = "fp32") -> Method:
     """The learned model as a method; runs on the model's device, returns CPU depth (so timing includes sync).
 

@@ -87,7 +87,8 @@ def build_parser(add_sources: SourceHook | None = None) -> argparse.ArgumentPars
                         "frame-NNNNNN.{color.jpg,depth.png,pose.txt} + camera-intrinsics.txt), or a folder of them")
     if add_sources is not None:
         add_sources(p, source)
-    p.add_argument("--iters", type=int, default=12, help="GRU iterations per depth pass (default 12)")
+    p.add_argument("--iters", type=int, default=BenchmarkConfig.iters,
+                   help=f"GRU iterations per depth pass (default {BenchmarkConfig.iters})")
     p.add_argument("--size", type=parse_size, default=(320, 256), help="WIDTHxHEIGHT (default 320x256)")
     p.add_argument("--max-predictions", type=int, help="cap, taken round-robin over sequences/scenes")
     p.add_argument("--methods", type=parse_methods, default=list(METHODS),

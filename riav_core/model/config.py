@@ -12,6 +12,9 @@ from typing import Any
 from riav_core.text import clip_repr
 
 VARIANTS = ("base", "pose", "full")
+#: GRU iterations per depth pass where none is asked for: the model's, the node's gru_iters and the evaluation's
+#: default (the paper uses 24; robots usually run fewer).
+DEFAULT_ITERS = 12
 
 
 @dataclass(frozen=True)
@@ -44,8 +47,8 @@ class ModelConfig:
     #: Resolution the checkpoint was trained at (metadata only; the network is fully convolutional).
     train_height: int = 256
     train_width: int = 256
-    #: Default GRU iterations at test time (the paper's 24; robots usually run fewer).
-    default_iters: int = 12
+    #: GRU iterations at test time when the call names none.
+    default_iters: int = DEFAULT_ITERS
 
     @property
     def feature_dim(self) -> int:

@@ -31,6 +31,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from riav_core.atomic_file import torch_save_atomically
 from riav_core.model.checkpoint import build_model, load_model, save_checkpoint
+from riav_core.model.config import DEFAULT_ITERS
 from riav_core.model.riavmvs import RIAVMVS
 from riav_core.text import clip_repr
 from riav_core.train.augment import color_augment, scale_augment
@@ -277,7 +278,7 @@ class Trainer:
         else:
             self.model = build_model(config.variant, min_depth=config.min_depth, max_depth=config.max_depth,
                                      train_height=config.height, train_width=config.width,
-                                     default_iters=max(config.iters, 12))
+                                     default_iters=max(config.iters, DEFAULT_ITERS))
         self.model.to(self.device).train()
         if config.feature_bn_momentum:
             set_batchnorm_momentum(self.model.depth.feature_extractor, config.feature_bn_momentum)

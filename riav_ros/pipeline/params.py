@@ -14,6 +14,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
+from riav_core.model.config import DEFAULT_ITERS
 from riav_core.model.precision import ALL_PRECISIONS, backend_precision_reason
 from riav_core.text import clip_repr
 
@@ -108,7 +109,7 @@ class NodeParams:
     inference_width: int = _p(320, "Model input width in pixels (images are resized to it; multiple of 32)",
                               min=32, max=2048, step=32)
     inference_height: int = _p(256, "Model input height in pixels (multiple of 32)", min=32, max=2048, step=32)
-    gru_iters: int = _p(12, "GRU refinement iterations per prediction (applied to the next prediction)",
+    gru_iters: int = _p(DEFAULT_ITERS, "GRU refinement iterations per prediction (applied to the next prediction)",
                         runtime=True, min=1, max=64, step=1)
     min_depth: float = _p(0.0, "Nearest depth hypothesis in metres; 0 = the range the checkpoint was trained "
                           "for", runtime=True, min=0.0, max=100.0)
