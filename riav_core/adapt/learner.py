@@ -194,7 +194,7 @@ class OnlineLearner:
         self._clock = clock
         self.device = next(model.parameters()).device
         self.model_config = model.config
-        depth_range = (float(model.config.min_depth), float(model.config.max_depth))
+        depth_range = model.config.trained_depth_range
         self._scorer = scorer if scorer is not None else photometric_scorer(config.iters, depth_range)
         self._finetune_config = FinetuneConfig(
             variant=model.config.variant, lr=config.lr, trainable=config.trainable, iters=config.iters,

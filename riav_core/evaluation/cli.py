@@ -183,7 +183,7 @@ def _plane_range(args: argparse.Namespace, model: torch.nn.Module | None) -> tup
         model = load_model(path) if path is not None else None
     if model is None:
         return 0.25, 20.0
-    return float(model.config.min_depth), float(model.config.max_depth)
+    return model.config.trained_depth_range
 
 
 def evaluate(args: argparse.Namespace) -> dict[str, dict[str, Any]]:

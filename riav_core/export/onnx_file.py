@@ -142,7 +142,7 @@ def export_onnx(model: RIAVMVS, path: str | Path, spec: ExportSpec, checkpoint_s
         values = {"checkpoint_sha256": checkpoint_sha256, "weights_sha256": weights_hash or weights_sha256(model),
                   "variant": model.variant, "gru_iters": spec.iters, "width": spec.width, "height": spec.height,
                   "views": spec.views, "opset": spec.opset, "version": project_version(),
-                  "trained_depth_range": f"{model.config.min_depth},{model.config.max_depth}",
+                  "trained_depth_range": ",".join(map(str, model.config.trained_depth_range)),
                   "exporter": f"torch {torch.__version__} (TorchScript-based torch.onnx.export)"}
         onnx.helper.set_model_props(proto, {META_PREFIX + k: str(v) for k, v in values.items()})
         onnx.save(proto, str(tmp))

@@ -272,7 +272,7 @@ class OnnxRuntimeModel:
                              "runs fp32")
         config = self.model.config
         iters = config.default_iters if iters is None else int(iters)
-        depth_range = (config.min_depth, config.max_depth) if depth_range is None else depth_range
+        depth_range = config.trained_depth_range if depth_range is None else depth_range
         validate_iters(iters)
         validate_inputs(images, intrinsics, cam_to_world, depth_range)
         if images.shape[0] != 1:

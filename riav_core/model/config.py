@@ -51,6 +51,11 @@ class ModelConfig:
     default_iters: int = DEFAULT_ITERS
 
     @property
+    def trained_depth_range(self) -> tuple[float, float]:
+        """(min_depth, max_depth) metres: the planes the weights learned on, used wherever a call names none."""
+        return float(self.min_depth), float(self.max_depth)
+
+    @property
     def feature_dim(self) -> int:
         """Channels of the fused matching feature: 128 with attention, 32 without."""
         return 128 if self.use_attention else 32

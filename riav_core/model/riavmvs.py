@@ -72,7 +72,7 @@ class RIAVMVS(nn.Module):
 
     def _validated_planes(self, images, intrinsics, cam_to_world, depth_range):
         """Validate the inputs and return the (coarse, fine) planes of the depth range (default: the checkpoint's)."""
-        depth_range = (self.config.min_depth, self.config.max_depth) if depth_range is None else depth_range
+        depth_range = self.config.trained_depth_range if depth_range is None else depth_range
         validate_inputs(images, intrinsics, cam_to_world, depth_range)
         return self.bins(depth_range, images.device)
 

@@ -267,7 +267,7 @@ class Trainer:
         if config.init_checkpoint:
             self.model: RIAVMVS = model if model is not None else load_model(config.init_checkpoint,
                                                                              variant=config.variant)
-            started = (self.model.config.min_depth, self.model.config.max_depth)
+            started = self.model.config.trained_depth_range
             if started != (config.min_depth, config.max_depth) and self.rank == 0:
                 # Said aloud: a config that forgot min/max_depth would otherwise retrain on other planes unnoticed.
                 print(f"riav-train: {config.init_checkpoint} was trained on {started[0]:g}-{started[1]:g} m planes; "

@@ -355,7 +355,7 @@ class DepthPipeline:
         self.model: DepthBackend = model if shared else make_backend(
             params, model if model is not None else load_model_for(params))
         self._check_min_confidence(params)
-        self._active = _Active(params, params.depth_range(self.trained_depth_range))
+        self._active = _Active(params, params.depth_range(self.model.config.trained_depth_range))
         self.device = torch.device(params.device)
         self.wanted_outputs: frozenset[str] = frozenset(OUTPUT_KEYS) - frozenset(ON_REQUEST_OUTPUTS)
         self._undistort = Undistorter()
@@ -396,11 +396,6 @@ class DepthPipeline:
         return self._active.params
 
     @property
-    def trained_depth_range(self) -> tuple[float, float]:
-        """The loaded checkpoint's plane range (metres); min_depth / max_depth = 0 select it."""
-        return float(self.model.config.min_depth), float(self.model.config.max_depth)
-
-    @property
     def depth_range(self) -> tuple[float, float]:
         """The planes the next prediction uses (metres), resolved when the parameters were set."""
         return self._active.planes
@@ -437,7 +432,7 @@ class DepthPipeline:
         """Apply runtime-changeable parameters; the next prediction uses them (read-only ones must not differ)."""
         params.validate()
         self._check_min_confidence(params)
-        planes = params.depth_range(self.trained_depth_range)  # a range crossed against the checkpoint's is refused
+        planes = params.depth_range(self.model.config.trained_depth_range)  # a crossed range is refused
         old, self._active = self._params, _Active(params, planes)
         self._sync.max_pose_gap = params.max_pose_gap
         self._sync.max_time_jump = params.max_time_jump
