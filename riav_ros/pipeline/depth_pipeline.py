@@ -342,7 +342,6 @@ class DepthPipeline:
     def __init__(self, params: NodeParams, sink: Sink, model: Any | None = None, *, logger: Any | None = None,
                  clock: Callable[[], float] = time.monotonic, adapt_scorer: Scorer | None = None) -> None:
         """``adapt_scorer``: the learner's validation score (default: the photometric one; tests inject one)."""
-        params.validate()
         check_device(params.device)
         if params.torch_threads:
             torch.set_num_threads(params.torch_threads)
@@ -392,10 +391,6 @@ class DepthPipeline:
         return self._active.params
 
     @property
-    def _params(self) -> NodeParams:
-        return self._active.params
-
-    @property
     def depth_range(self) -> tuple[float, float]:
         """The planes the next prediction uses (metres), resolved when the parameters were set."""
         return self._active.planes
@@ -403,7 +398,7 @@ class DepthPipeline:
     @property
     def model_info(self) -> dict[str, str]:
         """Static facts for diagnostics."""
-        params = self._params
+        params = self.params
         return {"model_variant": str(self.model.variant),
                 "checkpoint": params.checkpoint or "(default weights)", "device": str(self.device),
                 "backend": params.backend,
@@ -430,10 +425,9 @@ class DepthPipeline:
 
     def update_params(self, params: NodeParams) -> None:
         """Apply runtime-changeable parameters; the next prediction uses them (read-only ones must not differ)."""
-        params.validate()
         self._check_min_confidence(params)
         planes = params.depth_range(self.model.config.trained_depth_range)  # a crossed range is refused
-        old, self._active = self._params, _Active(params, planes)
+        old, self._active = self.params, _Active(params, planes)
         self._sync.max_pose_gap = params.max_pose_gap
         self._sync.max_time_jump = params.max_time_jump
         self._sync.max_image_pixels = params.max_image_pixels
@@ -590,12 +584,12 @@ class DepthPipeline:
             if decision.resets_state:
                 self.auto_range.reset()
             if decision is KeyframeDecision.KEYFRAME:
-                measurements = self.keyframes.get_best_measurement_frames(self._params.n_measurement_frames)
+                measurements = self.keyframes.get_best_measurement_frames(self.params.n_measurement_frames)
                 self._submit(_Job(keyframe, measurements))
 
     def _prepare(self, frame: SyncedFrame) -> Keyframe:
         """Undistort, resize to the inference size and scale K; done once per keyframe, reused as measurement."""
-        params = self._params
+        params = self.params
         rgb = self._undistort(frame.rgb, frame.camera)
         height, width = rgb.shape[:2]
         size = (params.inference_width, params.inference_height)
@@ -657,7 +651,7 @@ class DepthPipeline:
         use_background_exports(self.model, True)  # the worker never waits for an export it can run around
         self._inference.start()  # a no-op when another camera's pipeline started the shared worker
         self._serving = True
-        self._sync_learner(self._params)
+        self._sync_learner(self.params)
 
     def stop_worker(self, timeout: float = 10.0) -> bool:
         """Stop the worker after its current prediction; the queued job, if any, is discarded.
@@ -684,7 +678,7 @@ class DepthPipeline:
     @property
     def depth_wanted(self) -> bool:
         """A depth output is subscribed and enabled, so depth is expected to flow (the outputs diagnostic)."""
-        return bool(self._enabled_outputs(self._params) & _DEPTH_OUTPUTS)
+        return bool(self._enabled_outputs(self.params) & _DEPTH_OUTPUTS)
 
     def _run(self, job: _Job) -> None:
         active = self._active  # read once: a parameter change applies from the next prediction

@@ -212,6 +212,10 @@ class NodeParams:
     adapt_resume: bool = _p(True, "When adaptation starts, continue from adapt_checkpoint if it holds weights "
                             "adaptation saved")
 
+    def __post_init__(self) -> None:
+        """Every NodeParams is valid: whoever holds one (the pipeline, the node) need not check it again."""
+        self.validate()
+
     # -- metadata ----------------------------------------------------------------------------------
 
     @classmethod
@@ -303,9 +307,7 @@ class NodeParams:
             if not spec.runtime and not allow_read_only and value != getattr(self, name):
                 raise ParamError(f"{name} is read-only after start-up")
             coerced[name] = _coerce(spec, value)
-        candidate = dataclasses.replace(self, **coerced)
-        candidate.validate()
-        return candidate
+        return dataclasses.replace(self, **coerced)  # validated by __post_init__
 
     def validate(self) -> None:
         """Check ranges, choices and the rules that span several parameters."""
