@@ -17,22 +17,23 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from riav_core import load_model  # noqa: E402
-from riav_core.auto_plane_range import AutoDepthRange, AutoRangeConfig  # noqa: E402
+from riav_core.auto_plane_range import AutoPlaneRange, AutoPlaneRangeConfig  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.metrics import MetricsAccumulator  # noqa: E402
+from riav_core.model.config import DEFAULT_ITERS  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--size", default="160x128", help="WIDTHxHEIGHT")
-    p.add_argument("--iters", type=int, default=12)
+    p.add_argument("--iters", type=int, default=DEFAULT_ITERS)
     p.add_argument("--sequences", type=int, default=8)
     p.add_argument("--max-predictions", type=int, default=40)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--near-margin", type=float, default=AutoRangeConfig.near_margin)
-    p.add_argument("--far-margin", type=float, default=AutoRangeConfig.far_margin)
-    p.add_argument("--min-ratio", type=float, default=AutoRangeConfig.min_ratio)
+    p.add_argument("--near-margin", type=float, default=AutoPlaneRangeConfig.near_margin)
+    p.add_argument("--far-margin", type=float, default=AutoPlaneRangeConfig.far_margin)
+    p.add_argument("--min-ratio", type=float, default=AutoPlaneRangeConfig.min_ratio)
     return p.parse_args(argv)
 
 
@@ -44,10 +45,10 @@ def main(argv: list[str] | None = None) -> int:
                                 max_predictions=args.max_predictions)
     benchmark = bm.build_benchmark(config, bm.DEFAULT_CACHE_DIR)
     model = load_model(args.checkpoint)
-    outer = (model.config.min_depth, model.config.max_depth)
+    outer = model.config.trained_depth_range
     scores = {"fixed": MetricsAccumulator(config.metrics_config), "auto": MetricsAccumulator(config.metrics_config)}
-    auto = AutoDepthRange(AutoRangeConfig(near_margin=args.near_margin, far_margin=args.far_margin,
-                                          min_ratio=args.min_ratio))
+    auto = AutoPlaneRange(AutoPlaneRangeConfig(near_margin=args.near_margin, far_margin=args.far_margin,
+                                               min_ratio=args.min_ratio))
     sequence, widths = None, []
     for sample in benchmark:
         if sample.sequence != sequence:

@@ -19,7 +19,7 @@ import numpy as np
 
 
 @dataclass(frozen=True)
-class AutoRangeConfig:
+class AutoPlaneRangeConfig:
     low_percentile: float = 2.0      #: of the valid predicted depths
     high_percentile: float = 98.0
     #: Wide margins: on the synthetic benchmark 0.7 / 1.5 / 4 cost more accuracy than 0.5 / 2 / 8 (the packaged
@@ -37,10 +37,10 @@ class AutoRangeConfig:
             raise ValueError("need 0 < near_margin <= 1 <= far_margin and min_ratio > 1")
 
 
-class AutoDepthRange:
+class AutoPlaneRange:
     """The plane range for the next prediction; `update` after each prediction, `reset` on tracking loss."""
 
-    def __init__(self, config: AutoRangeConfig = AutoRangeConfig()) -> None:
+    def __init__(self, config: AutoPlaneRangeConfig = AutoPlaneRangeConfig()) -> None:
         self.config = config
         self._estimate: tuple[float, float] | None = None
         self._lock = threading.Lock()   # predictions update from the worker, resets come from the executor

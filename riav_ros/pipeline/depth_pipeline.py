@@ -46,7 +46,7 @@ from std_msgs.msg import Header
 
 from riav_core.adapt import OnlineLearner
 from riav_core.adapt.learner import Scorer
-from riav_core.auto_plane_range import AutoDepthRange
+from riav_core.auto_plane_range import AutoPlaneRange
 from riav_core.geometry import resize_intrinsics
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
 from riav_core.text import clip_repr
@@ -370,7 +370,7 @@ class DepthPipeline:
             pose_lookup=self.transforms.pose_at if self.transforms is not None else None,
             on_drop=self._on_sync_drop, on_reset=self._on_sync_reset)
         self.keyframes = self._make_keyframe_buffer(params)
-        self.auto_range = AutoDepthRange()  # depth_range_mode auto: the planes follow the previous prediction
+        self.auto_range = AutoPlaneRange()  # depth_range_mode auto: the planes follow the previous prediction
         self.last_planes = self.depth_range  # the plane range (metres) of the latest prediction
         self._inference = InferenceWorker()  # this pipeline's own; use_worker shares one between cameras
         self._job_slot: JobSlot = self._inference.slot("", self._run, self._count_worker_error)

@@ -1,4 +1,4 @@
-"""Auto depth range: percentiles with margins, clamping to the outer range, the minimum ratio and the resets."""
+"""Auto plane range: percentiles with margins, clamping to the outer range, the minimum ratio and the resets."""
 from __future__ import annotations
 
 import math
@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from riav_core.auto_plane_range import AutoDepthRange, AutoRangeConfig
+from riav_core.auto_plane_range import AutoPlaneRange, AutoPlaneRangeConfig
 
 OUTER = (0.4, 10.0)
-NARROW = AutoRangeConfig(near_margin=0.7, far_margin=1.5, min_ratio=4.0)
+NARROW = AutoPlaneRangeConfig(near_margin=0.7, far_margin=1.5, min_ratio=4.0)
 
 
 def _two_depths(near: float, far: float) -> np.ndarray:
@@ -19,26 +19,26 @@ def _two_depths(near: float, far: float) -> np.ndarray:
 
 
 def test_without_an_estimate_the_planes_are_the_outer_range():
-    assert AutoDepthRange().current(OUTER) == OUTER
+    assert AutoPlaneRange().current(OUTER) == OUTER
 
 
 def test_range_is_the_percentiles_with_margins():
-    auto = AutoDepthRange(NARROW)
+    auto = AutoPlaneRange(NARROW)
     auto.update(_two_depths(1.0, 4.0))
     assert auto.current(OUTER) == pytest.approx((1.0 * 0.7, 4.0 * 1.5))
-    default = AutoDepthRange()                          # margins 0.5 / 2.0: 0.5-8 m, 16x (above the 8x minimum)
+    default = AutoPlaneRange()                          # margins 0.5 / 2.0: 0.5-8 m, 16x (above the 8x minimum)
     default.update(_two_depths(1.0, 4.0))
     assert default.current(OUTER) == pytest.approx((0.5, 8.0))
 
 
 def test_range_is_clamped_to_the_outer_range():
-    auto = AutoDepthRange(NARROW)
+    auto = AutoPlaneRange(NARROW)
     auto.update(_two_depths(0.45, 9.0))                 # 0.315 and 13.5 m lie outside 0.4-10 m
     assert auto.current(OUTER) == pytest.approx(OUTER)
 
 
 def test_a_flat_scene_keeps_a_minimum_ratio_about_its_centre():
-    auto = AutoDepthRange(NARROW)
+    auto = AutoPlaneRange(NARROW)
     auto.update(np.full((8, 8), 2.0))                   # 1.4-3.0 m is a ratio of 2.14 only
     centre = math.sqrt(1.4 * 3.0)
     assert auto.current(OUTER) == pytest.approx((centre / 2, centre * 2))
@@ -47,7 +47,7 @@ def test_a_flat_scene_keeps_a_minimum_ratio_about_its_centre():
 
 
 def test_low_confidence_or_too_few_valid_pixels_reset_to_the_outer_range():
-    auto = AutoDepthRange(NARROW)
+    auto = AutoPlaneRange(NARROW)
     auto.update(_two_depths(1.0, 4.0), confidence=np.full((16, 16), 0.9))
     assert auto.current(OUTER) != OUTER
     auto.update(_two_depths(1.0, 4.0), confidence=np.full((16, 16), 0.1))
