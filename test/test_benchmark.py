@@ -170,7 +170,7 @@ def test_oracle_is_perfect_and_constant_loses_to_plane_sweep(tiny):
     assert latency["count"] == len(tiny) and latency["median_s"] >= 0
     constant_rows, constant, _ = bm.evaluate_method(lambda i, k, p: torch.full((1, 1, TINY.height, TINY.width), 2.5),
                                                     tiny)
-    sweep_rows, sweep, _ = bm.evaluate_method(bm.plane_sweep_method(TINY.depth_range), tiny)
+    sweep_rows, sweep, _ = bm.evaluate_method(bm.plane_sweep_method(TINY.score_range), tiny)
     # Per prediction (median) and in δ<1.25: the mean abs-rel of so few predictions is dominated by the
     # rotation-only keyframes (no baseline to triangulate), where any matcher's depth is arbitrary.
     assert _median_abs_rel(sweep_rows) < 0.6 * _median_abs_rel(constant_rows)

@@ -62,3 +62,14 @@ def test_a_pipeline_reads_its_parameters_through_one_attribute(tiny_checkpoint):
     changed = params.with_changes({"gru_iters": 2})
     pipeline.update_params(changed)
     assert pipeline.params is changed
+
+
+def test_evaluation_calls_the_ground_truth_it_scores_its_score_range():
+    from riav_core.evaluation.datasets_eval import DatasetEvalConfig
+
+    config = bm.BenchmarkConfig(score_range=(0.5, 8.0))
+    assert config.metrics_config.score_range == (0.5, 8.0)
+    assert (config.metrics_config.min_depth, config.metrics_config.max_depth) == (0.5, 8.0)
+    assert DatasetEvalConfig().score_range == (0.25, 20.0)
+    with pytest.raises(ValueError, match="score_range"):
+        bm.BenchmarkConfig(score_range=(8.0, 0.5))

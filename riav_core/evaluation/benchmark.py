@@ -61,7 +61,7 @@ class BenchmarkConfig:
     fps: float = 30.0
     height: int = 256
     width: int = 320
-    depth_range: tuple[float, float] = (0.25, 20.0)  # metres: ground truth scored (the paper's range; planes are the model's)
+    score_range: tuple[float, float] = (0.25, 20.0)  # metres: ground truth scored (the paper's range; planes are the model's)
     n_measurement_frames: int = 2
     pose_rotation_deg: float = 0.0  # std of the rotation error of each given pose
     pose_translation_m: float = 0.0  # std per axis of the camera-centre error of each given pose
@@ -80,8 +80,8 @@ class BenchmarkConfig:
             raise ValueError("need num_sequences >= 1, num_frames >= 2 and n_measurement_frames >= 1")
         if self.max_predictions is not None and self.max_predictions < 1:
             raise ValueError(f"max_predictions must be >= 1 or None, got {self.max_predictions}")
-        if not 0 < self.depth_range[0] < self.depth_range[1]:
-            raise ValueError(f"depth_range must satisfy 0 < min < max, got {self.depth_range}")
+        if not 0 < self.score_range[0] < self.score_range[1]:
+            raise ValueError(f"score_range must satisfy 0 < min < max, got {self.score_range}")
         if self.baseline_band_m is not None and not 0 <= self.baseline_band_m[0] < self.baseline_band_m[1]:
             raise ValueError(f"baseline_band_m must satisfy 0 <= lo < hi, got {self.baseline_band_m}")
 
@@ -91,7 +91,7 @@ class BenchmarkConfig:
 
     @property
     def metrics_config(self) -> MetricsConfig:
-        return MetricsConfig(min_depth=self.depth_range[0], max_depth=self.depth_range[1])
+        return MetricsConfig(min_depth=self.score_range[0], max_depth=self.score_range[1])
 
     def frames_key(self) -> str:
         """Hash of what changes the frames (the fields but `iters`, the renderer's and the keyframe buffer's source)."""

@@ -25,7 +25,7 @@ class DatasetEvalConfig:
 
     height: int = 256
     width: int = 320
-    depth_range: tuple[float, float] = (0.25, 20.0)
+    score_range: tuple[float, float] = (0.25, 20.0)  # metres: ground truth scored
     n_measurement_frames: int = 2
     max_predictions: int | None = None
     depth_units_per_metre: float = 1000.0  # depth PNG units (DVMVS exports: millimetres)
@@ -38,7 +38,7 @@ class SceneBenchmark:
     def __init__(self, folder: str | Path, config: DatasetEvalConfig = DatasetEvalConfig(),
                  registration: CameraRegistration | None = None) -> None:
         self.config = config
-        self.metrics_config = MetricsConfig(min_depth=config.depth_range[0], max_depth=config.depth_range[1])
+        self.metrics_config = MetricsConfig(min_depth=config.score_range[0], max_depth=config.score_range[1])
         sample_config = datasets.SampleConfig(height=config.height, width=config.width, selection="keyframes",
                                               depth_units_per_metre=config.depth_units_per_metre)
         self.dataset = datasets.SceneDataset(datasets.read_scenes(folder, config.frames, registration), sample_config, samples=[])

@@ -35,6 +35,11 @@ class MetricsConfig:
     max_depth: float = 20.0  # metres, ground truth above is ignored
     min_valid_pixels: int = 100  # frames with this many valid pixels or fewer are skipped
 
+    @property
+    def score_range(self) -> tuple[float, float]:
+        """(min_depth, max_depth): the ground-truth depths scored, metres."""
+        return self.min_depth, self.max_depth
+
 
 def _as_tensor_2d(depth: Tensor | np.ndarray) -> Tensor:
     """[H,W], [1,H,W] or [1,1,H,W] depth -> float64 tensor [H,W]."""

@@ -33,9 +33,10 @@ def colour_bar(height: int, lo: float, hi: float, label: str, width: int = 60) -
 
 
 def render_preview(image: torch.Tensor | np.ndarray, gt_depth, pred_depth,
-                   depth_range: tuple[float, float] | None = None) -> np.ndarray:
+                   colour_range: tuple[float, float] | None = None) -> np.ndarray:
     """The preview as a BGR uint8 array. image [3,H,W] RGB in [0,1]; depths [H,W] metres (0/NaN = invalid);
-    the prediction is resized to the gt size."""
+    the prediction is resized to the gt size. colour_range: the depths (metres) the colour scale may span, e.g.
+    the scored range, narrowed to the ground truth's own; None = the ground truth's 2nd-98th percentiles."""
     img = _to_numpy(image)
     gt, pred = _to_numpy(gt_depth), _to_numpy(pred_depth)
     h, w = gt.shape
@@ -44,10 +45,10 @@ def render_preview(image: torch.Tensor | np.ndarray, gt_depth, pred_depth,
     rgb = (np.clip(img.transpose(1, 2, 0), 0, 1) * 255).astype(np.uint8)
     rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)[:, :, ::-1]
     valid = np.isfinite(gt) & (gt > 0)
-    if depth_range is None:
+    if colour_range is None:
         lo, hi = (float(np.percentile(gt[valid], 2)), float(np.percentile(gt[valid], 98))) if valid.any() else (0, 1)
     else:
-        lo, hi = depth_range
+        lo, hi = colour_range
         if valid.any():
             lo, hi = max(lo, float(gt[valid].min())), min(hi, float(gt[valid].max()))
     err = np.where(valid, np.abs(pred - gt), np.nan)
@@ -58,9 +59,9 @@ def render_preview(image: torch.Tensor | np.ndarray, gt_depth, pred_depth,
 
 
 def save_preview(path: str | Path, image: torch.Tensor | np.ndarray, gt_depth, pred_depth,
-                 depth_range: tuple[float, float] | None = None) -> Path:
+                 colour_range: tuple[float, float] | None = None) -> Path:
     """render_preview written to ``path`` (any format OpenCV writes, by its extension)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), render_preview(image, gt_depth, pred_depth, depth_range))
+    cv2.imwrite(str(path), render_preview(image, gt_depth, pred_depth, colour_range))
     return path

@@ -249,7 +249,7 @@ class DepthEvaluator:
             seen.add(frame.stamp_ns)
             image = frame.rgb.transpose(2, 0, 1).astype(np.float32) / 255.0
             name = f"{index}_{label}_{FrameScore(frame.stamp_ns, '').stamp}.png"
-            bgr = render_preview(image, frame.gt, frame.pred, depth_range=(self.config.min_depth, self.config.max_depth))
+            bgr = render_preview(image, frame.gt, frame.pred, colour_range=self.config.score_range)
             png = cv2.imencode(".png", bgr)[1].tobytes()
             paths.append(write_atomically(self.preview_dir / name, png, overwrite=self.overwrite))
         return paths
