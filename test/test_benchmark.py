@@ -6,6 +6,7 @@ import hashlib
 import json
 import math
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -73,6 +74,24 @@ def test_frames_key_follows_renderer_and_keyframe_sources(monkeypatch):
     monkeypatch.undo()
     monkeypatch.setattr(bm, "renderer_fingerprint", lambda: "edited")
     assert TINY.frames_key() != key
+
+
+def test_renderer_fingerprint_covers_every_module_of_the_generator(tmp_path):
+    """The generator is a package: an edit to any of its modules, not only its __init__, must change the key."""
+    modules = sorted(Path(synthetic.__file__).parent.glob("*.py"))
+    assert len(modules) > 1
+    copy = tmp_path / "synthetic"
+    copy.mkdir()
+    for module in modules:
+        (copy / module.name).write_bytes(module.read_bytes())
+    key = bm.renderer_fingerprint(copy)
+    assert key == bm.renderer_fingerprint()
+    for module in modules:
+        edited = copy / module.name
+        original = edited.read_bytes()
+        edited.write_bytes(original + b"\n# edited\n")
+        assert bm.renderer_fingerprint(copy) != key, module.name
+        edited.write_bytes(original)
 
 
 def test_seeds_are_disjoint_from_training():

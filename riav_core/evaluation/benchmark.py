@@ -103,9 +103,13 @@ class BenchmarkConfig:
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def renderer_fingerprint() -> str:
-    """Hash of synthetic.py: an edited renderer must never be served frames cached from an older one."""
-    return hashlib.sha256(Path(synthetic.__file__).read_bytes()).hexdigest()[:12]
+def renderer_fingerprint(package: Path = Path(synthetic.__file__).parent) -> str:
+    """Hash of every module of ``package``, the synthetic generator (names and sources, sorted): an edit to any
+    part of it must never be served frames cached from an older one."""
+    digest = hashlib.sha256()
+    for module in sorted(package.glob("*.py")):
+        digest.update(module.name.encode() + b"\0" + module.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 def selection_fingerprint() -> str:
