@@ -3,10 +3,10 @@
     python benchmarks/bench_headroom.py                      # full and base, 320x256, T=12, 2 threads
     python benchmarks/bench_headroom.py --variants base --iters 8 --repeats 5
 
-For every variant the forward runs as it is now and with one replaced formulation put back at a time (and with
-all of them back, i.e. the previous code), interleaved repeat by repeat so that load on a shared machine hits
-every configuration alike. The table gives the median, the slow-down of putting the old form back (= the
-speed-up of the change) and the largest |Δdepth| against the current code: every change is exact up to float
+For every variant the forward runs as the project writes it and with one straightforward formulation put back at
+a time (and with all of them at once), interleaved repeat by repeat so that load on a shared machine hits every
+configuration alike. The table gives the median, the slow-down of putting the straightforward form back (= the
+speed-up of the rewrite) and the largest |Δdepth| against the current code: every rewrite is exact up to float
 rounding. The replaced formulations below exist only to be measured against.
 """
 from __future__ import annotations

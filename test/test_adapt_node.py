@@ -1,7 +1,7 @@
 """Online adaptation in the node's DepthPipeline, in riav-replay --adapt and in the node over DDS.
 
 The pipeline tests run the real learner (riav_core.adapt, the real self-supervised step at one GRU iteration) on
-a private copy of the tiny random-weight model, so adopted weights never reach the session's shared model; the
+a private copy of the tiny random-weight model, so adopted weights never reach the model the other tests share; the
 validation score comes from an injected scorer with known values, so the adoption sequence is known in advance.
 """
 from __future__ import annotations

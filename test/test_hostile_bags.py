@@ -133,7 +133,7 @@ def test_a_cut_off_chunk_never_inflates_past_its_header_size(tmp_path: Path) -> 
     assert _texts(got) == [(10, "before"), (30, "after")]
     assert reader.skipped["truncated_chunk"] == 1
     assert any("inflates past the 8192 bytes it claims" in p for p in reader.problems)
-    assert peak < 8 * MIB  # the old reader inflated the whole readable part: about 64 MiB
+    assert peak < 8 * MIB  # inflating the whole readable part of the cut chunk would take about 64 MiB
 
 
 def test_a_cut_off_chunk_claiming_more_than_the_budget_is_refused_unread(tmp_path: Path) -> None:

@@ -221,7 +221,7 @@ def _image_bag(path, topics: dict[str, str]):
 
 def test_image_topic_choice_never_takes_depth_and_refuses_ambiguity(tmp_path, tiny_model):
     params = make_params(overrides=SMALL)
-    # the case that used to pick the ground-truth depth: colour only under .../compressed
+    # colour only under .../compressed beside a raw depth Image: the depth topic must never be taken as the image
     bag = _image_bag(tmp_path / "one", {"/camera/image_raw/compressed": "colour",
                                         "/camera/depth/ground_truth": "depth"})
     summary = replay(bag, tmp_path / "one.mcap", params=params, model=tiny_model)

@@ -1,7 +1,8 @@
 """Multi-view training/evaluation samples: DeepVideoMVS-layout scene readers, sample selection, torch Datasets.
 
 Why: RIAV-MVS trains on (reference, source, source) triplets chosen by the DeepVideoMVS crawler and is tested on
-DeepVideoMVS keyframe selections. This module reproduces the crawler (KEYFRAME_FACTS.md §8), reads scenes in
+DeepVideoMVS keyframe selections. This module reproduces the crawler (``crawl_subprocess_long`` in
+``dvmvs/dataset_loader.py`` of DeepVideoMVS, github.com/ardaduz/deep-video-mvs), reads scenes in
 the layout the DVMVS / SimpleRecon exporters write (ScanNet, 7-Scenes), and serves samples as
 
     dict(images [V,3,H,W] in [0,1], depth [1,H,W] metres of the reference (0 = invalid),

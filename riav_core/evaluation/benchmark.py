@@ -357,7 +357,7 @@ def evaluate_method(method: Method, benchmark: EvalSet | Iterable[EvalSample],
 
     A row holds the sequence, reference, measurement frames, the largest baseline of the given poses
     (`baseline_m`), the call's seconds and the metrics (None when the frame had too few valid GT pixels and is
-    skipped, as test.py does). Overall = per-frame means
+    skipped, as the authors' test.py does). Overall = per-frame means
     plus `predictions` (scored) and `skipped`.
     """
     config = metrics_config or getattr(benchmark, "metrics_config", MetricsConfig())

@@ -3,7 +3,7 @@
 Why: with batch-1 steps the weights wander around a minimum rather than settle in it; consecutive snapshots of
 a run differ on the validation scenes by more than a whole run's gain. Their mean sits nearer the centre of
 that region. The packaged weights are such a mean: on validation scenes the mean of the six checkpoints after
-the last run's learning-rate drop beat every single one of them.
+the learning-rate drop of the recipe's final run beat every single one of them.
 
 Floating-point tensors (weights and BatchNorm running statistics) are averaged; integer ones
 (`num_batches_tracked`) are taken from the last checkpoint added.

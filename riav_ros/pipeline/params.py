@@ -76,7 +76,8 @@ def _p(default: Any, description: str, *, runtime: bool = False, min: float | No
     return field(default=default, metadata=meta)
 
 
-# Parameters every rclpy node has or reads (rclpy's own, and the QoS overrides of QOS_OVERRIDES in node.py).
+# Parameters every rclpy node has or reads (rclpy's own, and the QoS overrides of QOS_OVERRIDES in
+# riav_ros/node/cameras.py).
 ROS_OWNED_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
 ROS_OWNED_PREFIXES = ("qos_overrides.",)
 

@@ -49,10 +49,10 @@ DEMO_TOPICS = ReplayTopics(image="/camera/image_raw", camera_info="/camera/camer
                            gt_depth="/camera/depth/ground_truth")
 CAMERA_FRAME, WORLD_FRAME = "camera_optical_frame", "world"
 START_NS = 1_700_000_000 * 1_000_000_000  # the first frame's stamp (a plausible wall-clock epoch)
-# Inference settings of riav-demo: 160x128 and the default weights' training iterations (4, not the node's 12),
-# so that the README's first command stays short. Measured on 2 shared cores, one torch thread: ~1-2 s per
-# prediction against ~12 s at the node defaults (320x256, 12 iterations), so the whole demo (render + ~30
-# predictions) takes 1-2 minutes. The weights are sharper at 320x256 (their last training stage), see MODEL_CARD.
+# Inference settings of riav-demo: 160x128 and the default weights' training iterations (4, not the node's 12).
+# A quarter of the node's pixels and a third of its iterations keep the README's first command short on a small
+# CPU (docs/replay.md gives its time). The weights are sharper at 320x256 (their last training stage), see
+# MODEL_CARD.
 DEMO_PARAMS: dict[str, Any] = {"inference_width": 160, "inference_height": 128, "gru_iters": 4}
 BAG_NAME, OUTPUT_NAME = "demo_input.mcap", "demo_depth.mcap"
 
