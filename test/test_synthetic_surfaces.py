@@ -9,7 +9,7 @@ import torch
 from riav_core.data import realism
 from riav_core.data.synthetic import (SceneConfig, cast_rays, default_intrinsics, make_scene, make_sequence,
                                       make_trajectory, render)
-from riav_core.data.synthetic.scene import _antialiased
+from riav_core.data.synthetic.texture import _antialiased
 from riav_core.evaluation import benchmark as bm
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")

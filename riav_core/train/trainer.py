@@ -90,7 +90,7 @@ class TrainConfig:
     #: RealismConfig fields for the synthetic images, e.g. {read_noise_std: 0.01, jpeg_quality: 85} (realism.py).
     realism: dict[str, Any] = field(default_factory=dict)
     #: SceneConfig fields of the synthetic rooms, e.g. {glossy_prob: 0.3, multiscale_texture_prob: 0.5,
-    #: low_texture_prob: 0.15} (synthetic.py); empty = the renderer's defaults.
+    #: low_texture_prob: 0.15} (synthetic/config.py); empty = the renderer's defaults.
     scene: dict[str, Any] = field(default_factory=dict)
     pose_noise_rotation_deg: float = 0.0   #: noise on the *given* poses (what the pose net learns to fix)
     pose_noise_translation_m: float = 0.0
