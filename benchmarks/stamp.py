@@ -1,11 +1,10 @@
-"""One line that says where and on what a benchmark table was measured: machine, torch, date, commit.
+"""One line that says where and on what a benchmark table was measured: machine, torch, commit.
 
 Every benchmark prints it above its table, so a table pasted into docs/performance.md carries its own
 provenance and tables from different machines or commits are never compared by accident.
 """
 from __future__ import annotations
 
-import datetime
 import os
 import platform
 import subprocess
@@ -34,7 +33,7 @@ def _commit() -> str:
 
 
 def measurement_stamp(threads: int | None = None) -> str:
-    """`machine: <cpu>, N cores | torch X | YYYY-MM-DD | commit abc1234` (and the torch thread count if given)."""
+    """`machine: <cpu>, N cores | torch X | commit abc1234` (and the torch thread count if given)."""
     import torch
 
     parts = [f"machine: {_cpu_name()}, {os.cpu_count()} cores", f"torch {torch.__version__}"]
@@ -42,5 +41,5 @@ def measurement_stamp(threads: int | None = None) -> str:
         parts.append(f"{threads} threads")
     if torch.cuda.is_available():
         parts.append(f"GPU {torch.cuda.get_device_name(0)}")
-    parts += [datetime.date.today().isoformat(), f"commit {_commit()}"]
+    parts.append(f"commit {_commit()}")
     return " | ".join(parts)
