@@ -10,13 +10,14 @@ import torch
 from torch import nn
 
 from riav_core.geometry import inverse_depth_bins
+from riav_core.model.output import ModelOutput
 from riav_core.model.riavmvs import RIAVMVS
 
 INPUT_NAMES = ("images", "intrinsics", "cam_to_world", "depth_range")
 
 
 def output_names(model: RIAVMVS) -> tuple[str, ...]:
-    """`depth`, plus `confidence` for the variant that has a confidence head."""
+    """The ModelOutput keys a graph returns: `depth`, plus `confidence` for the variant with a confidence head."""
     return ("depth", "confidence") if model.has_confidence else ("depth",)
 
 
@@ -36,5 +37,5 @@ class FixedIterationForward(nn.Module):
         near, far = depth_range[0], depth_range[1]
         planes = (inverse_depth_bins(near, far, config.num_bins, images.device),
                   inverse_depth_bins(near, far, config.num_fine_bins, images.device))
-        out = self.model.predict(images, intrinsics, cam_to_world, self.iters, planes)
+        out: ModelOutput = self.model.predict(images, intrinsics, cam_to_world, self.iters, planes)
         return tuple(out[name] for name in output_names(self.model))

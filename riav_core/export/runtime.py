@@ -29,11 +29,12 @@ from collections import OrderedDict
 from concurrent.futures import Future, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Sequence, cast
 
 import numpy as np
 import torch
 
+from riav_core.model.output import ModelOutput
 from riav_core.model.riavmvs import RIAVMVS, validate_inputs, validate_iters
 from riav_core.text import clip_repr
 from riav_core.export.cache import CacheEntry, CacheLimits, OnnxCache
@@ -263,7 +264,8 @@ class OnnxRuntimeModel:
 
     def __call__(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                  iters: int | None = None, depth_range: tuple[float, float] | None = None,
-                 precision: str = "fp32") -> dict[str, torch.Tensor]:
+                 precision: str = "fp32") -> ModelOutput:
+        """The forward's ModelOutput, restricted to what a graph returns (`depth`, and `confidence` for full)."""
         if precision not in GRAPH_PRECISIONS:  # the same call as the torch model otherwise
             raise ValueError(f"the onnxruntime backend runs {' or '.join(GRAPH_PRECISIONS)} graphs, not "
                              f"{clip_repr(precision)}")
@@ -293,8 +295,8 @@ class OnnxRuntimeModel:
             self._stand_in_noted.add(requested)
             log.info("ONNX graph for %s not ready (%s); running %s until it is", _describe(requested),
                      "its preparation failed" if requested in failed else "exporting", _describe(used))
-        return {name: torch.from_numpy(value).to(images.device)
-                for name, value in zip(output_names(self.model), results)}
+        return cast(ModelOutput, {name: torch.from_numpy(value).to(images.device)
+                                  for name, value in zip(output_names(self.model), results)})
 
 
 def _describe(spec: ExportSpec) -> str:

@@ -3,8 +3,8 @@
     out = model(images, intrinsics, cam_to_world, iters=12, depth_range=(0.25, 20.0))
 
 images [B,N,3,H,W] in [0,1] (view 0 is the reference), intrinsics [B,N,3,3] pixels at the input resolution,
-cam_to_world [B,N,4,4] in OpenCV optical axes. Returns `depth` [B,1,H,W] metres and, with the pose net,
-`confidence` and the corrected relative poses.
+cam_to_world [B,N,4,4] in OpenCV optical axes. Returns a ModelOutput (riav_core.model.output): `depth`
+[B,1,H,W] metres and, per variant and flag, `confidence`, the corrected relative poses and the iterations.
 
 Inference order (pose variants), as the authors run it: depth pass 1 with the given poses; warp each source
 image into the reference with that depth; the pose net predicts ΔT_j; depth pass 2 with T_j' = ΔT_j · T_j.
@@ -12,12 +12,15 @@ Pass 2 reuses the pose-independent encoding of pass 1 (the authors recompute it;
 """
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 
 from riav_core.model.config import ModelConfig, variant_config
 from riav_core.model.cost_volume import plane_sweep_correlation
 from riav_core.model.depth_net import DepthNet, DepthPass, UPSAMPLE
+from riav_core.model.output import ModelOutput
 from riav_core.geometry import inverse_depth_bins, pyramid_intrinsics, relative_poses, warp_with_depth
 from riav_core.model.pose_net import PoseDecoder, PoseEncoder, residual_pose
 from riav_core.model.precision import autocast_dtype
@@ -79,7 +82,7 @@ class RIAVMVS(nn.Module):
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                 iters: int | None = None, depth_range: tuple[float, float] | None = None,
                 return_iterations: bool = False, pose_input_depth: torch.Tensor | None = None,
-                keep_debug: bool = False, precision: str = "fp32") -> dict[str, torch.Tensor | list[torch.Tensor]]:
+                keep_debug: bool = False, precision: str = "fp32") -> ModelOutput:
         """Depth of view 0 from N ≥ 2 posed views.
 
         iters: GRU iterations per depth pass (default: the config's). depth_range: (min, max) metres of the
@@ -98,13 +101,14 @@ class RIAVMVS(nn.Module):
             out = self.predict(images, intrinsics, cam_to_world, iters, planes, return_iterations,
                                pose_input_depth, keep_debug)
         if dtype is not None:
-            out = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in out.items()}
+            out = cast(ModelOutput, {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v)
+                                     for k, v in out.items()})
         return out
 
     def predict(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, iters: int,
                 planes: tuple[torch.Tensor, torch.Tensor], return_iterations: bool = False,
                 pose_input_depth: torch.Tensor | None = None,
-                keep_debug: bool = False) -> dict[str, torch.Tensor | list[torch.Tensor]]:
+                keep_debug: bool = False) -> ModelOutput:
         """The forward pass proper, for already validated inputs and given (coarse, fine) planes [D], [D_fine].
 
         No Python branch here depends on a tensor's value, so a tracer (the ONNX export) records it as one graph.
@@ -115,7 +119,7 @@ class RIAVMVS(nn.Module):
         n = images.shape[1]
         all_iters = return_iterations or self.training
         encoding = self.depth.encode(images, keep_debug)
-        out: dict[str, torch.Tensor | list[torch.Tensor]] = {"relative_pose": T}
+        out = cast(ModelOutput, {"relative_pose": T})  # `depth` is set below, whatever the variant
 
         if self.config.use_pose_net:
             # Pass 1 only provides the (detached) depth that warps the pose-net input, so it needs no graph even

@@ -10,10 +10,11 @@ effect when the export finishes; ``prediction_details`` tells diagnostics what a
 """
 from __future__ import annotations
 
-from typing import Any, Mapping, Protocol
+from typing import Any, Protocol
 
 import torch
 
+from riav_core.model.output import ModelOutput
 from riav_ros.pipeline.params import NodeParams, ParamError
 
 __all__ = ["DepthBackend", "make_backend", "check_device", "use_background_exports", "prediction_details"]
@@ -27,7 +28,7 @@ class DepthBackend(Protocol):
     has_confidence: bool
 
     def __call__(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, *,
-                 iters: int, depth_range: tuple[float, float], precision: str) -> Mapping[str, torch.Tensor]: ...
+                 iters: int, depth_range: tuple[float, float], precision: str) -> ModelOutput: ...
 
 
 def check_device(device: str) -> None:
