@@ -72,12 +72,12 @@ def clock(monkeypatch):
 def test_the_key_covers_the_graph_source_and_a_changed_source_gives_another_key(tmp_path, monkeypatch):
     files = graph_source_files()
     names = {f"{p.parent.name}/{p.name}" for p in files}
-    for needed in ("riav_core/model/riavmvs.py", "riav_core/model/depth_net.py", "riav_core/model/update_block.py",
-                   "riav_core/model/depth_head.py", "riav_core/model/feature_net.py", "riav_core/model/attention.py",
-                   "riav_core/model/cost_volume.py", "riav_core/model/context_net.py", "riav_core/model/pose_net.py",
-                   "riav_core/geometry.py", "riav_core/model/config.py", "export/graph.py", "export/onnx_file.py"):
+    for needed in ("model/riavmvs.py", "model/depth_net.py", "model/update_block.py", "model/depth_head.py",
+                   "model/feature_net.py", "model/attention.py", "model/cost_volume.py", "model/context_net.py",
+                   "model/pose_net.py", "riav_core/geometry.py", "model/config.py", "export/graph.py",
+                   "export/onnx_file.py"):
         assert needed in names
-    assert "riav_core/keyframes.py" not in names and "riav_core/model/checkpoint.py" not in names
+    assert "riav_core/keyframes.py" not in names and "model/checkpoint.py" not in names
 
     copies = []
     for path in files:
@@ -87,7 +87,7 @@ def test_the_key_covers_the_graph_source_and_a_changed_source_gives_another_key(
         copies.append(copy)
     original = sources_sha256(files)
     assert sources_sha256(copies) == original
-    edited = tmp_path / "riav_core" / "update_block.py"
+    edited = tmp_path / "model" / "update_block.py"
     edited.write_bytes(edited.read_bytes().replace(b"def ", b"def  ", 1))  # one byte more
     assert sources_sha256(copies) != original
 
