@@ -1,7 +1,8 @@
 """launch/riav_depth.launch.py and the RViz2 / Foxglove configs: they name what the node really has.
 
-The pip install has no launch / launch_ros wheels, so the launch file is checked as source (it compiles, its
-remaps are the node's inputs, its parameters file exists); test_colcon.py checks where colcon installs them.
+The pip install has no launch / launch_ros wheels, so here the launch file is checked as source (it compiles,
+it builds the node from riav_ros/node/launch_args.py, its docstring lists every argument, its parameters file
+exists); test_launch_file.py runs it where launch_ros imports, test_colcon.py checks where colcon installs it.
 """
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from pathlib import Path
 
 import yaml
 
-from riav_ros.pipeline.params import ON_REQUEST_OUTPUTS, OUTPUT_TOPICS, NodeParams
+from riav_ros.node import launch_args
+from riav_ros.pipeline.params import ON_REQUEST_OUTPUTS, OUTPUT_TOPICS
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH = REPO / "launch" / "riav_depth.launch.py"
@@ -22,23 +24,30 @@ def _call_keywords(tree: ast.AST, name: str) -> dict[str, ast.expr]:
     return {k.arg: k.value for k in call.keywords}
 
 
-def test_launch_file_starts_the_node_with_its_inputs_remapped():
+def _launch_args_function(expr: ast.expr) -> str | None:
+    """``launch_args.NAME(...)`` -> NAME (the rule the launch file applies), else None."""
+    func = expr.func if isinstance(expr, ast.Call) else None
+    return func.attr if isinstance(func, ast.Attribute) and getattr(func.value, "id", None) == "launch_args" else None
+
+
+def test_launch_file_starts_the_node_from_the_launch_args_rules():
     tree = ast.parse(LAUNCH.read_text(), filename=str(LAUNCH))
     compile(tree, str(LAUNCH), "exec")
     assert any(isinstance(n, ast.FunctionDef) and n.name == "generate_launch_description" for n in tree.body)
     node = _call_keywords(tree, "Node")
     assert ast.literal_eval(node["package"]) == "riav_ros" and ast.literal_eval(node["executable"]) == "riav-depth-node"
-    remapped = [ast.literal_eval(pair.elts[0]) for pair in node["remappings"].elts]
-    assert remapped == ["image", "camera_info", "pose"]
-    params = node["parameters"].elts[1]
-    assert {ast.literal_eval(k) for k in params.keys} - {"use_sim_time"} <= set(NodeParams.names())
-    declared = [ast.literal_eval(c.args[0]) for c in ast.walk(tree)
-                if isinstance(c, ast.Call) and getattr(c.func, "id", None) == "DeclareLaunchArgument"]
-    assert {"namespace", "params_file", "image", "camera_info", "pose"} <= set(declared)
-    default = [c for c in ast.walk(tree)
-               if isinstance(c, ast.Call) and getattr(c.func, "id", None) == "PathJoinSubstitution"]
-    parts = [ast.literal_eval(e) for e in default[0].args[0].elts[1:]]
-    assert (REPO.joinpath(*parts)).is_file()  # config/riav_node.yaml, installed under share/riav_ros
+    assert {key: _launch_args_function(node[key]) for key in ("remappings", "arguments", "ros_arguments")} \
+        == {"remappings": "remappings", "arguments": "node_arguments", "ros_arguments": "ros_arguments"}
+    assert [_launch_args_function(e) for e in node["parameters"].elts] == ["params_file", "parameter_overrides"]
+    assert launch_args.REMAPPED_INPUTS == ("image", "camera_info", "pose")  # the node's inputs
+    declared = _call_keywords(tree, "DeclareLaunchArgument")
+    assert ast.unparse(declared["default_value"]) == "argument.default"  # one per row of LAUNCH_ARGUMENTS
+    names = [argument.name for argument in launch_args.LAUNCH_ARGUMENTS]
+    assert {"namespace", "params_file", "image", "camera_info", "pose", "image_transport", "use_sim_time", "device",
+            "checkpoint", "pose_source", "lifecycle", "log_level"} == set(names)
+    usage = ast.get_docstring(tree)
+    assert all(f"\n  {name} " in usage for name in names), usage  # the docstring lists every argument
+    assert (REPO.joinpath(*launch_args.PACKAGED_PARAMS_FILE)).is_file()  # installed under share/riav_ros
 
 
 def test_rviz_and_foxglove_configs_show_the_node_outputs():
