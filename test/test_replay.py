@@ -29,6 +29,7 @@ from riav_ros.tools.demo import DEMO_TOPICS, make_demo_bag
 from riav_ros.tools.evaluate import DepthEvaluator, write_results
 from riav_ros.tools.replay import ReplayTopics, main as replay_main, make_params, replay
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
+from riav_core.stop_signal import StopRequest
 
 from conftest import stop_process_group, unique_namespace
 
@@ -418,20 +419,16 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
 
 def test_a_stop_request_whose_interrupt_was_swallowed_still_stops_the_read_loop(input_bag, bag_dir, params,
                                                                                 tiny_model):
-    """The CLI's signal handler sets a flag besides raising KeyboardInterrupt: if CPython drops the exception
+    """The CLI's signal handler sets an event besides raising KeyboardInterrupt: if CPython drops the exception
     (it happens inside some internal callbacks), the next message still ends the replay, output finished."""
-    from riav_ros.tools import replay as replay_module
-
+    stop = StopRequest()
     out = bag_dir / "flagged.mcap"
 
     def request_after_first_depth(key, msg):
         if key == "depth":
-            replay_module._STOP_REQUESTED.set()    # as the handler does, minus the (lost) exception
+            stop.event.set()    # as the handler does, minus the (lost) exception
 
-    try:
-        summary = replay(input_bag, out, topics=DEMO_TOPICS, params=params, model=tiny_model,
-                         on_output=request_after_first_depth)
-    finally:
-        replay_module._STOP_REQUESTED.clear()
+    summary = replay(input_bag, out, topics=DEMO_TOPICS, params=params, model=tiny_model,
+                     on_output=request_after_first_depth, stop=stop.event)
     assert summary.interrupted and summary.outputs["depth"] == 1
     assert _open_with_rosbags(out)["/depth/image"] == 1

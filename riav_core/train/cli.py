@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             trainer.stop_event = stop.event
             print(f"riav-train: {config.variant} at {config.height}x{config.width}, {config.iters} iterations, "
                   f"steps {trainer.step}->{config.steps}, device {trainer.device}, out {config.out_dir}", flush=True)
-            with stop.training():
+            with stop.deferred():
                 trainer.run()
     except KeyboardInterrupt:  # outside trainer.run (setting up): no step to finish
         print(f"riav-train: interrupted ({stop.name}) before training", file=sys.stderr, flush=True)

@@ -36,6 +36,7 @@ from std_msgs.msg import Header
 from riav_core.model.checkpoint import DEFAULT_WEIGHTS
 from riav_core.data.synthetic import NoiseConfig, make_sequence
 from riav_core.evaluation.metrics import METRIC_NAMES
+from riav_core.stop_signal import INTERRUPTED_EXIT_CODE
 from riav_ros.bag import BagWriter
 from riav_ros.messages.conversions import cam_to_world_to_pose_msg, depth_to_image, make_camera_info, numpy_to_image
 from riav_ros.pipeline.params import ParamError
@@ -228,12 +229,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         print("riav-demo: interrupted", file=sys.stderr)
-        return 130
+        return INTERRUPTED_EXIT_CODE
     print(summary.format())
     print()
     print(format_table(summary))
     print(f"\ndemo finished in {time.monotonic() - started:.0f} s; outputs in {args.output_dir}/")
-    return 130 if summary.interrupted else 0
+    return INTERRUPTED_EXIT_CODE if summary.interrupted else 0
 
 
 if __name__ == "__main__":

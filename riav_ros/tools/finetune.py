@@ -306,7 +306,7 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None,
                        f"{config.width}x{config.height}, {config.iters} GRU iterations (validation "
                        f"{params.gru_iters}), from step {trainer.step}, state in {run_dir}\n")
     try:
-        with stop.training() if stop is not None else contextlib.nullcontext():
+        with stop.deferred() if stop is not None else contextlib.nullcontext():
             trainer.run()
     finally:
         bar.close()

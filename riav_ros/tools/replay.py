@@ -47,7 +47,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -61,6 +60,7 @@ import yaml
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from riav_core.model.checkpoint import CheckpointError
+from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
 from riav_core.text import clip_repr
@@ -283,7 +283,8 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
            duration: float | None = None, max_frames: int | None = None, copy_inputs: bool = False,
            overwrite: bool = False, namespace: str = "", progress: TextIO | None = None,
            gt_tolerance_s: float = 1e-3, on_output: Callable[[str, Any], None] | None = None,
-           bag_limits: BagLimits | None = None, extra_outputs: Sequence[str] = ()) -> ReplaySummary:
+           bag_limits: BagLimits | None = None, extra_outputs: Sequence[str] = (),
+           stop: threading.Event | None = None) -> ReplaySummary:
     """Replay ``input`` into ``output``; see the module docstring. Returns the summary, also when interrupted.
 
     ``start``/``duration`` are seconds relative to the bag's first message; ``max_frames`` stops before the
@@ -291,7 +292,8 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
     ``on_output(key, msg)`` is called after each output message is written (tests, custom sinks);
     ``bag_limits`` bounds what reading INPUT may decompress and decode (riav_ros.bag.limits);
     ``extra_outputs`` names EXTRA_OUTPUTS to write beside the default outputs.
-    KeyboardInterrupt ends the replay early with ``summary.interrupted``; other errors propagate, after
+    KeyboardInterrupt, or ``stop`` (a StopRequest's event, riav_core.stop_signal) found set before a message,
+    ends the replay early with ``summary.interrupted``; other errors propagate, after
     OUTPUT and the metrics have been finished.
     """
     input, output = Path(input), Path(output)
@@ -307,7 +309,7 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
         run = _Replay(reader, output, topics, params, model, namespace, copy_inputs, overwrite, progress,
                       gt_tolerance_s, on_output, tf_poses)
         run.pipeline.wanted_outputs |= {key for name in extra_outputs for key in EXTRA_OUTPUTS[name]}
-        return run.run(start, duration, max_frames)
+        return run.run(start, duration, max_frames, stop)
     finally:
         reader.close()
 
@@ -376,7 +378,8 @@ class _Replay:
         span = (min(t1, hi if hi is not None else t1) - max(t0, lo or t0)) / 1e9
         return lo, hi, max(span, 0.0)
 
-    def run(self, start: float | None, duration: float | None, max_frames: int | None) -> ReplaySummary:
+    def run(self, start: float | None, duration: float | None, max_frames: int | None,
+            stop: threading.Event | None = None) -> ReplaySummary:
         lo, hi, span = self._time_window(start, duration)
         t = self.topics
         if t.gt_depth is not None:
@@ -412,8 +415,8 @@ class _Replay:
                 messages = self._counted(self.reader.raw_messages(topics=wanted + copy_tf, start_ns=lo, end_ns=hi))
                 try:
                     for raw in messages:
-                        if _STOP_REQUESTED.is_set():
-                            raise KeyboardInterrupt  # a signal whose own KeyboardInterrupt was swallowed
+                        if stop is not None and stop.is_set():
+                            raise KeyboardInterrupt  # a signal whose own KeyboardInterrupt was lost
                         topic, log_time_ns = raw.topic, raw.log_time_ns
                         if topic == t.image and max_frames is not None and summary.frames >= max_frames:
                             stopped_at = log_time_ns
@@ -614,8 +617,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    _STOP_REQUESTED.clear()
-    previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = StopRequest()  # SIGINT and SIGTERM end a replay the same way: OUTPUT and the metrics still finished
+    restore_handlers = stop.install()
     try:
         summary = replay(args.input, args.output, params=params, start=args.start, duration=args.duration,
                          topics=ReplayTopics(args.image, args.camera_info, args.pose, args.gt_depth,
@@ -624,31 +627,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                          namespace=args.namespace, gt_tolerance_s=args.gt_tolerance,
                          progress=None if args.quiet else sys.stderr,
                          bag_limits=BagLimits(max_decompressed_bytes=args.max_decompressed_mib * MIB),
-                         extra_outputs=args.extra_output)
+                         extra_outputs=args.extra_output, stop=stop.event)
     except KeyboardInterrupt:  # before the read loop (model loading): nothing written yet
         print("riav-replay: interrupted", file=sys.stderr)
-        return 130
+        return INTERRUPTED_EXIT_CODE
     except (ReplayError, BagError, ParamError, CheckpointError, OSError) as err:
         print(f"riav-replay: {err}", file=sys.stderr)
         return 1
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore_handlers()
     print(summary.format())
-    return 130 if summary.interrupted else 0
-
-
-#: Set by the CLI's SIGINT/SIGTERM handler. The handler also raises KeyboardInterrupt, which cuts a long
-#: prediction short, but CPython drops an exception raised while it runs certain internal callbacks (seen: an
-#: import lock's weakref callback, "Exception ignored in ... KeyboardInterrupt"), and the replay then ran to its
-#: end. The read loop checks this flag before each message, so a Ctrl-C is never lost.
-_STOP_REQUESTED = threading.Event()
-
-
-def _request_stop(signum: int, frame: Any) -> None:
-    """SIGINT and SIGTERM end a replay the same way: the output bag and the metrics are still finished."""
-    _STOP_REQUESTED.set()
-    raise KeyboardInterrupt
+    return INTERRUPTED_EXIT_CODE if summary.interrupted else 0
 
 
 if __name__ == "__main__":
