@@ -7,7 +7,7 @@ import pytest
 import yaml
 from rcl_interfaces.msg import ParameterType
 
-from riav_ros.node.depth_node import _descriptor
+from riav_ros.node.cameras import _descriptor
 from riav_ros.pipeline.params import NodeParams, ParamError
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "riav_node.yaml"

@@ -1,13 +1,19 @@
-"""The riav-depth-node console script: ``--help`` (usage and the parameter table from NodeParams), else the node.
+"""The riav-depth-node console script, the node's one entry point, in the order it runs:
 
-Why separate from the node: help must print and exit at once, without importing torch or rclpy, starting
-ROS or loading a model; it is plain text built from the one typed parameter source.
+1. ``--help``: usage and the parameter table from NodeParams, printed at once, without importing rclpy,
+   starting ROS or loading a model (plain text built from the one typed parameter source);
+2. SIGINT/SIGTERM handling (riav_core.stop_signal), installed before the slow imports of rclpy and the
+   model: the first signal is one KeyboardInterrupt, never a traceback (SIGINT) or an abrupt kill (SIGTERM);
+   rclpy, initialised later, chains its own handler to it;
+3. the plain node (riav_ros.node.depth_node) or, with ``--lifecycle``, the managed one
+   (riav_ros.node.lifecycle_node), run by riav_ros.node.runner: 0 on a signal once ready, 130 before.
 """
 from __future__ import annotations
 
 import sys
 from typing import Sequence
 
+from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_ros.node.param_table import parameter_rows
 
 __all__ = ["usage", "wants_help", "wants_lifecycle", "main"]
@@ -68,7 +74,7 @@ def usage() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``riav-depth-node [--help] [--ros-args ...]``: the help text, or the node (signal handlers first)."""
+    """``riav-depth-node [--help] [--lifecycle] [--ros-args ...]``: the help text, or the node."""
     argv = list(sys.argv if argv is None else argv)
     if wants_help(argv):
         try:
@@ -76,5 +82,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         except BrokenPipeError:  # `riav-depth-node --help | head`: the reader has what it wanted
             sys.stdout = None  # nothing left to flush at exit
         return 0
-    from riav_ros.node.stop_signals import node_entry_point  # torch, rclpy and the model only when the node runs
-    return node_entry_point(argv)
+    stop = StopRequest()
+    stop.install()  # for the rest of the process: the node's clean-up disarms it, nothing restores it
+    try:
+        from riav_ros.node.runner import run_node  # rclpy, torch and the model only when the node runs
+
+        if wants_lifecycle(argv):
+            from riav_ros.node.lifecycle_node import DepthLifecycleNode as node_class
+        else:
+            from riav_ros.node.depth_node import DepthNode as node_class
+        return run_node(node_class, argv, stop)  # handles every signal from its first statement on
+    except (KeyboardInterrupt, ImportError) as err:  # during the imports, or before run_node's first statement
+        # A C extension whose initialisation the signal interrupted reports it as an ImportError.
+        if isinstance(err, ImportError) and stop.received is None:
+            raise
+        stop.disarm()
+        print(f"riav-depth-node: interrupted during start-up ({stop.name}); exiting", file=sys.stderr)
+        return INTERRUPTED_EXIT_CODE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

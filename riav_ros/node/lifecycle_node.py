@@ -3,7 +3,7 @@
 Why: a robot's bring-up (nav2's lifecycle manager, a launch file with lifecycle events) starts every
 process first and then configures and activates them in order, so the model is loaded before the cameras
 stream and inference can be paused without unloading it. The node runs the same DepthCameras as the plain
-node; only when things happen differs:
+node (riav_ros.node.cameras); only when things happen differs:
 
     unconfigured --configure--> inactive   parameters declared and validated, the model loaded; nothing
                                            is subscribed or published (a refusal: FAILURE, the reason
@@ -24,7 +24,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 
-from riav_ros.node.depth_node import _START_UP_ERRORS, _WORKER_STOP_TIMEOUT_S, NODE_NAME, DepthCameras, declare_node_params
+from riav_ros.node.cameras import NODE_NAME, START_UP_ERRORS, WORKER_STOP_TIMEOUT_S, DepthCameras, declare_node_params
 from riav_ros.pipeline.params import NodeParams, ParamError
 
 __all__ = ["DepthLifecycleNode"]
@@ -46,7 +46,7 @@ class DepthLifecycleNode(LifecycleNode):
         try:
             self._params = declare_node_params(self)
             self.cameras = DepthCameras(self, self._params, self._model)
-        except _START_UP_ERRORS as err:
+        except START_UP_ERRORS as err:
             self.get_logger().error(f"configure refused: {err}")  # bounded: the messages clip what they echo
             self._release()
             return TransitionCallbackReturn.FAILURE
@@ -83,7 +83,7 @@ class DepthLifecycleNode(LifecycleNode):
         self._release()
         return TransitionCallbackReturn.SUCCESS  # back to unconfigured: a configure may try again
 
-    def _release(self, timeout: float = _WORKER_STOP_TIMEOUT_S) -> bool:
+    def _release(self, timeout: float = WORKER_STOP_TIMEOUT_S) -> bool:
         """Stop and drop the cameras and the model; False when a prediction still ran after ``timeout``."""
         cameras, self.cameras = self.cameras, None
         stopped = cameras.close(timeout) if cameras is not None else True
@@ -115,5 +115,5 @@ class DepthLifecycleNode(LifecycleNode):
         self.get_logger().info(f"ready (lifecycle): unconfigured; configure with "
                                f"`ros2 lifecycle set {self.get_fully_qualified_name()} configure`")
 
-    def stop_inference(self, timeout: float = _WORKER_STOP_TIMEOUT_S) -> bool:
+    def stop_inference(self, timeout: float = WORKER_STOP_TIMEOUT_S) -> bool:
         return self._release(timeout)

@@ -79,7 +79,7 @@ __all__ = ["ReplayTopics", "ReplaySummary", "ReplayError", "replay", "resolve_to
 
 log = logging.getLogger(__name__)
 
-NODE_NAME = "riav_depth_node"  # riav_ros.node.depth_node.NODE_NAME; params-file keys are matched against it
+NODE_NAME = "riav_depth_node"  # riav_ros.node.cameras.NODE_NAME; params-file keys are matched against it
 
 
 # ------------------------------------------------------------------------------------------ parameters
