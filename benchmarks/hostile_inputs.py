@@ -268,10 +268,10 @@ def string_channel(cid: int = 1, topic: str = "/good") -> list[Any]:
 
 
 def read_bag(path: Path, limits: Any = None) -> str:
-    """Every message of the bag through BagReader: what was delivered and what was skipped, by reason."""
-    from riav_ros.bag import BagReader
+    """Every message of the bag through its reader (open_bag): what was delivered and what was skipped, by reason."""
+    from riav_ros.bag import open_bag
 
-    with BagReader(path, limits=limits) as reader:
+    with open_bag(path, limits=limits) as reader:
         delivered = [m.topic for m in reader.messages()]
         skipped = {k: v for k, v in sorted(reader.skipped.items()) if v}
     text = ", ".join(f"{k} {v}" for k, v in skipped.items()) or "nothing"
@@ -384,7 +384,7 @@ def case_sqlite_question_mark(tmp: Path, probe: Probe) -> Result:
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from riav_ros.bag import BagError, BagReader
+    from riav_ros.bag import BagError, open_bag
 
     store = get_typestore(Stores.ROS2_JAZZY)
     for name, text in (("right", "right"), ("decoy", "decoy")):
@@ -395,7 +395,7 @@ def case_sqlite_question_mark(tmp: Path, probe: Probe) -> Result:
     shutil.copy(next((tmp / "decoy").glob("*.db3")), tmp / "a")
     probe.feeding()
     try:
-        with BagReader(tmp / "a?b.db3") as reader:
+        with open_bag(tmp / "a?b.db3") as reader:
             texts = [m.msg.data for m in reader.messages()]
     except BagError as err:
         return Result(size_text((tmp / "a?b.db3").stat().st_size), f"BagError: {err}")

@@ -8,7 +8,7 @@ import pytest
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
-from riav_ros.bag import BagReader, message_class
+from riav_ros.bag import message_class, open_bag
 from riav_ros.tools.demo import make_demo_bag_main
 
 from robot_bags import write_robot_bag
@@ -22,7 +22,7 @@ FRAMES = 4
 @pytest.mark.timeout(90)
 def test_a_sqlite3_bag_plays_its_recorded_bytes(tmp_path: Path, node, player) -> None:  # noqa: F811
     bag = write_robot_bag(tmp_path / "robot", storage="sqlite3", frames=FRAMES)
-    with BagReader(bag.path) as reader:
+    with open_bag(bag.path) as reader:
         recorded = {t: [m.data for m in reader.raw_messages(topics=[t])] for t in ("/camera/image_raw/compressed",
                                                                                     "/camera/camera_info")}
     n, ex = node

@@ -23,7 +23,7 @@ from rosbags.rosbag2 import CompressionFormat, CompressionMode, Writer
 from rosbags.typesys import Stores, get_typestore
 from std_msgs.msg import String
 
-from riav_ros.bag import BagError, BagLimits, BagReader
+from riav_ros.bag import BagError, BagLimits, BagReader, BagReaderBase, open_bag
 from riav_ros.bag.limits import MIB
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -39,7 +39,7 @@ SEP = "\n" + "=" * 80 + "\n"
 def _schema_decoding_for_tf(monkeypatch):
     """The reader decodes TF from the bag's own schema, as where tf2_msgs is not installed: these bags test that
     decoder's bounds (where tf2_msgs is installed, its rclpy class would refuse them before any bound applies)."""
-    import riav_ros.bag.reader as bag_reader
+    import riav_ros.bag.reader_base as bag_reader
     installed = bag_reader.message_class
     monkeypatch.setattr(bag_reader, "message_class", lambda name: None if name == TF else installed(name))
 
@@ -99,11 +99,11 @@ def _string_channel(cid: int = 1, topic: str = "/good", sid: int = 1) -> list[Sc
             Channel(id=cid, topic=topic, message_encoding="cdr", schema_id=sid, metadata={})]
 
 
-def _read(path: Path, limits: BagLimits | None = None) -> tuple[BagReader, list[tuple[str, int, object]], int]:
+def _read(path: Path, limits: BagLimits | None = None) -> tuple[BagReaderBase, list[tuple[str, int, object]], int]:
     """(reader, decoded messages as (topic, log time, message), tracemalloc peak in bytes while reading)."""
     tracemalloc.start()
     try:
-        reader = BagReader(path, limits=limits)
+        reader = open_bag(path, limits=limits)
         got = [(m.topic, m.log_time_ns, m.msg) for m in reader.messages()]
         peak = tracemalloc.get_traced_memory()[1]
     finally:
@@ -236,7 +236,7 @@ def test_a_file_compressed_db3_bomb_is_refused_before_rosbags_unpacks_it(tmp_pat
     try:
         with pytest.raises(BagError, match=r"zstd file compression\) refused: it decompresses to more than the "
                                            r"budget of 1048576 bytes"):
-            BagReader(bag, limits=SMALL)
+            open_bag(bag, limits=SMALL)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
@@ -354,7 +354,7 @@ def test_sqlite_uri_characters_in_a_path_are_refused(tmp_path: Path, name: str, 
     shutil.copy(next((tmp_path / "wrong").glob("*.db3")), tmp_path / decoy)
     bad = name[1]
     with pytest.raises(BagError, match=rf"its path contains \{bad}" if bad != "%" else "its path contains %"):
-        BagReader(tmp_path / name)
+        open_bag(tmp_path / name)
     shutil.copy(tmp_path / name, tmp_path / "clean.db3")
     assert _texts(_read(tmp_path / "clean.db3")[1]) == [(10, "right")]
 
@@ -368,7 +368,7 @@ def test_a_bag_directory_listing_such_a_file_is_refused(tmp_path: Path) -> None:
     meta["rosbag2_bagfile_information"]["relative_file_paths"] = ["x#y.db3"]
     (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
     with pytest.raises(BagError, match="its path contains #"):
-        BagReader(bag)
+        open_bag(bag)
 
 
 # -- the budget on riav-replay's command line ----------------------------------------------------------

@@ -1,6 +1,6 @@
 """Bags as robots record them, written by rosbags (test/robot_bags.py): sqlite3 and MCAP storage, types the
 pip install lacks (tf2_msgs, a type only the bag defines), compressed images, TF-only camera poses; read by
-BagReader and replayed by riav-replay, compared with a replay of the same scene as a plain demo bag."""
+open_bag and replayed by riav-replay, compared with a replay of the same scene as a plain demo bag."""
 from __future__ import annotations
 
 import json
@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from riav_ros.bag import BagError, BagReader
+from riav_ros.bag import BagError, BagReader, open_bag
 from riav_ros.bag.rosbags_reader import RosbagsReader
 from riav_ros.tools.demo import DEMO_TOPICS, START_NS, make_demo_bag
 from riav_ros.tools.replay import ReplayError, ReplayTopics, main as replay_main, make_params, replay
@@ -36,7 +36,7 @@ def bags(tmp_path_factory):
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
 def test_rosbags_bags_are_read_with_every_type_decoded(bags, storage):
     bag = bags[storage]
-    with BagReader(bag.path) as reader:
+    with open_bag(bag.path) as reader:
         assert isinstance(reader, RosbagsReader) == (storage == "sqlite3")
         topics = reader.topics
         assert {t: (i.type, i.count) for t, i in topics.items()} == {
@@ -75,7 +75,7 @@ def test_a_type_only_the_bag_defines_is_decoded_from_its_schema(tmp_path, storag
     with Writer(tmp_path / "b", version=9, storage_plugin=storage) as w:
         conn = w.add_connection("/markers", "riav_test_msgs/msg/Marker", typestore=store)
         w.write(conn, START_NS, store.serialize_cdr(marker, "riav_test_msgs/msg/Marker"))
-    with BagReader(tmp_path / "b") as reader:
+    with open_bag(tmp_path / "b") as reader:
         (message,) = list(reader.messages())
     assert (message.msg.id, message.msg.label, list(message.msg.values)) == (7, "left", [1.5, -2.0])
 
@@ -85,7 +85,7 @@ def test_unreadable_sqlite3_bags_are_bag_errors(tmp_path):
     bag.mkdir()
     (bag / "broken_0.db3").write_bytes(b"SQLite format 3\x00" + b"\x00" * 100)
     with pytest.raises(BagError, match="sqlite3"):
-        BagReader(bag / "broken_0.db3")
+        open_bag(bag / "broken_0.db3")
 
 
 # --------------------------------------------------------------------------------------------- replay
@@ -169,7 +169,7 @@ def test_copied_inputs_carry_every_tf_message_the_poses_came_from(bags, tmp_path
                      topics=ReplayTopics(pose_frames=TF_FRAMES), **window)
     assert summary.predictions >= 1 and summary.drops == {}
     tf_topics = ["/tf", "/tf_static"]
-    with BagReader(bag.path) as reader:
+    with open_bag(bag.path) as reader:
         recorded = [(m.topic, m.log_time_ns, m.data) for m in reader.raw_messages(topics=tf_topics)]
     assert len(recorded) == 1 + 2 * FRAMES - 1
     with BagReader(out) as reader:

@@ -234,7 +234,7 @@ def test_a_tf_message_without_the_expected_fields_is_a_clear_error(tmp_path, mon
     """A bag whose /tf schema is named tf2_msgs/msg/TFMessage but defines other fields. The reader decodes it
     with the bag's own schema, as it does where tf2_msgs is not installed (where it is, the installed class
     fails to deserialize such a message and the reader skips it, counted)."""
-    import riav_ros.bag.reader as bag_reader
+    import riav_ros.bag.reader_base as bag_reader
     installed = bag_reader.message_class
     monkeypatch.setattr(bag_reader, "message_class",
                         lambda name: None if name == "tf2_msgs/msg/TFMessage" else installed(name))

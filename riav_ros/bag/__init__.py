@@ -13,11 +13,11 @@ Writing (``ros2 bag record`` layout by default)::
     w.flush()                                            # close the open chunk and fsync: survives kill -9
 
 Reading (a bag directory with or without metadata.yaml, a bare .mcap, or a sqlite3 bag: a directory with
-``.db3`` + metadata.yaml or one ``.db3``, for which ``BagReader(path)`` returns a RosbagsReader, see
-riav_ros.bag.rosbags_reader)::
+``.db3`` + metadata.yaml or one ``.db3``; ``open_bag`` picks the reader by content, BagReader for MCAP,
+RosbagsReader for sqlite3, see riav_ros.bag.opening)::
 
-    from riav_ros.bag import BagReader
-    with BagReader('run1') as r:
+    from riav_ros.bag import open_bag
+    with open_bag('run1') as r:
         r.topics                     # {'/cam/image_raw': TopicInfo(type=..., count=..., qos=[...], ...)}
         for topic, type_name, t_ns, msg in r.messages(topics=['/cam/image_raw'], start_ns=a, end_ns=b):
             ...                      # log-time order, start_ns <= t_ns < end_ns, rclpy message objects
@@ -71,13 +71,16 @@ from __future__ import annotations
 
 from riav_ros.bag.limits import BagLimits
 from riav_ros.bag.qos import playback_qos, qos_to_dicts
-from riav_ros.bag.reader import BagMessage, BagReader, RawMessage, TopicInfo
+from riav_ros.bag.opening import open_bag
+from riav_ros.bag.reader import BagReader
+from riav_ros.bag.reader_base import BagMessage, BagReaderBase, RawMessage, TopicInfo
 from riav_ros.bag.schema import message_class, message_definition, normalize_type_name, type_hash
 from riav_ros.bag.writer import BagWriteError, BagWriter
 
 # Public too, though (as before the split) outside __all__:
-from riav_ros.bag.reader import BagError  # noqa: F401
+from riav_ros.bag.reader_base import BagError  # noqa: F401
 from riav_ros.bag.writer import LIBRARY, METADATA_VERSION, ROS_DISTRO  # noqa: F401
 
-__all__ = ["BagWriter", "BagWriteError", "BagReader", "BagLimits", "BagMessage", "RawMessage", "TopicInfo", "message_definition",
-           "type_hash", "message_class", "normalize_type_name", "qos_to_dicts", "playback_qos"]
+__all__ = ["BagWriter", "BagWriteError", "open_bag", "BagReader", "BagReaderBase", "BagLimits", "BagMessage",
+           "RawMessage", "TopicInfo", "message_definition", "type_hash", "message_class", "normalize_type_name",
+           "qos_to_dicts", "playback_qos"]

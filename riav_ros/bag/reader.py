@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import logging
 import mmap
 import os
 import re
@@ -11,24 +10,20 @@ import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, NamedTuple
+from typing import Any, Iterable, Iterator
 
 import yaml
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Footer, McapRecord, Message, MessageIndex, Metadata, Schema
-from rclpy.serialization import deserialize_message
 
 from riav_core.text import clip_repr
 
 from riav_ros.bag.mcap_records import (CHUNK_HEADER_MAX, DATA_END_HEADER, FOOTER_SIZE, MAGIC, Corrupt, DecompressionLimit,
                            chunk_header, chunk_records, is_opcode, read_record)
-from riav_ros.bag.dynamic_types import DecodeLimit, SchemaDecoders
 from riav_ros.bag.limits import BagLimits
 from riav_ros.bag.qos import _parse_qos
-from riav_ros.bag.schema import message_class
-
-log = logging.getLogger("riav_ros.bag")  # the package's one documented logger
+from riav_ros.bag.reader_base import BagError, BagReaderBase, RawMessage, TopicInfo, log
 
 
 @dataclass(frozen=True)
@@ -138,39 +133,7 @@ def _message_index(f: _File, offset: int) -> MessageIndex | None:
     return record if isinstance(record, MessageIndex) else None
 
 
-class RawMessage(NamedTuple):
-    topic: str
-    type: str
-    log_time_ns: int
-    publish_time_ns: int
-    data: bytes           # CDR, as recorded
-
-
-class BagMessage(NamedTuple):
-    topic: str
-    type: str
-    log_time_ns: int
-    msg: Any
-
-
-@dataclass(frozen=True)
-class TopicInfo:
-    name: str
-    type: str
-    count: int                   # messages in the bag (readable ones, for a bag read by linear scan)
-    qos: list[dict]              # offered_qos_profiles, v9-style dicts (see playback_qos)
-    type_hash: str = ""
-    encoding: str = "cdr"
-
-
-class BagError(ValueError):
-    """The path is not something this reader can open at all (missing, not MCAP, unsupported layout)."""
-
-
-_MAX_LOGGED = 5  # warnings per reason and reader; the counters keep counting
-
-
-class BagReader:
+class BagReader(BagReaderBase):
     """Reads a bag directory (metadata.yaml optional) or a bare .mcap; robust to damage (see module doc).
 
     ``skipped`` holds the counters of the last pass (plus what opening found); ``problems`` the first
@@ -178,48 +141,19 @@ class BagReader:
     bounds the decompressed size of each chunk and the objects decoded per message (riav_ros.bag.limits).
     """
 
-    def __new__(cls, path: str | os.PathLike, *args: Any, **kwargs: Any) -> "BagReader":
-        """``BagReader(path)`` opens a sqlite3 bag too: it returns a RosbagsReader (riav_ros.bag.rosbags_reader)."""
-        if cls is BagReader:
-            from riav_ros.bag.rosbags_reader import RosbagsReader, is_sqlite3_bag
-            if is_sqlite3_bag(Path(path)):
-                return super().__new__(RosbagsReader)
-        return super().__new__(cls)
-
     def __init__(self, path: str | os.PathLike, limits: BagLimits | None = None) -> None:
-        self._init_state(path, limits)
+        super().__init__(path, limits)
+        self._open_skipped: Counter[str] = Counter()
+        self._files: list[_File] = []
         try:
             for p in self._storage_paths():
                 self._files.append(self._open_file(p))
         except BaseException:
             self.close()
             raise
-        self.skipped: Counter[str] = Counter(self._open_skipped)
-
-    def _init_state(self, path: str | os.PathLike, limits: BagLimits | None) -> None:
-        """What every reader of this interface keeps, whatever its storage."""
-        self.path = Path(path)
-        self.limits = limits or BagLimits()
-        self.problems: list[str] = []
-        self.metadata: dict[str, Any] = {}
-        self._open_skipped: Counter[str] = Counter()
-        self._logged: Counter[str] = Counter()
-        self._seen: set[str] = set()
-        self._files: list[_File] = []
-        self._topics: dict[str, TopicInfo] | None = None
-        self._decoders = SchemaDecoders(self.limits.max_decoded_objects)
+        self.skipped = Counter(self._open_skipped)
 
     # -- opening ---------------------------------------------------------------------------------
-
-    def _problem(self, counter: Counter[str] | None, reason: str, detail: str, count: int = 1) -> None:
-        """Count a problem under ``reason``; describe (and log) the first few distinct ones per reason."""
-        if counter is not None:
-            counter[reason] += count
-        if detail not in self._seen and self._logged[reason] < _MAX_LOGGED:
-            self._seen.add(detail)
-            self._logged[reason] += 1
-            self.problems.append(detail)
-            log.warning("%s", detail)
 
     def _storage_paths(self) -> list[Path]:
         p = self.path
@@ -533,42 +467,6 @@ class BagReader:
             if skipped:
                 log.warning("%s: skipped %s", self.path, dict(skipped))
 
-    def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
-                 end_ns: int | None = None) -> Iterator[BagMessage]:
-        """Deserialized ``(topic, type, log_time_ns, msg)`` in log-time order (filters as raw_messages).
-
-        Types without an installed rclpy class (e.g. tf2_msgs) are decoded from the bag's own schema
-        (riav_ros.bag.dynamic_types) into rosbags objects with the same field names.
-        """
-        for raw in self.raw_messages(topics, start_ns, end_ns):
-            message = self.decode(raw)
-            if message is not None:
-                yield message
-
-    def decode(self, raw: RawMessage) -> BagMessage | None:
-        """One message of ``raw_messages`` deserialized, as ``messages`` yields it; None (counted in ``skipped``
-        as unknown_type or deserialize_error) when it cannot be."""
-        cls = message_class(raw.type)
-        decode = None if cls is not None else self._decoders.get(raw.type, *self.schema_text(raw.type))
-        if cls is None and decode is None:
-            self._problem(self.skipped, "unknown_type", f"{self.path}: type {clip_repr(raw.type)} "
-                          f"({clip_repr(raw.topic)}) is not installed and the bag does not define it; message skipped")
-            return None
-        try:
-            msg = deserialize_message(raw.data, cls) if cls is not None else decode(raw.data)
-        except DecodeLimit as exc:
-            self._problem(self.skipped, "object_limit", f"{self.path}: a {clip_repr(raw.type)} message on "
-                          f"{clip_repr(raw.topic)} at {raw.log_time_ns} ns refused: {exc}")
-            return None
-        except Exception as exc:  # noqa: BLE001 - rclpy raises RMWError and friends
-            self._problem(self.skipped, "deserialize_error", f"{self.path}: a {clip_repr(raw.type)} message on "
-                          f"{clip_repr(raw.topic)} at {raw.log_time_ns} ns does not deserialize ({clip_repr(exc)}); "
-                          "skipped")
-            return None
-        return BagMessage(raw.topic, raw.type, raw.log_time_ns, msg)
-
-    __iter__ = messages
-
     def schema_text(self, type_name: str) -> tuple[str, str]:
         """(schema encoding, definition text) the bag records for a type; ('', '') when it has none."""
         for f in self._files:
@@ -609,10 +507,6 @@ class BagReader:
         return self._topics
 
     @property
-    def message_count(self) -> int:
-        return sum(t.count for t in self.topics.values())
-
-    @property
     def time_range_ns(self) -> tuple[int, int] | None:
         """(first, last) log time, from Statistics or chunk headers; None for an empty bag."""
         ranges: list[tuple[int, int]] = []
@@ -639,9 +533,3 @@ class BagReader:
         for f in self._files:
             if isinstance(f.mm, mmap.mmap) and not f.mm.closed:
                 f.mm.close()
-
-    def __enter__(self) -> "BagReader":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -1,9 +1,9 @@
 """RosbagsReader: rosbag2 sqlite3 bags (``.db3`` + ``metadata.yaml``) read with rosbags, behind BagReader's interface.
 
 Why rosbags and not the MCAP code: sqlite3 was rosbag2's default storage before Jazzy, and rosbags reads
-it (also zstd file/message compression) without a ROS install. ``BagReader(path)`` returns one of these
-for a sqlite3 bag, so riav-replay, riav-eval and riav-bag-play take either storage unchanged. MCAP bags
-stay with BagReader, whose salvage of damaged files rosbags does not have.
+it (also zstd file/message compression) without a ROS install. ``open_bag(path)`` (riav_ros.bag.opening)
+returns one of these for a sqlite3 bag, so riav-replay, riav-eval and riav-bag-play take either storage
+unchanged. MCAP bags stay with BagReader, whose salvage of damaged files rosbags does not have.
 
 A database that fails while being read ends the pass; it is counted as ``corrupt_storage`` in
 ``skipped``, not raised.
@@ -31,37 +31,12 @@ from riav_core.text import clip_repr
 from riav_ros.bag.limits import BagLimits
 from riav_ros.bag.mcap_records import DecompressionLimit, bounded_decompress
 from riav_ros.bag.qos import qos_to_dicts
-from riav_ros.bag.reader import BagError, BagReader, RawMessage, TopicInfo, log
+from riav_ros.bag.reader_base import BagError, BagReaderBase, RawMessage, TopicInfo, log
 
-__all__ = ["RosbagsReader", "is_sqlite3_bag"]
+__all__ = ["RosbagsReader"]
 
-_SQLITE_MAGIC = b"SQLite format 3\x00"
 _URI_CHARACTERS = "?#%"  # special in the SQLite file: URI that rosbags builds from the path
 _READ_BLOCK = 4 << 20
-
-
-def _is_sqlite_file(path: Path) -> bool:
-    try:
-        with open(path, "rb") as fh:
-            return fh.read(len(_SQLITE_MAGIC)) == _SQLITE_MAGIC
-    except OSError:
-        return False
-
-
-def is_sqlite3_bag(path: Path) -> bool:
-    """A ``.db3`` file, or a bag directory whose metadata.yaml names sqlite3 (or that holds only .db3 files)."""
-    if path.is_file():
-        return _is_sqlite_file(path)
-    if not path.is_dir():
-        return False
-    meta = path / "metadata.yaml"
-    if meta.is_file():
-        try:
-            info = yaml.safe_load(meta.read_text(encoding="utf-8"))["rosbag2_bagfile_information"]
-            return info.get("storage_identifier") == "sqlite3"
-        except Exception:  # noqa: BLE001 - an unreadable metadata.yaml is BagReader's case to report
-            return False
-    return not any(path.glob("*.mcap")) and any(path.glob("*.db3"))
 
 
 def _qos_dict(qos: Any) -> dict[str, Any]:
@@ -102,11 +77,11 @@ def _check_file_compression(paths: list[Path], limit: int) -> None:
             raise BagError(f"{path} (zstd file compression) refused: it {DecompressionLimit(limit)}")
 
 
-class RosbagsReader(BagReader):
+class RosbagsReader(BagReaderBase):
     """A sqlite3 bag (directory with metadata.yaml, or one ``.db3`` file); the interface is BagReader's."""
 
     def __init__(self, path: Any, limits: BagLimits | None = None) -> None:
-        self._init_state(path, limits)
+        super().__init__(path, limits)
         target = self.path
         if target.is_dir() and not (target / "metadata.yaml").is_file():
             dbs = sorted(target.glob("*.db3"))
@@ -132,7 +107,6 @@ class RosbagsReader(BagReader):
         if self._compression == "message":  # rosbags then yields the stored bytes; _decompress bounds them
             storage = self._reader.storage
             storage.metadata = storage.metadata._replace(compression_mode=None)
-        self.skipped = Counter()
 
     # -- iteration -------------------------------------------------------------------------------
 

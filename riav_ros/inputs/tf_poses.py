@@ -20,7 +20,7 @@ from geometry_msgs.msg import PoseStamped
 from std_msgs.msg import Header
 
 from riav_core.text import clip_repr
-from riav_ros.bag import BagReader
+from riav_ros.bag import BagReaderBase
 from riav_ros.messages.conversions import (ConversionError, cam_to_world_to_pose_msg, stamp_to_seconds,
                                   transform_from_xyz_quat)
 from riav_ros.inputs.tf_tree import TransformLookupError, TransformTree
@@ -80,7 +80,7 @@ def pose_stamped(world_from_camera: np.ndarray, stamp: Any, world: str) -> PoseS
     return cam_to_world_to_pose_msg(world_from_camera, header)
 
 
-def load_transform_tree(reader: BagReader, topics: list[str],
+def load_transform_tree(reader: BagReaderBase, topics: list[str],
                         buffer_duration: float = math.inf) -> tuple[TransformTree, int]:
     """Every transform on ``topics`` (``/tf_static`` ones static); returns the tree and how many were unusable.
 

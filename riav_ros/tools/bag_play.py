@@ -16,7 +16,7 @@ none), paced by the messages' log times divided by ``--rate`` (0 = as fast as po
   a subscriber, at most ``--wait-timeout`` seconds (default 30, 0 = forever; then exit 1 naming the topics
   without one). They combine in that order.
 * ``--remap /old:=/new`` renames a bag topic (``--ros-args -r /old:=/new`` works as well).
-* INPUT is an MCAP or a sqlite3 (``.db3``) bag (riav_ros.bag.BagReader); topics whose type is not installed
+* INPUT is an MCAP or a sqlite3 (``.db3``) bag (riav_ros.bag.open_bag); topics whose type is not installed
   here (e.g. ``/tf``: no tf2_msgs wheel) are not played.
 * Exit status 0 at the end of the bag and on SIGINT/SIGTERM; 1 if the bag cannot be opened or the
   subscribers never came; 2 for usage.
@@ -40,7 +40,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
 from riav_core.text import clip_repr
-from riav_ros.bag import BagError, BagReader, message_class, playback_qos
+from riav_ros.bag import BagError, BagReaderBase, message_class, open_bag, playback_qos
 
 SLICE_S = 0.02  # longest sleep between checks for shutdown and clock ticks
 
@@ -81,7 +81,7 @@ class SubscriberTimeout(RuntimeError):
 class Player:
     """Publishers for the bag's topics and the paced publishing loop (no executor needed: publish only)."""
 
-    def __init__(self, node: Node, reader: BagReader, args: argparse.Namespace) -> None:
+    def __init__(self, node: Node, reader: BagReaderBase, args: argparse.Namespace) -> None:
         self.node, self.reader, self.args = node, reader, args
         self.log = node.get_logger()
         self.pubs: dict[str, Publisher] = {}
@@ -216,7 +216,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ours, ros = split_ros_args(argv)
     args = _parse_args(ours[1:])
     try:
-        reader = BagReader(args.input)
+        reader = open_bag(args.input)
     except (BagError, OSError) as exc:
         print(f"riav-bag-play: cannot open {args.input}: {exc}", file=sys.stderr)
         return 1

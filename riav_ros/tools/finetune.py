@@ -47,7 +47,7 @@ from riav_core.keyframes import KeyframeConfig
 from riav_core.train.finetune import (OUTPUT_CHOICES, TRAINABLE, UNBOUNDED_STEPS, FinetuneConfig, FinetuneResult,
                                       PosedSequence, RunStateError, plan_resume, prepare, run_identity)
 from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
-from riav_ros.bag import BagError, BagReader
+from riav_ros.bag import BagError, open_bag
 from riav_ros.messages.conversions import ConversionError
 from riav_ros.tools.evaluate import ground_truth_metres
 from riav_ros.pipeline.params import NodeParams, ParamError
@@ -141,7 +141,7 @@ class BagSamples:
 def read_bag_samples(path: str | Path, topics: ReplayTopics, params: NodeParams, model: Any,
                      gt_tolerance_s: float = 1e-3, stop: Any = None) -> tuple[PosedSequence, BagSamples]:
     """Run one bag through the node's pipeline (at params' inference size) and keep its keyframe jobs."""
-    reader = BagReader(path)
+    reader = open_bag(path)
     try:
         topics, params, tf_poses = resolve_inputs(reader, topics, params)
         pipeline = DepthPipeline(params, lambda key, msg: None, model=model, logger=log)

@@ -64,7 +64,7 @@ from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.keyframes import KeyframeDecision
 from riav_core.text import clip_repr
-from riav_ros.bag import BagError, BagLimits, BagReader, BagWriteError, BagWriter, RawMessage
+from riav_ros.bag import BagError, BagLimits, BagReaderBase, BagWriteError, BagWriter, RawMessage, open_bag
 from riav_ros.bag.limits import MIB
 from riav_ros.bag.output_safety import (UnsafeOutputError, bag_files, check_bag_output, check_output_dir,
                                         refuse_existing, refuse_overlap)
@@ -255,7 +255,7 @@ def _output_topics(namespace: str) -> dict[str, str]:
     return {key: f"{prefix}/{OUTPUT_TOPICS[key]}" for key in OUTPUT_KEYS}
 
 
-def _check_paths(reader: BagReader, output: Path, evaluate: bool, overwrite: bool) -> None:
+def _check_paths(reader: BagReaderBase, output: Path, evaluate: bool, overwrite: bool) -> None:
     """Refuse, before anything is written, an OUTPUT (or metrics file) that would lose what the run did not write."""
     bare = output.suffix == ".mcap"
     planned = bag_files(output, bare)
@@ -272,7 +272,7 @@ def _check_paths(reader: BagReader, output: Path, evaluate: bool, overwrite: boo
         check_output_dir(paths.previews, overwrite)
 
 
-def _refuse_unreadable(reader: BagReader) -> None:
+def _refuse_unreadable(reader: BagReaderBase) -> None:
     """A bag of which nothing could be read is an error, not an empty replay."""
     if not reader.topics and reader.problems:
         raise ReplayError(f"nothing in {reader.path} could be read: " + "; ".join(reader.problems[:3]))
@@ -301,7 +301,7 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
     unknown = sorted(set(extra_outputs) - set(EXTRA_OUTPUTS))
     if unknown:
         raise ReplayError(f"unknown extra output {clip_repr(unknown[0])}; one of {', '.join(EXTRA_OUTPUTS)}")
-    reader = BagReader(input, limits=bag_limits)
+    reader = open_bag(input, limits=bag_limits)
     try:
         _check_paths(reader, output, topics.gt_depth is not None, overwrite)
         _refuse_unreadable(reader)
@@ -314,7 +314,7 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
         reader.close()
 
 
-def resolve_inputs(reader: BagReader, topics: ReplayTopics,
+def resolve_inputs(reader: BagReaderBase, topics: ReplayTopics,
                    params: NodeParams) -> tuple[ReplayTopics, NodeParams, TfPoses | None]:
     """The bag's input topics, the parameters with the pose type the bag holds, and the TF poses of
     ``--pose-frames`` (None with a pose topic); ReplayError when the topics or the frames do not resolve."""
@@ -336,7 +336,7 @@ def resolve_inputs(reader: BagReader, topics: ReplayTopics,
 class _Replay:
     """One replay run: the read loop, the pipeline sink and the bookkeeping of the summary."""
 
-    def __init__(self, reader: BagReader, output: Path, topics: ReplayTopics, params: NodeParams, model: Any,
+    def __init__(self, reader: BagReaderBase, output: Path, topics: ReplayTopics, params: NodeParams, model: Any,
                  namespace: str, copy_inputs: bool, overwrite: bool, progress: TextIO | None,
                  gt_tolerance_s: float, on_output: Callable[[str, Any], None] | None,
                  tf_poses: TfPoses | None = None) -> None:

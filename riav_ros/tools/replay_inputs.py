@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from riav_core.text import clip_repr
-from riav_ros.bag import BagReader, TopicInfo
+from riav_ros.bag import BagReaderBase, TopicInfo
 from riav_ros.messages.conversions import COLOR_ENCODINGS
 from riav_ros.messages.image_codec import COMPRESSED_IMAGE_TYPE, is_compressed, is_compressed_depth
 from riav_ros.inputs.tf_poses import TF_TOPICS, TF_TYPE
@@ -61,7 +61,7 @@ def _listing(names: list[str], available: dict[str, TopicInfo]) -> str:
     return ", ".join(shown) + (f", ... ({len(names)} in all)" if len(names) > _SHOWN else "") if shown else "(none)"
 
 
-def _first_message(reader: BagReader, topic: str) -> Any | None:
+def _first_message(reader: BagReaderBase, topic: str) -> Any | None:
     messages = reader.messages(topics=[topic])
     try:
         return next(messages).msg
@@ -79,7 +79,7 @@ def _image_kind(msg: Any) -> str:
     return "colour" if encoding in COLOR_ENCODINGS else f"encoding {encoding[:20]!r}"
 
 
-def _pick_image(reader: BagReader, name: str, default: str, exclude: set[str]) -> str:
+def _pick_image(reader: BagReaderBase, name: str, default: str, exclude: set[str]) -> str:
     available = reader.topics
     images = [t for t, i in available.items() if i.type in IMAGE_TYPES]
     chosen = None
@@ -139,7 +139,7 @@ def _pick(available: dict[str, TopicInfo], role: str, name: str, default: str, t
                            f"{_listing(candidates, available)}); name it with --{role}")
 
 
-def resolve_topics(reader: BagReader, topics: ReplayTopics) -> tuple[ReplayTopics, list[str]]:
+def resolve_topics(reader: BagReaderBase, topics: ReplayTopics) -> tuple[ReplayTopics, list[str]]:
     """The checked topics, and the TF topics to read when ``pose_frames`` is set (else an empty list)."""
     defaults, available = ReplayTopics(), reader.topics
     gt = topics.gt_depth
