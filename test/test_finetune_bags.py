@@ -53,7 +53,7 @@ def test_bag_samples_are_the_nodes_keyframe_jobs(bag, model):
     assert sequence.images.shape[1:] == (HEIGHT, WIDTH, 3)
     references = {row[0] for row in sequence.samples}
     assert all(np.isfinite(sequence.depth[i]).all() and (sequence.depth[i] > 0).mean() > 0.9 for i in references)
-    assert samples.ground_truth_messages == FRAMES and samples.ground_truth_errors == 0
+    assert samples.ground_truth.messages == FRAMES and samples.ground_truth.errors == 0
 
 
 def _objective(trainer) -> float:

@@ -28,7 +28,7 @@ import re
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import cv2
 import numpy as np
@@ -41,8 +41,8 @@ from riav_ros.bag.output_safety import prepare_output_dir, write_atomically
 from riav_ros.messages.conversions import ConversionError, image_to_numpy
 from riav_ros.messages.image_codec import any_image_to_rgb8, compressed_depth_to_metres, is_compressed
 
-__all__ = ["GT_ENCODINGS", "FrameScore", "EvaluationResult", "DepthEvaluator", "ground_truth_metres",
-           "output_stem", "evaluation_paths", "EvaluationPaths", "write_results"]
+__all__ = ["GT_ENCODINGS", "FrameScore", "EvaluationResult", "DepthEvaluator", "GroundTruthIntake",
+           "ground_truth_metres", "stamp_ns", "output_stem", "evaluation_paths", "EvaluationPaths", "write_results"]
 
 GT_ENCODINGS = ("32FC1", "16UC1")
 # Unmatched messages kept (oldest evicted first): ground truth comes for every frame but predictions only for
@@ -84,8 +84,48 @@ def evaluation_paths(output: str | Path) -> EvaluationPaths:
                            stem.parent / f"{stem.name}_previews")
 
 
-def _stamp_ns(msg: Any) -> int:
+def stamp_ns(msg: Any) -> int:
+    """The header stamp of a message (or of anything with a ``header``) in nanoseconds."""
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+class GroundTruthIntake:
+    """A ground-truth depth topic as it arrives, for whatever pairs it with frames by stamp.
+
+    Each message is decoded to metres (counted in ``messages``; one that cannot be decoded is counted in
+    ``errors`` and dropped). A map nothing has claimed yet is held by its stamp until ``claim`` takes it;
+    beyond ``limit`` held maps the oldest is evicted. Why one class: riav-replay's scoring and riav-finetune's
+    supervision read the topic alike, with the same tolerance on both sides of the match.
+    """
+
+    def __init__(self, tolerance_s: float, limit: int = _GT_BUFFER) -> None:
+        self.tolerance_ns = int(round(tolerance_s * 1e9))
+        self.limit = limit
+        self.messages = 0
+        self.errors = 0
+        self._held: OrderedDict[int, Any] = OrderedDict()
+
+    def read(self, msg: Image | Any) -> tuple[int, np.ndarray] | None:
+        """(stamp in ns, ground_truth_metres) of one message; None when it cannot be decoded."""
+        self.messages += 1
+        try:
+            depth = ground_truth_metres(msg)
+        except ConversionError:
+            self.errors += 1
+            return None
+        return stamp_ns(msg), depth
+
+    def nearest(self, stamps: Mapping[int, Any], stamp: int) -> int | None:
+        """The key of ``stamps`` that a map stamped ``stamp`` belongs to (nearest within the tolerance)."""
+        return _nearest(stamps, stamp, self.tolerance_ns)
+
+    def hold(self, stamp: int, depth: Any) -> None:
+        _put(self._held, stamp, depth, self.limit)
+
+    def claim(self, stamp: int) -> Any | None:
+        """The held map nearest to ``stamp`` within the tolerance, no longer held; None if there is none."""
+        match = self.nearest(self._held, stamp)
+        return None if match is None else self._held.pop(match)
 
 
 @dataclass
@@ -157,49 +197,43 @@ class DepthEvaluator:
                  overwrite: bool = False) -> None:
         self.config = config
         self.overwrite = overwrite
-        self.tolerance_ns = int(round(tolerance_s * 1e9))
         self.preview_dir = preview_dir
         self.middle_stamp_ns = middle_stamp_ns
         self._acc = MetricsAccumulator(config)
-        self._gt: OrderedDict[int, np.ndarray] = OrderedDict()
+        self.ground_truth = GroundTruthIntake(tolerance_s)
         self._pending: OrderedDict[int, np.ndarray] = OrderedDict()
         self._images: OrderedDict[int, Image] = OrderedDict()
         self._rows: dict[int, FrameScore] = {}
         self._previews: dict[str, _Preview] = {}
-        self.ground_truth_messages = 0
-        self.ground_truth_errors = 0
 
     # -- inputs --------------------------------------------------------------------------------------
 
     def add_image(self, msg: Image) -> None:
         if self.preview_dir is not None:
-            _put(self._images, _stamp_ns(msg), msg, _IMAGE_BUFFER)
+            _put(self._images, stamp_ns(msg), msg, _IMAGE_BUFFER)
 
     def add_ground_truth(self, msg: Image) -> None:
-        self.ground_truth_messages += 1
-        try:
-            gt = ground_truth_metres(msg)
-        except ConversionError:
-            self.ground_truth_errors += 1
+        read = self.ground_truth.read(msg)
+        if read is None:
             return
-        stamp = _stamp_ns(msg)
-        match = _nearest(self._pending, stamp, self.tolerance_ns)
+        stamp, gt = read
+        match = self.ground_truth.nearest(self._pending, stamp)
         if match is None:
-            _put(self._gt, stamp, gt, _GT_BUFFER)
+            self.ground_truth.hold(stamp, gt)
         else:
             self._score(match, self._pending.pop(match), gt)
 
     def add_prediction(self, msg: Image) -> None:
         """A predicted depth message, 32FC1 m or 16UC1 mm (depth_encoding), stamped with its reference image's header."""
-        stamp = _stamp_ns(msg)
+        stamp = stamp_ns(msg)
         pred = ground_truth_metres(msg)  # the same REP 118 decoding as the ground truth: 16UC1 is millimetres
-        match = _nearest(self._gt, stamp, self.tolerance_ns)
-        if match is None:
+        gt = self.ground_truth.claim(stamp)
+        if gt is None:
             evicted = _put(self._pending, stamp, pred, _GT_BUFFER)
             if evicted is not None:
                 self._rows[evicted] = FrameScore(evicted, "no_ground_truth")
         else:
-            self._score(stamp, pred, self._gt.pop(match))
+            self._score(stamp, pred, gt)
 
     # -- scoring ---------------------------------------------------------------------------------
 
@@ -234,8 +268,8 @@ class DepthEvaluator:
             self._rows[stamp] = FrameScore(stamp, "no_ground_truth")
         self._pending.clear()
         frames = [self._rows[s] for s in sorted(self._rows)]
-        return EvaluationResult(self.config, frames, self._acc.mean(), self.ground_truth_messages,
-                                self.ground_truth_errors, self._write_previews())
+        return EvaluationResult(self.config, frames, self._acc.mean(), self.ground_truth.messages,
+                                self.ground_truth.errors, self._write_previews())
 
     def _write_previews(self) -> list[Path]:
         if self.preview_dir is None or not self._previews:
@@ -263,7 +297,7 @@ def _put(buffer: OrderedDict, key: int, value: Any, limit: int) -> int | None:
     return None
 
 
-def _nearest(buffer: OrderedDict, stamp: int, tolerance_ns: int) -> int | None:
+def _nearest(buffer: Mapping[int, Any], stamp: int, tolerance_ns: int) -> int | None:
     """The buffered key nearest to ``stamp`` within the tolerance (exact match first, it is the usual case)."""
     if stamp in buffer:
         return stamp

@@ -48,8 +48,7 @@ from riav_core.train.finetune import (OUTPUT_CHOICES, TRAINABLE, UNBOUNDED_STEPS
                                       PosedSequence, RunStateError, plan_resume, prepare, run_identity)
 from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_ros.bag import BagError, open_bag
-from riav_ros.messages.conversions import ConversionError
-from riav_ros.tools.evaluate import ground_truth_metres
+from riav_ros.tools.evaluate import GroundTruthIntake, stamp_ns
 from riav_ros.pipeline.params import NodeParams, ParamError
 from riav_ros.pipeline.depth_pipeline import DepthPipeline, Keyframe
 from riav_ros.tools.replay import ReplayError, ReplayTopics, make_params, parse_overrides, resolve_inputs
@@ -58,11 +57,6 @@ from riav_ros.inputs.tf_poses import TransformLookupError
 __all__ = ["BagSamples", "read_bag_samples", "finetune_bags", "main"]
 
 log = logging.getLogger(__name__)
-_GT_BUFFER = 64  # unmatched ground-truth maps kept (oldest evicted): they precede or follow their image closely
-
-
-def _stamp_ns(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
 class BagSamples:
@@ -70,7 +64,7 @@ class BagSamples:
 
     def __init__(self, size_hw: tuple[int, int], gt_tolerance_s: float) -> None:
         self.size_hw = size_hw
-        self.tolerance_ns = int(round(gt_tolerance_s * 1e9))
+        self.ground_truth = GroundTruthIntake(gt_tolerance_s)  # maps at the inference size, not yet matched
         self.index: dict[int, int] = {}       # reference-image stamp (ns) -> frame index
         self.images: list[np.ndarray] = []
         self.K: list[np.ndarray] = []
@@ -78,19 +72,16 @@ class BagSamples:
         self.stamps: list[float] = []
         self.depth: list[np.ndarray | None] = []
         self.rows: list[tuple[int, ...]] = []
-        self._gt: dict[int, np.ndarray] = {}  # stamp -> ground truth at the inference size, not yet matched
-        self.ground_truth_messages = 0
-        self.ground_truth_errors = 0
 
     def _frame(self, keyframe: Keyframe) -> int:
-        stamp = _stamp_ns(keyframe.header)
+        stamp = stamp_ns(keyframe)
         if stamp not in self.index:
             self.index[stamp] = len(self.images)
             self.images.append(keyframe.rgb_small.copy())
             self.K.append(np.asarray(keyframe.K_small, dtype=np.float64))
             self.poses.append(np.asarray(keyframe.cam_to_world, dtype=np.float64))
             self.stamps.append(float(keyframe.stamp))
-            self.depth.append(self._take_ground_truth(stamp))
+            self.depth.append(self.ground_truth.claim(stamp))
         return self.index[stamp]
 
     def on_job(self, reference: Keyframe, measurements: list[Keyframe]) -> None:
@@ -98,32 +89,19 @@ class BagSamples:
         self.rows.append(tuple(self._frame(k) for k in (reference, *measurements)))
 
     def add_ground_truth(self, msg: Any) -> None:
-        self.ground_truth_messages += 1
-        try:
-            depth = ground_truth_metres(msg)
-        except ConversionError:
-            self.ground_truth_errors += 1
+        read = self.ground_truth.read(msg)
+        if read is None:
             return
+        stamp, depth = read
         height, width = self.size_hw
         rows = np.minimum(((np.arange(height) + 0.5) * depth.shape[0] / height).astype(int), depth.shape[0] - 1)
         cols = np.minimum(((np.arange(width) + 0.5) * depth.shape[1] / width).astype(int), depth.shape[1] - 1)
         small = np.nan_to_num(depth[rows[:, None], cols[None, :]], nan=0.0).astype(np.float32)  # nearest
-        stamp = _stamp_ns(msg.header)
-        match = stamp if stamp in self.index else self._nearest(self.index, stamp)
+        match = self.ground_truth.nearest(self.index, stamp)
         if match is not None and self.depth[self.index[match]] is None:
             self.depth[self.index[match]] = small
             return
-        self._gt[stamp] = small
-        while len(self._gt) > _GT_BUFFER:
-            self._gt.pop(next(iter(self._gt)))
-
-    def _nearest(self, stamps: dict[int, Any], stamp: int) -> int | None:
-        best = min(stamps, key=lambda s: abs(s - stamp), default=None)
-        return best if best is not None and abs(best - stamp) <= self.tolerance_ns else None
-
-    def _take_ground_truth(self, stamp: int) -> np.ndarray | None:
-        match = self._nearest(self._gt, stamp)
-        return None if match is None else self._gt.pop(match)
+        self.ground_truth.hold(stamp, small)
 
     def sequence(self, name: str, with_ground_truth: bool) -> PosedSequence:
         """The recorded frames; without ground truth (or with any reference unmatched) depth is per-frame zeros."""
@@ -288,8 +266,8 @@ def finetune_bags(request: FinetuneRequest, progress: TextIO | None = None,
         sequence, samples = read_bag_samples(bag, request.topics, request.params, model, request.gt_tolerance_s,
                                              stop.event if stop is not None else None)
         if progress is not None:
-            gt = (f", ground truth {samples.ground_truth_messages} messages"
-                  f" ({samples.ground_truth_errors} unreadable)" if request.topics.gt_depth else "")
+            gt = (f", ground truth {samples.ground_truth.messages} messages"
+                  f" ({samples.ground_truth.errors} unreadable)" if request.topics.gt_depth else "")
             progress.write(f"riav-finetune: {bag}: {len(sequence.samples)} keyframe predictions, "
                            f"{len(sequence)} keyframes{gt}\n")
         sequences.append(sequence)
