@@ -77,7 +77,7 @@ from riav_ros.bag.reader_base import BagMessage, BagReaderBase, RawMessage, Topi
 from riav_ros.bag.schema import message_class, message_definition, normalize_type_name, type_hash
 from riav_ros.bag.writer import BagWriteError, BagWriter
 
-# Public too, though (as before the split) outside __all__:
+# Public too, though outside __all__:
 from riav_ros.bag.reader_base import BagError  # noqa: F401
 from riav_ros.bag.writer import LIBRARY, METADATA_VERSION, ROS_DISTRO  # noqa: F401
 

@@ -33,7 +33,6 @@ import contextlib
 import io
 import mmap
 import os
-import signal
 import stat
 import sys
 import tempfile
@@ -50,6 +49,7 @@ from mcap.records import Attachment, Channel, Footer, Header, McapRecord, Messag
 from mcap.writer import CompressionType, Writer
 
 from riav_core.atomic_file import place_file
+from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_core.text import clip_repr
 
 from riav_ros.bag.mcap_records import FOOTER_SIZE, MAGIC, Corrupt, chunk_header, chunk_records, is_opcode, read_record
@@ -409,10 +409,6 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return args
 
 
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Console-script entry point; see the module docstring for options and exit status."""
     args = _parse_args(argv)
@@ -429,12 +425,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as err:
         print(f"riav-bag-repair: cannot read {source}: {err.strerror or err}", file=sys.stderr)
         return 2
-    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        scan = repair(source, dest, overwrite=args.overwrite)
+        with StopRequest().installed():
+            scan = repair(source, dest, overwrite=args.overwrite)
     except KeyboardInterrupt:
         print(f"riav-bag-repair: interrupted; {source} untouched, nothing written", file=sys.stderr)
-        return 130
+        return INTERRUPTED_EXIT_CODE
     except VerificationError as err:
         print(f"riav-bag-repair: {err}; {source} untouched, nothing written", file=sys.stderr)
         return 1
@@ -444,9 +440,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as err:
         print(f"riav-bag-repair: could not write {dest}: {err.strerror or err}; {source} untouched", file=sys.stderr)
         return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     print(report(source, dest, scan))
     return 0
 
