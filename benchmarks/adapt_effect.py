@@ -29,6 +29,7 @@ from riav_core import load_model  # noqa: E402
 from riav_core.adapt import AdaptConfig, OnlineLearner  # noqa: E402
 from riav_core.data import realism, synthetic  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
+from riav_core.model.config import DEFAULT_ITERS  # noqa: E402
 from riav_core.evaluation.metrics import MetricsAccumulator, MetricsConfig  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -47,7 +48,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-realism", action="store_true", help="ideal rendered images instead of the consumer camera")
     p.add_argument("--image-noise", type=float, default=0.02, help="std of the sensor noise (images in [0, 1])")
     p.add_argument("--max-predictions", type=int, default=0, help="stop after this many predictions (0 = all)")
-    p.add_argument("--eval-iters", type=int, default=12, help="GRU iterations of the predictions (node default)")
+    p.add_argument("--eval-iters", type=int, default=DEFAULT_ITERS, help="GRU iterations of the predictions (node default)")
     p.add_argument("--steps-per-keyframe", type=int, default=defaults.steps_per_keyframe)
     p.add_argument("--validate-every", type=int, default=defaults.validate_every)
     p.add_argument("--holdout-every", type=int, default=defaults.holdout_every)
@@ -70,7 +71,7 @@ def replay(sequence: synthetic.SyntheticSequence, predictions: list, iters: int,
     """Predict every keyframe in time order (adapting between them when `learner_config` is given)."""
     model = load_model()
     learner = OnlineLearner(model, learner_config, log=print) if learner_config is not None else None
-    depth_range = (model.config.min_depth, model.config.max_depth)
+    depth_range = model.config.trained_depth_range
     images_u8 = (sequence.images.clamp(0, 1) * 255).round().to(torch.uint8)
     K = sequence.K.float()
     accumulator = MetricsAccumulator(MetricsConfig())

@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import riav_core.model.depth_net as depth_net  # noqa: E402
 from riav_core import build_model  # noqa: E402
 from riav_core.model.update_block import ConvGRU  # noqa: E402
+from riav_core.model.config import DEFAULT_ITERS
 from bench_model import inputs  # noqa: E402
 
 
@@ -161,7 +162,7 @@ def gru_update_alone(height: int, width: int, repeats: int) -> tuple[float, floa
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", default="full,base")
-    parser.add_argument("--iters", type=int, default=12)
+    parser.add_argument("--iters", type=int, default=DEFAULT_ITERS)
     parser.add_argument("--size", default="320x256")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)

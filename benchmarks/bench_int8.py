@@ -37,6 +37,7 @@ from riav_core.evaluation.datasets_eval import DatasetEvalConfig, SceneBenchmark
 from riav_core.export.cache import default_cache_dir  # noqa: E402
 from riav_core.export.quantize import CalibrationSet  # noqa: E402
 from riav_core.export.runtime import OnnxRuntimeModel  # noqa: E402
+from riav_core.model.config import DEFAULT_ITERS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from stamp import measurement_stamp  # noqa: E402
@@ -108,7 +109,7 @@ def profile_int8(runtime: OnnxRuntimeModel, sample, iters: int, top: int = 12) -
             options.profile_file_prefix = str(Path(work) / "profile")
             profiled = ort.InferenceSession(str(entry.onnx), options, providers=["CPUExecutionProvider"])
             feeds = graph_feeds(sample.images.numpy(), sample.intrinsics.numpy(), sample.cam_to_world.numpy(),
-                           (runtime.config.min_depth, runtime.config.max_depth))
+                           runtime.config.trained_depth_range)
             profiled.run(None, feeds)
             events = json.loads(Path(profiled.end_profiling()).read_text())
         by_op = collections.Counter()
@@ -128,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", default="full")
     parser.add_argument("--sizes", default="320x256")
-    parser.add_argument("--iters", type=int, default=12)
+    parser.add_argument("--iters", type=int, default=DEFAULT_ITERS)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--sequences", type=int, default=2, help="synthetic benchmark sequences scored")

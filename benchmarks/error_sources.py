@@ -66,7 +66,7 @@ def intermediate_depths(model: torch.nn.Module, sample: bm.EvalSample, iters: in
     with torch.inference_mode():
         out = model(sample.images, sample.intrinsics, sample.cam_to_world, iters=iters, keep_debug=True,
                     return_iterations=True)
-    bins, fine_bins = model.bins((model.config.min_depth, model.config.max_depth), sample.images.device)
+    bins, fine_bins = model.bins(model.config.trained_depth_range, sample.images.device)
     size = tuple(sample.depth.shape[-2:])
     last_pass = "pass2" if model.config.use_pose_net else "pass1"
     volume = out[f"cost_volume_{last_pass}"]                           # [1,64,h,w] matching scores

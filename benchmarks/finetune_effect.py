@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from riav_core import load_model  # noqa: E402
 from riav_core.data import realism, synthetic  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
+from riav_core.model.config import DEFAULT_ITERS  # noqa: E402
 from riav_core.evaluation.metrics import MetricsConfig  # noqa: E402
 from riav_core.train.finetune import (OUTPUT_CHOICES, UNBOUNDED_STEPS, FinetuneConfig, PosedSequence,  # noqa: E402
                                       build_samples, prepare)
@@ -57,7 +58,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--average-start", type=float, default=None,
                    help="also score the weight average (SWA) of the checkpoints from this fraction of --steps on")
     p.add_argument("--train-iters", type=int, default=4)
-    p.add_argument("--eval-iters", type=int, default=12, help="GRU iterations at evaluation (the node's default)")
+    p.add_argument("--eval-iters", type=int, default=DEFAULT_ITERS, help="GRU iterations at evaluation (the node's default)")
     p.add_argument("--trainable", default=FinetuneConfig.trainable)
     p.add_argument("--scale-augment", action="store_true", help="supervised runs: also scale the recordings "
                    "(×0.67–1.5, as pre-training; riav-finetune --scale-augment)")
@@ -129,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     start_model = load_model()
-    depth_range = (start_model.config.min_depth, start_model.config.max_depth)
+    depth_range = start_model.config.trained_depth_range
     methods = {}
     if not (args.no_baselines or args.no_sweep):
         methods["plane sweep"] = bm.plane_sweep_method(depth_range, 64)

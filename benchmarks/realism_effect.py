@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from riav_core import load_model  # noqa: E402
 from riav_core.data import realism, synthetic  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
+from riav_core.model.config import DEFAULT_ITERS  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from error_sources import VALIDATION_FIRST_SEED  # noqa: E402
@@ -57,7 +58,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--sequences", type=int, default=8)
     p.add_argument("--max-predictions", type=int, default=32, help="per row, round-robin over the sequences")
     p.add_argument("--size", default="160x128", help="WIDTHxHEIGHT")
-    p.add_argument("--iters", type=int, default=12, help="GRU iterations (the node's default)")
+    p.add_argument("--iters", type=int, default=DEFAULT_ITERS, help="GRU iterations (the node's default)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated subset of: {', '.join(ROWS)}")
     return p.parse_args(argv)
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     selections = bm.benchmark_selections(config)
     model = load_model().eval()
     methods = {"model": bm.model_method(model, args.iters),
-               "sweep": bm.plane_sweep_method((model.config.min_depth, model.config.max_depth), 64)}
+               "sweep": bm.plane_sweep_method(model.config.trained_depth_range, 64)}
     results: dict[str, dict[str, dict]] = {}
     for row in rows:
         _, camera, scene = ROWS[row]
