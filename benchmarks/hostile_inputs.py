@@ -528,7 +528,7 @@ def case_planted_last_pt(tmp: Path, probe: Probe) -> Result:
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
         code = finetune.main([str(bag), "-o", str(tmp / "out.pt"), "--checkpoint", str(checkpoint), "--size", "96x64",
-                              "--steps", "1", "--iters", "1", "--threads", "1", "-q"])
+                              "--steps", "1", "--train-iters", "1", "--threads", "1", "-q"])
     first = next((line for line in err.getvalue().splitlines() if line.strip()), "")
     return Result(size_text((tmp / "out.run" / "last.pt").stat().st_size),
                   f"exit {code}; marker {'created' if marker.exists() else 'absent'} (unsafe load creates it: "

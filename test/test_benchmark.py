@@ -223,7 +223,7 @@ def test_scene_folders_use_the_same_path(tiny, tmp_path, capsys):
 def test_cli_prints_one_table_for_both_methods(tiny_checkpoint, tmp_path, capsys):
     out = tmp_path / "eval.json"
     code = cli.main(["--checkpoint", str(tiny_checkpoint), "--size", "96x64", "--sequences", "1", "--frames", "60",
-                     "--max-predictions", "2", "--iters", "1", "--no-cache", "--quiet", "--json", str(out)])
+                     "--max-predictions", "2", "--gru-iters", "1", "--no-cache", "--quiet", "--json", str(out)])
     assert code == 0
     table, by_baseline = capsys.readouterr().out.strip().split("\n\n")
     lines = table.splitlines()
@@ -246,7 +246,7 @@ def test_cli_sweeps_the_checkpoints_planes_for_both_methods(tmp_path, capsys):
     checkpoint = tmp_path / "narrow.pt"
     riav_core.save_checkpoint(riav_core.build_model("base", min_depth=0.5, max_depth=8.0), checkpoint)
     common = ["--checkpoint", str(checkpoint), "--size", "96x64", "--sequences", "1", "--frames", "60",
-              "--max-predictions", "1", "--iters", "1", "--no-cache", "--quiet"]
+              "--max-predictions", "1", "--gru-iters", "1", "--no-cache", "--quiet"]
     out = tmp_path / "sweep.json"
     assert cli.main([*common, "--methods", "plane_sweep", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["plane_sweep"]["setup"]["plane_range"] == [0.5, 8.0]
@@ -262,8 +262,8 @@ def test_cli_bag_delegates_to_the_replay(tiny_checkpoint, tmp_path, capsys, monk
     from riav_ros.tools import eval_cli
 
     bag = demo.make_demo_bag(tmp_path / "demo.mcap", frames=4, width=96, height=64, fps=5.0).path
-    args = ["--bag", str(bag), "--gt-topic", demo.DEMO_TOPICS.gt_depth, "--checkpoint", str(tiny_checkpoint),
-            "--size", "96x64", "--iters", "1", "--quiet", "--json", str(tmp_path / "bag.json")]
+    args = ["--bag", str(bag), "--gt-depth", demo.DEMO_TOPICS.gt_depth, "--checkpoint", str(tiny_checkpoint),
+            "--size", "96x64", "--gru-iters", "1", "--quiet", "--json", str(tmp_path / "bag.json")]
     assert eval_cli.main(args) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 3 and lines[2].startswith("| model |")

@@ -79,7 +79,7 @@ def test_loss_decreases_on_a_tiny_bag(bag, model, topics, tmp_path, single_torch
 
 def _run_cli(bag: Path, output: Path, *extra: str) -> int:
     return cli.main([str(bag), "-o", str(output), "--size", f"{WIDTH}x{HEIGHT}", "-p", "gru_iters:=1",
-                     "--iters", "1", "--val-fraction", "0.3", "--threads", "1", "-q", *extra])
+                     "--train-iters", "1", "--val-fraction", "0.3", "--threads", "1", "-q", *extra])
 
 
 def _state(run_dir: Path) -> dict:
@@ -92,7 +92,7 @@ def test_sigterm_saves_then_the_same_command_resumes_and_the_output_round_trips(
     output, run_dir = tmp_path / "tuned.pt", tmp_path / "tuned.run"
     proc = subprocess.Popen(
         [str(Path(sys.executable).with_name("riav-finetune")), str(bag), "-o", str(output), "--size",
-         f"{WIDTH}x{HEIGHT}", "-p", "gru_iters:=1", "--iters", "1", "--val-fraction", "0.3", "--steps", "100000",
+         f"{WIDTH}x{HEIGHT}", "-p", "gru_iters:=1", "--train-iters", "1", "--val-fraction", "0.3", "--steps", "100000",
          "--threads", "1"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
     lines: list[str] = []

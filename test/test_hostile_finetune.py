@@ -53,7 +53,8 @@ def sequence() -> PosedSequence:
 
 def _run_cli(bag: Path, output: Path, checkpoint: Path, *extra: str) -> int:
     return cli.main([str(bag), "-o", str(output), "--checkpoint", str(checkpoint), "--size", f"{WIDTH}x{HEIGHT}",
-                     "-p", "gru_iters:=1", "--iters", "1", "--val-fraction", "0.3", "--threads", "1", "-q", *extra])
+                     "-p", "gru_iters:=1", "--train-iters", "1", "--val-fraction", "0.3", "--threads", "1", "-q",
+                     *extra])
 
 
 def _config(tmp_path: Path, checkpoint: Path, **changes) -> FinetuneConfig:

@@ -243,8 +243,8 @@ def test_image_topic_choice_never_takes_depth_and_refuses_ambiguity(tmp_path, ti
 def test_riav_eval_scores_a_sqlite3_bag_with_tf_poses(bags, tmp_path, capsys):
     from riav_ros.tools import eval_cli  # riav-eval: riav_core's evaluation CLI plus --bag
     sqlite3 = bags["sqlite3"]
-    code = eval_cli.main(["--bag", str(sqlite3.path), "--gt-topic", sqlite3.topics["gt"], "--pose-frames", *TF_FRAMES,
-                     "--size", "96x64", "--iters", "2", "--quiet", "--json", str(tmp_path / "eval.json")])
+    code = eval_cli.main(["--bag", str(sqlite3.path), "--gt-depth", sqlite3.topics["gt"], "--pose-frames", *TF_FRAMES,
+                     "--size", "96x64", "--gru-iters", "2", "--quiet", "--json", str(tmp_path / "eval.json")])
     assert code == 0
     report = json.loads((tmp_path / "eval.json").read_text())["model"]
     assert report["overall"]["predictions"] >= 2 and report["setup"]["topics"]["pose_frames"] == list(TF_FRAMES)

@@ -1,7 +1,8 @@
 """`riav-eval`: score the learned model and the plane-sweep baseline on the same frames, print one table.
 
     riav-eval [--checkpoint PATH] [--benchmark synthetic | --data FOLDER [--frame-range START:END]]
-              [--iters 12] [--size 320x256] [--max-predictions N] [--methods model,plane_sweep] [--json out.json]
+              [--gru-iters 12] [--size 320x256] [--max-predictions N] [--methods model,plane_sweep]
+              [--json out.json]
 
 stdout gets only the markdown table (method x metrics, median seconds per prediction, number of scored
 predictions, relative abs-rel gain over the plane sweep); progress goes to stderr. The installed `riav-eval`
@@ -20,6 +21,7 @@ from typing import Any, Callable
 
 import torch
 
+from riav_core.cli_alias import add_hidden_alias
 from riav_core.model.checkpoint import DEFAULT_WEIGHTS, load_model
 from riav_core.data.rgbd_folder import FrameRange, parse_frame_range, read_registration
 from riav_core.evaluation.benchmark import (
@@ -87,8 +89,10 @@ def build_parser(add_sources: SourceHook | None = None) -> argparse.ArgumentPars
                         "frame-NNNNNN.{color.jpg,depth.png,pose.txt} + camera-intrinsics.txt), or a folder of them")
     if add_sources is not None:
         add_sources(p, source)
-    p.add_argument("--iters", type=int, default=BenchmarkConfig.iters,
-                   help=f"GRU iterations per depth pass (default {BenchmarkConfig.iters})")
+    gru_iters = p.add_argument("--gru-iters", type=int, default=BenchmarkConfig.iters, metavar="N",
+                               help=f"GRU iterations per depth pass, the node's gru_iters (default "
+                               f"{BenchmarkConfig.iters})")
+    add_hidden_alias(p, "--iters", gru_iters)
     p.add_argument("--size", type=parse_size, default=(320, 256), help="WIDTHxHEIGHT (default 320x256)")
     p.add_argument("--max-predictions", type=int, help="cap, taken round-robin over sequences/scenes")
     p.add_argument("--methods", type=parse_methods, default=list(METHODS),
@@ -146,7 +150,7 @@ def _eval_set(args: argparse.Namespace) -> tuple[EvalSet, dict[str, Any]]:
         raise SystemExit("riav-eval: --registration applies to --data only")
     config = BenchmarkConfig(num_sequences=args.sequences, num_frames=args.frames, height=height, width=width,
                              pose_rotation_deg=args.pose_noise[0], pose_translation_m=args.pose_noise[1],
-                             iters=args.iters, max_predictions=args.max_predictions)
+                             iters=args.gru_iters, max_predictions=args.max_predictions)
     start = time.perf_counter()
     benchmark = build_benchmark(config, None if args.no_cache else args.cache_dir)
     log_progress(args, f"riav-eval: synthetic benchmark, seeds {config.seeds[0]}..{config.seeds[-1]}, "
@@ -198,7 +202,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     log_progress(args, f"riav-eval: planes {plane_range[0]:g}-{plane_range[1]:g} m; ground truth scored over "
                f"{eval_set.metrics_config.min_depth:g}-{eval_set.metrics_config.max_depth:g} m")
     methods = {
-        "model": lambda: model_method(model, args.iters, plane_range),
+        "model": lambda: model_method(model, args.gru_iters, plane_range),
         "plane_sweep": lambda: plane_sweep_method(plane_range, planes, device=device),
     }
     results: dict[str, dict[str, Any]] = {}

@@ -1,10 +1,12 @@
-"""`riav-eval`, with recorded bags: riav_core's evaluation CLI plus `--bag BAG --gt-topic TOPIC`.
+"""`riav-eval`, with recorded bags: riav_core's evaluation CLI plus `--bag BAG --gt-depth TOPIC`.
 
-    riav-eval --bag run.mcap --gt-topic /camera/depth/ground_truth [--size 320x256] [--iters 12] [--json out.json]
+    riav-eval --bag run.mcap --gt-depth /camera/depth/ground_truth [--image T] [--camera-info T]
+              [--pose T | --pose-frames WORLD CAMERA] [--size 320x256] [--gru-iters 12] [--json out.json]
 
 A bag is scored by replaying it through the node's own pipeline (`riav_ros.tools.replay.replay` with its
 ground-truth evaluation), so nothing is re-implemented here. The benchmark and folder sources live in
 `riav_core.evaluation.cli`, which has no ROS dependency; the replay is imported only when `--bag` is given.
+The topic flags are riav-replay's own (riav_ros.tools.topic_args).
 """
 from __future__ import annotations
 
@@ -18,18 +20,15 @@ from pathlib import Path
 from typing import Any
 
 from riav_core.evaluation import cli as core_cli
+from riav_ros.tools.topic_args import add_topic_arguments, topics_from_args
 
 __all__ = ["add_bag_source", "evaluate_bag", "main"]
 
 
 def add_bag_source(parser: argparse.ArgumentParser, sources: Any) -> None:
     sources.add_argument("--bag", type=Path, help="a recorded MCAP or sqlite3 (.db3) bag with ground-truth depth")
-    parser.add_argument("--gt-topic", help="ground-truth depth topic of --bag")
-    parser.add_argument("--image-topic", help="image topic of --bag (default: riav-replay's)")
-    parser.add_argument("--camera-info-topic", help="camera_info topic of --bag (default: riav-replay's)")
-    parser.add_argument("--pose-topic", help="pose topic of --bag (default: riav-replay's)")
-    parser.add_argument("--pose-frames", nargs=2, metavar=("WORLD", "CAMERA"),
-                        help="camera poses of --bag from /tf + /tf_static instead of a pose topic (as riav-replay)")
+    add_topic_arguments(parser, gt_depth_use="what --bag is scored against (needed with --bag)",
+                        title="input topics of --bag")
     parser.add_argument("--bag-output", type=Path,
                         help="keep the replayed depth bag here (default: a temporary file)")
 
@@ -42,8 +41,8 @@ def evaluate_bag(args: argparse.Namespace) -> dict[str, dict[str, Any]] | None:
     """
     if args.bag is None:
         return None
-    if not args.gt_topic:
-        raise SystemExit("riav-eval: --bag needs --gt-topic (the ground-truth depth topic)")
+    if not args.gt_depth:
+        raise SystemExit("riav-eval: --bag needs --gt-depth (the ground-truth depth topic)")
     if args.frame_range is not None:
         raise SystemExit("riav-eval: --frame-range applies to --data only (riav-replay --max-frames limits a bag)")
     if args.registration is not None:
@@ -54,15 +53,12 @@ def evaluate_bag(args: argparse.Namespace) -> dict[str, dict[str, Any]] | None:
         raise SystemExit(f"riav-eval: --bag needs riav_ros.tools.replay (the ROS layer's bag replay), which cannot be "
                          f"imported here: {exc}") from None
     width, height = args.size
-    values: dict[str, Any] = {"gru_iters": args.iters, "inference_width": width, "inference_height": height,
+    values: dict[str, Any] = {"gru_iters": args.gru_iters, "inference_width": width, "inference_height": height,
                               "device": str(core_cli.resolve_device(args.device))}
     checkpoint = args.checkpoint or core_cli.default_checkpoint()
     if checkpoint is not None:
         values["checkpoint"] = str(checkpoint)
-    named = {"image": args.image_topic, "camera_info": args.camera_info_topic, "pose": args.pose_topic}
-    topics = dataclasses.replace(replay_module.ReplayTopics(), gt_depth=args.gt_topic,
-                                 pose_frames=tuple(args.pose_frames) if args.pose_frames else None,
-                                 **{k: v for k, v in named.items() if v})
+    topics = topics_from_args(args)
     if args.max_predictions is not None:
         core_cli.log_progress(args, "riav-eval: --max-predictions does not apply to --bag "
                                     "(riav-replay --max-frames does)")

@@ -1,9 +1,10 @@
 """riav-finetune: fine-tune a checkpoint on recorded bags, supervised with a depth topic, self-supervised without.
 
     riav-finetune BAG [BAG ...] -o OUT.pt [--checkpoint START] [--gt-depth T] [--image T] [--camera-info T]
-                  [--pose T] [--params-file F] [-p name:=value ...] [--steps N | --minutes M] [--size WxH]
-                  [--threads N] [--device D] [--val-fraction F] [--lr LR] [--lr-milestones F,F] [--iters N]
-                  [--trainable WHICH] [--scale-augment] [--crawler-samples] [--keep auto|best|latest|average]
+                  [--pose T | --pose-frames WORLD CAMERA] [--params-file F] [-p name:=value ...]
+                  [--steps N | --minutes M] [--size WxH] [--threads N] [--device D] [--val-fraction F]
+                  [--lr LR] [--lr-milestones F,F] [--train-iters N] [--trainable WHICH] [--scale-augment]
+                  [--crawler-samples] [--keep auto|best|latest|average]
                   [--work-dir DIR] [--overwrite] [--quiet]
 
 Every bag goes through the live node's own DepthPipeline (sync, undistortion, resizing to --size, DVMVS
@@ -34,14 +35,15 @@ import logging
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence, TextIO
+from typing import Any, Callable, Mapping, Sequence, TextIO
 
 import numpy as np
 import torch
 import yaml
 
+from riav_core.cli_alias import add_hidden_alias
 from riav_core.model.checkpoint import CheckpointError, load_model
 from riav_core.keyframes import KeyframeConfig
 from riav_core.train.finetune import (OUTPUT_CHOICES, TRAINABLE, UNBOUNDED_STEPS, FinetuneConfig, FinetuneResult,
@@ -52,6 +54,7 @@ from riav_ros.tools.evaluate import GroundTruthIntake, stamp_ns
 from riav_ros.pipeline.params import NodeParams, ParamError
 from riav_ros.pipeline.depth_pipeline import DepthPipeline, Keyframe
 from riav_ros.tools.replay import ReplayError, ReplayTopics, make_params, parse_overrides, resolve_inputs
+from riav_ros.tools.topic_args import add_topic_arguments, topics_from_args
 from riav_ros.inputs.tf_poses import TransformLookupError
 
 __all__ = ["BagSamples", "read_bag_samples", "finetune_bags", "main"]
@@ -194,9 +197,19 @@ class TrainingProgress:
 
 # ------------------------------------------------------------------------------------------ the run
 
+#: The FinetuneConfig fields that are riav-finetune options: each flag's argparse dest is the field's name and
+#: its default the field's default. The other fields follow from the node parameters, topics and request.
+TRAINING_OPTIONS = ("val_fraction", "lr", "lr_milestones", "iters", "trainable", "seed", "scale_augment",
+                    "crawler_samples", "output_choice")
+
+
 @dataclass(frozen=True)
 class FinetuneRequest:
-    """What riav-finetune was asked to do (the CLI's options, typed)."""
+    """What riav-finetune was asked to do: which bags, read how, starting from and written to what.
+
+    ``training`` holds FinetuneConfig fields by name (the TRAINING_OPTIONS given on the command line); a field
+    it leaves out keeps FinetuneConfig's default, so no default is restated here.
+    """
 
     bags: tuple[str, ...]
     output: str
@@ -205,19 +218,10 @@ class FinetuneRequest:
     params: NodeParams = NodeParams()
     steps: int | None = None
     minutes: float | None = None
-    val_fraction: float = FinetuneConfig.val_fraction
-    lr: float = FinetuneConfig.lr
-    lr_milestones: tuple[float, ...] = FinetuneConfig.lr_milestones
-    iters: int = FinetuneConfig.iters
-    trainable: str = FinetuneConfig.trainable
     work_dir: str | None = None
     overwrite: bool = False
     gt_tolerance_s: float = 1e-3
-    seed: int = FinetuneConfig.seed
-    color_augment: bool = FinetuneConfig.color_augment
-    scale_augment: bool = FinetuneConfig.scale_augment
-    crawler_samples: bool = FinetuneConfig.crawler_samples
-    keep: str = FinetuneConfig.output_choice
+    training: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def run_dir(self) -> Path:
@@ -235,13 +239,10 @@ def _config(request: FinetuneRequest) -> FinetuneConfig:
         init_checkpoint=request.checkpoint, output=request.output, out_dir=str(request.run_dir),
         height=params.inference_height, width=params.inference_width, device=params.device,
         steps=request.steps if request.steps else UNBOUNDED_STEPS, max_minutes=request.minutes or 0.0,
-        val_fraction=request.val_fraction, lr=request.lr, lr_milestones=request.lr_milestones,
-        iters=request.iters, val_iters=params.gru_iters,
-        trainable=request.trainable, n_measurement_frames=params.n_measurement_frames,
-        keyframe_config=keyframe_config, seed=request.seed, color_augment=request.color_augment,
-        scale_augment=request.scale_augment,
-        crawler_samples=request.crawler_samples, output_choice=request.keep,
-        supervision="supervised" if request.topics.gt_depth else "self_supervised", resume=not request.overwrite)
+        val_iters=params.gru_iters, n_measurement_frames=params.n_measurement_frames,
+        keyframe_config=keyframe_config,
+        supervision="supervised" if request.topics.gt_depth else "self_supervised", resume=not request.overwrite,
+        **request.training)
 
 
 def _source(request: FinetuneRequest) -> dict[str, Any]:
@@ -312,20 +313,12 @@ def _fractions(text: str) -> tuple[float, ...]:
 
 
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    defaults = ReplayTopics()
     ap = argparse.ArgumentParser(prog="riav-finetune", description="Fine-tune a RIAV-MVS checkpoint on recorded "
                                  "bags: supervised with a ground-truth depth topic, self-supervised without.")
     ap.add_argument("bags", nargs="+", help="input bags (directories or .mcap files)")
     ap.add_argument("-o", "--output", required=True, help="the fine-tuned checkpoint to write (see --keep)")
     ap.add_argument("--checkpoint", default="", help="start from these weights (default: the packaged weights)")
-    ap.add_argument("--gt-depth", help="ground-truth depth topic (32FC1 m or 16UC1 mm): supervised fine-tuning")
-    ap.add_argument("--image", default=defaults.image, help=f"image topic (default {defaults.image})")
-    ap.add_argument("--camera-info", default=defaults.camera_info,
-                    help=f"camera_info topic (default {defaults.camera_info})")
-    ap.add_argument("--pose", default=defaults.pose, help=f"pose topic, PoseStamped or Odometry (default "
-                    f"{defaults.pose})")
-    ap.add_argument("--pose-frames", nargs=2, metavar=("WORLD", "CAMERA"),
-                    help="camera poses from /tf + /tf_static instead of a pose topic (as riav-replay)")
+    add_topic_arguments(ap, gt_depth_use="supervised fine-tuning (without it, self-supervised)")
     ap.add_argument("--params-file", help="node parameters YAML: keyframe rules, camera_from_pose_frame, ...")
     ap.add_argument("-p", dest="overrides", action="append", default=[], metavar="NAME:=VALUE",
                     help="node parameter (after --params-file; repeatable)")
@@ -335,23 +328,23 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     "inference_width x inference_height)")
     ap.add_argument("--threads", type=int, help="torch CPU threads (1 is fastest on a shared machine)")
     ap.add_argument("--device", help="torch device (default: the node's device parameter, cpu)")
-    ap.add_argument("--val-fraction", type=float, default=FinetuneRequest.val_fraction,
-                    help=f"held-out tail of each bag's predictions used for validation (default "
-                    f"{FinetuneRequest.val_fraction})")
-    ap.add_argument("--lr", type=float, default=FinetuneRequest.lr,
-                    help=f"learning rate (default {FinetuneRequest.lr:g})")
-    ap.add_argument("--lr-milestones", type=_fractions, default=FinetuneRequest.lr_milestones, metavar="F,F",
+    ap.add_argument("--val-fraction", type=float, default=FinetuneConfig.val_fraction,
+                    help="held-out tail of each bag's predictions used for validation (default %(default)s)")
+    ap.add_argument("--lr", type=float, default=FinetuneConfig.lr, help="learning rate (default %(default)g)")
+    ap.add_argument("--lr-milestones", type=_fractions, default=FinetuneConfig.lr_milestones, metavar="F,F",
                     help="fractions of --steps at which the learning rate halves, e.g. 0.5,0.8 (default: constant)")
-    ap.add_argument("--iters", type=int, default=FinetuneRequest.iters, help=f"GRU iterations in training "
-                    f"(default {FinetuneRequest.iters}); validation uses the node's gru_iters")
-    ap.add_argument("--trainable", choices=TRAINABLE, default=FinetuneRequest.trainable,
-                    help=f"parameters that learn: all, no_features (F-Net frozen), refinement (GRU and heads); "
-                    f"default {FinetuneRequest.trainable}")
+    train_iters = ap.add_argument("--train-iters", dest="iters", type=int, default=FinetuneConfig.iters, metavar="N",
+                                  help="GRU iterations per training step (default %(default)s); validation uses "
+                                  "the node's gru_iters (-p gru_iters:=N)")
+    add_hidden_alias(ap, "--iters", train_iters)
+    ap.add_argument("--trainable", choices=TRAINABLE, default=FinetuneConfig.trainable,
+                    help="parameters that learn: all, no_features (F-Net frozen), refinement (GRU and heads); "
+                    "default %(default)s")
     ap.add_argument("--scale-augment", action="store_true", help="with --gt-depth: also train on the recordings "
                     "scaled by 0.67-1.5, as pre-training does (default: their own metric scale)")
     ap.add_argument("--crawler-samples", action="store_true", help="also train on the DVMVS training crawler's "
                     "triplets over the keyframes (needs n_measurement_frames 2)")
-    ap.add_argument("--keep", choices=OUTPUT_CHOICES, default=FinetuneRequest.keep,
+    ap.add_argument("--keep", dest="output_choice", choices=OUTPUT_CHOICES, default=FinetuneConfig.output_choice,
                     help="what OUTPUT holds: best (lowest validation score), latest (the newest weights that "
                     "validate no worse than the start), average (as latest, but from half-way through the run the "
                     "mean of the weights validated since; needs --steps), auto (best with --gt-depth, else "
@@ -359,7 +352,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--work-dir", help="run state for resuming (default: OUTPUT with suffix .run)")
     ap.add_argument("--gt-tolerance", type=float, default=1e-3,
                     help="largest stamp difference between an image and its ground truth, s (default 0.001)")
-    ap.add_argument("--seed", type=int, default=FinetuneRequest.seed,
+    ap.add_argument("--seed", type=int, default=FinetuneConfig.seed,
                     help="random seed (sample order, augmentation)")
     ap.add_argument("--overwrite", action="store_true", help="replace OUTPUT / a foreign --work-dir")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress output")
@@ -370,14 +363,14 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         ap.error("--steps must be >= 1 and --minutes > 0")
     if args.lr_milestones and args.steps is None:
         ap.error("--lr-milestones are fractions of the run: give --steps")
-    if args.keep == "average" and args.steps is None:
+    if args.output_choice == "average" and args.steps is None:
         ap.error("--keep average starts half-way through the run: give --steps")
     if not 0 <= args.val_fraction < 1:
         ap.error("--val-fraction must be in [0, 1)")
     if args.threads is not None and args.threads < 1:
         ap.error("--threads must be >= 1")
     if args.lr <= 0 or args.iters < 1:
-        ap.error("--lr must be > 0 and --iters >= 1")
+        ap.error("--lr must be > 0 and --train-iters >= 1")
     return args
 
 
@@ -399,14 +392,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     request = FinetuneRequest(
-        bags=tuple(args.bags), output=args.output, checkpoint=args.checkpoint,
-        topics=ReplayTopics(args.image, args.camera_info, args.pose, args.gt_depth,
-                            pose_frames=tuple(args.pose_frames) if args.pose_frames else None), params=params,
-        steps=args.steps, minutes=args.minutes, val_fraction=args.val_fraction, lr=args.lr,
-        lr_milestones=args.lr_milestones, iters=args.iters,
-        trainable=args.trainable, work_dir=args.work_dir, overwrite=args.overwrite,
-        gt_tolerance_s=args.gt_tolerance, seed=args.seed, crawler_samples=args.crawler_samples, keep=args.keep,
-        scale_augment=args.scale_augment)
+        bags=tuple(args.bags), output=args.output, checkpoint=args.checkpoint, topics=topics_from_args(args),
+        params=params, steps=args.steps, minutes=args.minutes, work_dir=args.work_dir, overwrite=args.overwrite,
+        gt_tolerance_s=args.gt_tolerance, training={name: getattr(args, name) for name in TRAINING_OPTIONS})
     # SIGINT/SIGTERM: while bags are read, KeyboardInterrupt; while training, stop after the current step and
     # save (riav_core.stop_signal, shared with riav-train).
     stop = StopRequest()

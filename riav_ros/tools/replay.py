@@ -72,6 +72,7 @@ from riav_ros.tools.evaluate import DepthEvaluator, EvaluationResult, evaluation
 from riav_ros.pipeline.params import OUTPUT_KEYS, OUTPUT_TOPICS, NodeParams, ParamError
 from riav_ros.pipeline.depth_pipeline import DepthPipeline, median_p95
 from riav_ros.tools.replay_inputs import POSE_TYPES, ReplayError, ReplayTopics, resolve_topics
+from riav_ros.tools.topic_args import add_topic_arguments, topics_from_args
 from riav_ros.inputs.tf_poses import TfPoses, TransformLookupError, load_transform_tree
 
 __all__ = ["ReplayTopics", "ReplaySummary", "ReplayError", "replay", "resolve_topics", "load_params_file",
@@ -543,21 +544,11 @@ class _Replay:
 # ----------------------------------------------------------------------------------------------- CLI
 
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    defaults = ReplayTopics()
     ap = argparse.ArgumentParser(prog="riav-replay", description="Replay a bag through the RIAV depth pipeline "
                                  "offline (no DDS, nothing dropped) and record depth/points into a new bag.")
     ap.add_argument("input", help="input bag: directory or .mcap file")
     ap.add_argument("-o", "--output", required=True, help="output bag: a '.mcap' path (bare file) or a directory")
-    ap.add_argument("--image", default=defaults.image, help=f"image topic (default {defaults.image})")
-    ap.add_argument("--camera-info", default=defaults.camera_info,
-                    help=f"camera_info topic (default {defaults.camera_info})")
-    ap.add_argument("--pose", default=defaults.pose, help=f"pose topic, PoseStamped or Odometry "
-                    f"(detected from the bag; default {defaults.pose})")
-    ap.add_argument("--pose-frames", nargs=2, metavar=("WORLD", "CAMERA"),
-                    help="take the camera poses from /tf and /tf_static: the pose of frame CAMERA (the optical "
-                    "frame) in WORLD at each image stamp, instead of --pose")
-    ap.add_argument("--gt-depth", help="ground-truth depth topic (32FC1 m or 16UC1 mm, raw or compressedDepth): "
-                    "score the predictions")
+    add_topic_arguments(ap, gt_depth_use="score the predictions")
     ap.add_argument("--params-file", help="node parameters YAML (e.g. config/riav_node.yaml)")
     ap.add_argument("-p", dest="overrides", action="append", default=[], metavar="NAME:=VALUE",
                     help="node parameter (after --params-file; repeatable)")
@@ -621,8 +612,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     restore_handlers = stop.install()
     try:
         summary = replay(args.input, args.output, params=params, start=args.start, duration=args.duration,
-                         topics=ReplayTopics(args.image, args.camera_info, args.pose, args.gt_depth,
-                                             tuple(args.pose_frames) if args.pose_frames else None),
+                         topics=topics_from_args(args),
                          max_frames=args.max_frames, copy_inputs=args.copy_inputs, overwrite=args.overwrite,
                          namespace=args.namespace, gt_tolerance_s=args.gt_tolerance,
                          progress=None if args.quiet else sys.stderr,

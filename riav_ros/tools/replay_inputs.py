@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import posixpath
-from dataclasses import dataclass
 from typing import Any
 
 from riav_core.text import clip_repr
@@ -21,6 +20,7 @@ from riav_ros.bag import BagReaderBase, TopicInfo
 from riav_ros.messages.conversions import COLOR_ENCODINGS
 from riav_ros.messages.image_codec import COMPRESSED_IMAGE_TYPE, is_compressed, is_compressed_depth
 from riav_ros.inputs.tf_poses import TF_TOPICS, TF_TYPE
+from riav_ros.tools.topic_args import ReplayTopics
 
 __all__ = ["ReplayTopics", "ReplayError", "resolve_topics", "IMAGE_TYPE", "IMAGE_TYPES", "CAMERA_INFO_TYPE",
            "POSE_TYPES"]
@@ -35,20 +35,6 @@ _SHOWN = 20  # topics listed in an error
 
 class ReplayError(RuntimeError):
     """The bag cannot be replayed as asked (missing topic, wrong type, ambiguous choice, output equals input, ...)."""
-
-
-@dataclass(frozen=True)
-class ReplayTopics:
-    """Input topic names; the defaults are the demo bag's (riav-make-demo-bag).
-
-    ``pose_frames = (WORLD, CAMERA)`` takes the camera poses from ``/tf`` + ``/tf_static`` instead of ``pose``.
-    """
-
-    image: str = "/camera/image_raw"
-    camera_info: str = "/camera/camera_info"
-    pose: str = "/camera/pose"
-    gt_depth: str | None = None  # ground-truth depth (32FC1 m or 16UC1 mm, raw or compressedDepth)
-    pose_frames: tuple[str, str] | None = None
 
 
 def _shown(name: str) -> str:
