@@ -64,6 +64,16 @@ def test_inference_iterations_are_gru_iters_in_riav_eval():
     assert core_cli.build_parser().parse_args([]).gru_iters == 12  # the node's gru_iters default
 
 
+def test_unrolled_iterations_are_gru_iters_in_riav_export_onnx(capsys):
+    from riav_core.export import cli as export_cli
+    base = ["default", "-o", "out.onnx", "--size", "96x64", "--views", "2"]
+    assert export_cli.build_parser().parse_args([*base, "--gru-iters", "3"]).gru_iters == 3
+    assert export_cli.build_parser().parse_args([*base, "--iters", "3"]).gru_iters == 3  # the second spelling
+    with pytest.raises(SystemExit):
+        export_cli.main(base)  # the count is required: it is unrolled into the graph
+    assert "--gru-iters" in capsys.readouterr().err
+
+
 def test_training_iterations_are_train_iters_in_riav_finetune():
     assert _finetune(["--train-iters", "5"]).iters == 5  # FinetuneConfig.iters
     assert _finetune(["--iters", "5"]).iters == 5  # the second spelling, with the same meaning

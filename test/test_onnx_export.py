@@ -40,7 +40,7 @@ def fixture_export(request, golden_dir, tmp_path_factory):
     fixture = torch.load(golden_dir / f"parity_{variant}_dev.pt", map_location="cpu", weights_only=True)
     out = tmp_path_factory.mktemp("onnx") / f"{variant}.onnx"
     width, height = fixture["images"].shape[-1], fixture["images"].shape[-2]
-    code = export_main([str(checkpoint), "-o", str(out), "--iters", str(fixture["iters"]),
+    code = export_main([str(checkpoint), "-o", str(out), "--gru-iters", str(fixture["iters"]),
                         "--size", f"{width}x{height}", "--views", str(fixture["images"].shape[1])])
     assert code == 0
     return variant, checkpoint, fixture, out
@@ -131,14 +131,14 @@ def test_inference_graphs_are_cached_per_iteration_count_and_exported_once(tmp_p
 def test_cli_refuses_an_existing_output_and_bad_arguments(tmp_path, tiny_checkpoint, capsys):
     existing = tmp_path / "mine.onnx"
     existing.write_bytes(b"not ours")
-    args = [str(tiny_checkpoint), "-o", str(existing), "--iters", "2", "--size", "96x64", "--views", "2"]
+    args = [str(tiny_checkpoint), "-o", str(existing), "--gru-iters", "2", "--size", "96x64", "--views", "2"]
     assert export_main(args) == 2
     assert existing.read_bytes() == b"not ours"
     assert "--overwrite" in capsys.readouterr().err
-    assert export_main([str(tiny_checkpoint), "-o", str(tmp_path / "a.onnx"), "--iters", "2", "--size", "100x64",
+    assert export_main([str(tiny_checkpoint), "-o", str(tmp_path / "a.onnx"), "--gru-iters", "2", "--size", "100x64",
                         "--views", "2"]) == 2
     assert "multiples of 32" in capsys.readouterr().err
-    assert export_main([str(tmp_path / "missing.pt"), "-o", str(tmp_path / "b.onnx"), "--iters", "2",
+    assert export_main([str(tmp_path / "missing.pt"), "-o", str(tmp_path / "b.onnx"), "--gru-iters", "2",
                         "--size", "96x64", "--views", "2"]) == 1
     assert "not found" in capsys.readouterr().err
     assert not (tmp_path / "a.onnx").exists() and not (tmp_path / "b.onnx").exists()

@@ -1,6 +1,6 @@
 """riav-export-onnx: one checkpoint, one GRU iteration count, one size, one view count -> one ONNX file.
 
-    riav-export-onnx CHECKPOINT -o OUT.onnx --iters 12 --size 320x256 --views 3 [--opset 17] [--overwrite]
+    riav-export-onnx CHECKPOINT -o OUT.onnx --gru-iters 12 --size 320x256 --views 3 [--opset 17] [--overwrite]
                      [--precision int8 [--calibration-sequences 4] [--calibration-folder FOLDER]]
 
 CHECKPOINT is any file riav_core.load_model reads (official releases, project checkpoints) or `default` for the
@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from riav_core.cli_alias import add_hidden_alias
 from riav_core.model.checkpoint import DEFAULT_WEIGHTS, CheckpointError, load_model
 from riav_core.export.onnx_file import DEFAULT_OPSET, GRAPH_PRECISIONS, OPSETS, ExportSpec, export_onnx, file_sha256
 from riav_core.export.quantize import CalibrationSet
@@ -34,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="riav-export-onnx", description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", help="checkpoint file, or 'default' for the packaged weights")
     parser.add_argument("-o", "--output", required=True, type=Path, help="ONNX file to write")
-    parser.add_argument("--iters", type=int, required=True, help="GRU iterations per depth pass (unrolled)")
+    iters = parser.add_argument("--gru-iters", type=int, help="GRU iterations per depth pass (unrolled; required)")
+    add_hidden_alias(parser, "--iters", iters)
     parser.add_argument("--size", type=parse_size, required=True, help="input WIDTHxHEIGHT, multiples of 32")
     parser.add_argument("--views", type=int, required=True, help="views per prediction (reference + sources)")
     parser.add_argument("--opset", type=int, default=DEFAULT_OPSET,
@@ -51,13 +53,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.gru_iters is None:
+        parser.error("the following arguments are required: --gru-iters")
     try:
         calibration = None
         if args.precision == "int8":
             calibration = CalibrationSet(synthetic_sequences=args.calibration_sequences,
                                          real_folder=args.calibration_folder)
-        spec = ExportSpec(args.iters, *args.size, args.views, args.opset, args.precision, calibration)
+        spec = ExportSpec(args.gru_iters, *args.size, args.views, args.opset, args.precision, calibration)
         spec.validate()
     except ValueError as err:
         print(f"riav-export-onnx: {err}", file=sys.stderr)

@@ -41,7 +41,7 @@ from riav_ros.bag.output_safety import prepare_output_dir, write_atomically
 from riav_ros.messages.conversions import ConversionError, image_to_numpy
 from riav_ros.messages.image_codec import any_image_to_rgb8, compressed_depth_to_metres, is_compressed
 
-__all__ = ["GT_ENCODINGS", "FrameScore", "EvaluationResult", "DepthEvaluator", "GroundTruthIntake",
+__all__ = ["GT_ENCODINGS", "GT_TOLERANCE_S", "FrameScore", "EvaluationResult", "DepthEvaluator", "GroundTruthIntake",
            "ground_truth_metres", "stamp_ns", "output_stem", "evaluation_paths", "EvaluationPaths", "write_results"]
 
 GT_ENCODINGS = ("32FC1", "16UC1")
@@ -87,6 +87,11 @@ def evaluation_paths(output: str | Path) -> EvaluationPaths:
 def stamp_ns(msg: Any) -> int:
     """The header stamp of a message (or of anything with a ``header``) in nanoseconds."""
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+#: Largest stamp difference (s) between an image or prediction and the ground-truth map paired with it: the
+#: ground truth of a recording is stamped with its image, so anything more is another frame.
+GT_TOLERANCE_S = 1e-3
 
 
 class GroundTruthIntake:
@@ -192,7 +197,7 @@ class DepthEvaluator:
     the last are written). ``overwrite`` lets the previews replace those of an earlier run in ``preview_dir``.
     """
 
-    def __init__(self, config: MetricsConfig = MetricsConfig(), *, tolerance_s: float = 1e-3,
+    def __init__(self, config: MetricsConfig = MetricsConfig(), *, tolerance_s: float = GT_TOLERANCE_S,
                  preview_dir: Path | None = None, middle_stamp_ns: int | None = None,
                  overwrite: bool = False) -> None:
         self.config = config

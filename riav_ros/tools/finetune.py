@@ -50,7 +50,7 @@ from riav_core.train.finetune import (OUTPUT_CHOICES, TRAINABLE, UNBOUNDED_STEPS
                                       PosedSequence, RunStateError, plan_resume, prepare, run_identity)
 from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_ros.bag import BagError, open_bag
-from riav_ros.tools.evaluate import GroundTruthIntake, stamp_ns
+from riav_ros.tools.evaluate import GT_TOLERANCE_S, GroundTruthIntake, stamp_ns
 from riav_ros.pipeline.params import NodeParams, ParamError
 from riav_ros.pipeline.depth_pipeline import DepthPipeline, Keyframe
 from riav_ros.tools.replay import ReplayError, ReplayTopics, make_params, parse_overrides, resolve_inputs
@@ -120,7 +120,7 @@ class BagSamples:
 
 
 def read_bag_samples(path: str | Path, topics: ReplayTopics, params: NodeParams, model: Any,
-                     gt_tolerance_s: float = 1e-3, stop: Any = None) -> tuple[PosedSequence, BagSamples]:
+                     gt_tolerance_s: float = GT_TOLERANCE_S, stop: Any = None) -> tuple[PosedSequence, BagSamples]:
     """Run one bag through the node's pipeline (at params' inference size) and keep its keyframe jobs."""
     reader = open_bag(path)
     try:
@@ -220,7 +220,7 @@ class FinetuneRequest:
     minutes: float | None = None
     work_dir: str | None = None
     overwrite: bool = False
-    gt_tolerance_s: float = 1e-3
+    gt_tolerance_s: float = GT_TOLERANCE_S
     training: Mapping[str, Any] = field(default_factory=dict)
 
     @property
@@ -350,8 +350,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     "mean of the weights validated since; needs --steps), auto (best with --gt-depth, else "
                     "latest; default)")
     ap.add_argument("--work-dir", help="run state for resuming (default: OUTPUT with suffix .run)")
-    ap.add_argument("--gt-tolerance", type=float, default=1e-3,
-                    help="largest stamp difference between an image and its ground truth, s (default 0.001)")
+    ap.add_argument("--gt-tolerance", type=float, default=GT_TOLERANCE_S,
+                    help="largest stamp difference between an image and its ground truth, s (default %(default)s)")
     ap.add_argument("--seed", type=int, default=FinetuneConfig.seed,
                     help="random seed (sample order, augmentation)")
     ap.add_argument("--overwrite", action="store_true", help="replace OUTPUT / a foreign --work-dir")

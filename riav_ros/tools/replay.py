@@ -68,7 +68,7 @@ from riav_ros.bag import BagError, BagLimits, BagReaderBase, BagWriteError, BagW
 from riav_ros.bag.limits import MIB
 from riav_ros.bag.output_safety import (UnsafeOutputError, bag_files, check_bag_output, check_output_dir,
                                         refuse_existing, refuse_overlap)
-from riav_ros.tools.evaluate import DepthEvaluator, EvaluationResult, evaluation_paths, write_results
+from riav_ros.tools.evaluate import GT_TOLERANCE_S, DepthEvaluator, EvaluationResult, evaluation_paths, write_results
 from riav_ros.pipeline.params import OUTPUT_KEYS, OUTPUT_TOPICS, NodeParams, ParamError
 from riav_ros.pipeline.depth_pipeline import DepthPipeline, median_p95
 from riav_ros.tools.replay_inputs import POSE_TYPES, ReplayError, ReplayTopics, resolve_topics
@@ -283,7 +283,7 @@ def replay(input: str | Path, output: str | Path, *, topics: ReplayTopics = Repl
            params: NodeParams | None = None, model: Any | None = None, start: float | None = None,
            duration: float | None = None, max_frames: int | None = None, copy_inputs: bool = False,
            overwrite: bool = False, namespace: str = "", progress: TextIO | None = None,
-           gt_tolerance_s: float = 1e-3, on_output: Callable[[str, Any], None] | None = None,
+           gt_tolerance_s: float = GT_TOLERANCE_S, on_output: Callable[[str, Any], None] | None = None,
            bag_limits: BagLimits | None = None, extra_outputs: Sequence[str] = (),
            stop: threading.Event | None = None) -> ReplaySummary:
     """Replay ``input`` into ``output``; see the module docstring. Returns the summary, also when interrupted.
@@ -560,8 +560,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--extra-output", action="append", default=[], choices=sorted(EXTRA_OUTPUTS),
                     help="also write depth/image/compressedDepth (compressedDepth) or rgb/image_rect + "
                          "rgb/camera_info (image_rect); repeatable")
-    ap.add_argument("--gt-tolerance", type=float, default=1e-3,
-                    help="largest stamp difference between a prediction and its ground truth, s (default 0.001)")
+    ap.add_argument("--gt-tolerance", type=float, default=GT_TOLERANCE_S,
+                    help="largest stamp difference between a prediction and its ground truth, s (default %(default)s)")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace OUTPUT and its metrics if they exist (only the files this run writes)")
     ap.add_argument("--threads", type=int, default=None,
