@@ -14,7 +14,6 @@ import sys
 from typing import Sequence
 
 from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
-from riav_ros.node.param_table import parameter_rows
 
 __all__ = ["usage", "wants_help", "wants_lifecycle", "main"]
 
@@ -65,6 +64,8 @@ def wants_lifecycle(argv: Sequence[str]) -> bool:
 
 
 def usage() -> str:
+    from riav_ros.node.param_table import parameter_rows  # NodeParams imports torch: only for --help
+
     rows = parameter_rows()
     width = max(len(row.name) for row in rows)
     dwidth = max(len(row.default) for row in rows)
