@@ -60,6 +60,18 @@ def tiny_model(tiny_checkpoint):
     return riav_core.load_model(str(tiny_checkpoint))
 
 
+@pytest.fixture(scope="session")
+def tiny_fp32_graph(tiny_model, tmp_path_factory) -> Path:
+    """An ONNX cache folder holding one verified entry: the tiny model's fp32 graph at 96x64, one GRU iteration,
+    two views. A test copies it into its own cache (shutil.copytree(..., dirs_exist_ok=True)) instead of
+    exporting that graph again: each export of it takes seconds."""
+    from riav_core.export import ExportSpec, OnnxCache, weights_sha256
+
+    folder = tmp_path_factory.mktemp("tiny_onnx")
+    OnnxCache(folder).get(tiny_model, ExportSpec(1, *TINY_INFERENCE_SIZE, 2), weights_sha256(tiny_model))
+    return folder
+
+
 class SyntheticStream:
     """A camera sliding sideways in front of a textured wall 2 m away: images, camera_info and poses.
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import shutil
 import numpy as np
 import pytest
 import torch
@@ -72,7 +73,8 @@ def test_the_int8_graph_quantises_convolutions_and_keeps_the_float_parts(int8_fi
     assert meta["calibration_samples"] == "2" and meta["gru_iters"] == "1" and meta["variant"] == "base"
 
 
-def test_int8_depth_stays_close_to_fp32(tmp_path, tiny_model):
+def test_int8_depth_stays_close_to_fp32(tmp_path, tiny_model, tiny_fp32_graph):
+    shutil.copytree(tiny_fp32_graph, tmp_path, dirs_exist_ok=True)  # the fp32 graph, exported by the cache
     runtime = OnnxRuntimeModel(tiny_model, cache_dir=tmp_path, providers=["CPUExecutionProvider"],
                                calibration=SMALL_CALIBRATION)
     images, K, cam_to_world = _inputs()

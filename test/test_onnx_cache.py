@@ -1,8 +1,9 @@
 """The ONNX cache: keyed on the graph's code and weights, verified on load, bounded, TensorRT engines per entry,
 and the live path that never waits for an export while a graph is ready.
 
-Real exports of the tiny model take seconds each, so only the corruption and the background tests export
-(two each); the key, record and eviction tests write entries with the cache's own writer on fake bytes.
+Real exports of the tiny model take seconds each: the corruption and the background tests start from a copy of
+the session's one-iteration graph (conftest.py tiny_fp32_graph) and export once each; the key, record and
+eviction tests write entries with the cache's own writer on fake bytes.
 """
 from __future__ import annotations
 
@@ -18,9 +19,9 @@ import torch
 from depth_parity import DEPTH_TOL_M, near_integer, off_boundary_error
 
 import riav_core.export.cache as cache_module
-from riav_core.export import (CacheError, CacheLimits, ExportSpec, OnnxCache, OnnxRuntimeModel, export_onnx,
-                              weights_sha256)
+from riav_core.export import CacheError, CacheLimits, ExportSpec, OnnxCache, OnnxRuntimeModel, weights_sha256
 from riav_core.export.cache import graph_source_files, sources_sha256
+from riav_core.export.child_export import export_in_child
 from riav_ros.pipeline.backend import prediction_details
 
 ort = pytest.importorskip("onnxruntime")
@@ -101,7 +102,8 @@ def test_the_key_covers_the_graph_source_and_a_changed_source_gives_another_key(
     assert cache.entry("base", "cd" * 32, spec).onnx.name != before.onnx.name  # the weights count too
 
 
-def test_a_corrupted_cached_graph_is_detected_and_exported_again(tmp_path, tiny_model):
+def test_a_corrupted_cached_graph_is_detected_and_exported_again(tmp_path, tiny_model, tiny_fp32_graph):
+    shutil.copytree(tiny_fp32_graph, tmp_path, dirs_exist_ok=True)  # the T=1 graph, exported by the cache
     images, K, cam_to_world = _inputs()
     OnnxRuntimeModel(tiny_model, cache_dir=tmp_path, providers=["CPUExecutionProvider"])(
         images, K, cam_to_world, iters=1, depth_range=DEPTH_RANGE)
@@ -216,11 +218,14 @@ def test_tensorrt_engines_are_kept_per_entry(tmp_path, tiny_model):
     assert first.engines.parent == tmp_path and first.engines.name == first.onnx.stem + ".trt"
 
 
-def test_with_background_exports_a_call_runs_the_ready_graph_while_its_own_exports(tmp_path, tiny_model):
+def test_with_background_exports_a_call_runs_the_ready_graph_while_its_own_exports(tmp_path, tiny_model,
+                                                                                   tiny_fp32_graph):
+    shutil.copytree(tiny_fp32_graph, tmp_path, dirs_exist_ok=True)  # the T=1 graph, exported by the cache
     runtime = OnnxRuntimeModel(tiny_model, cache_dir=tmp_path, providers=["CPUExecutionProvider"])
     runtime.background_exports = True
+    assert runtime.background_exporter is export_in_child  # the default: exports in a child process
     images, K, cam_to_world = _inputs()
-    # Nothing ready: the call waits, for an export in a child process (the default background exporter).
+    # Nothing loaded, so no stand-in: the call waits for its graph (here a load of the cached file).
     first = runtime(images, K, cam_to_world, iters=1, depth_range=DEPTH_RANGE)
     assert runtime.last_run.used == runtime.last_run.requested == ExportSpec(1, 96, 64, 2)
     assert _torch_depth_error(tiny_model, first, iters=1) <= DEPTH_TOL_M
@@ -232,7 +237,7 @@ def test_with_background_exports_a_call_runs_the_ready_graph_while_its_own_expor
             raise RuntimeError("no room for this graph")
         entered.set()
         assert release.wait(120.0)
-        return export_onnx(model, path, spec, **kwargs)
+        return export_in_child(model, path, spec, **kwargs)
 
     runtime.background_exporter = gated_export
     out = runtime(images, K, cam_to_world, iters=2, depth_range=DEPTH_RANGE)
