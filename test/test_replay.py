@@ -13,7 +13,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -31,7 +30,8 @@ from riav_ros.tools.replay import ReplayTopics, main as replay_main, make_params
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsConfig
 from riav_core.stop_signal import StopRequest
 
-from conftest import stop_process_group, unique_namespace
+from conftest import unique_namespace
+from node_process import NodeProcess
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -347,7 +347,8 @@ def test_odometry_poses_16uc1_ground_truth_and_other_topic_names(first_run, inpu
 
 @pytest.mark.ros
 @pytest.mark.timeout(120)
-def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input_bag, tiny_checkpoint):
+def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input_bag, params,
+                                                                 tiny_checkpoint):
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from rclpy.context import Context
@@ -359,15 +360,11 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
     replayed = {_ns(m): cv.image_to_numpy(m) for m in _by_topic(_messages(out), "/depth/image")}
     ns = unique_namespace("riav_replay_cmp")
     env = dict(os.environ, OMP_NUM_THREADS="1")  # the replay above ran on one torch thread too
-    cmd = [str(BIN / "riav-depth-node"), "--ros-args", "--params-file", str(REPO / "config" / "riav_node.yaml"),
-           "-p", f"checkpoint:={tiny_checkpoint}", "-p", "inference_width:=96", "-p", "inference_height:=64",
-           "-p", "gru_iters:=2", "-p", "input_reliability:=reliable", "-p", "input_queue_depth:=20",
-           "-r", f"__ns:={ns}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True, env=env)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
-    reader.start()
+    n_meas = params.n_measurement_frames  # the replay's, where TINY_NODE has fewer
+    node_process = NodeProcess(tiny_checkpoint, "-p", f"n_measurement_frames:={n_meas}",
+                               "-p", "input_reliability:=reliable", "-p", "input_queue_depth:=20", namespace=ns,
+                               env=env)
+    proc = node_process.proc
     ctx = Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("riav_replay_cmp_feeder", context=ctx)
@@ -392,7 +389,7 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
             return bool(predicate())
 
         assert spin_until(lambda: proc.poll() is None and all(p.get_subscription_count() for p in pubs.values())
-                          and node.count_publishers(f"{ns}/depth/image") > 0, 90.0), "".join(lines[-40:])
+                          and node.count_publishers(f"{ns}/depth/image") > 0, 90.0), node_process.output
         spin_until(lambda: False, 0.5)  # let the remaining endpoint matches settle
         for m in _messages(input_bag):
             if m.topic not in pubs:
@@ -401,7 +398,7 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
             if m.topic == DEMO_TOPICS.image:  # slowly: the node's worker is idle before the next frame
                 stamp = _ns(m.msg)
                 if stamp in replayed:
-                    assert spin_until(lambda: stamp in live, 30.0), "".join(lines[-40:])
+                    assert spin_until(lambda: stamp in live, 30.0), node_process.output
                 else:
                     spin_until(lambda: False, 0.3)
             else:
@@ -411,7 +408,7 @@ def test_live_node_over_dds_predicts_the_same_frames_and_depths(first_run, input
         executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-        stop_process_group(proc, 20)
+        node_process.stop()
     assert sorted(live) == sorted(replayed)
     for stamp, depth in replayed.items():
         np.testing.assert_allclose(live[stamp], depth, rtol=1e-5, atol=1e-5)
