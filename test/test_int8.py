@@ -2,14 +2,16 @@
 
 The graph tests use the random-weight base checkpoint of conftest.py at 96x64 with one GRU iteration and a
 one-sequence calibration set, so an export plus a quantisation takes seconds; the replay test runs the packaged
-full-variant weights at 160x128 with two iterations, the smallest setting that still shows real depth.
+full-variant weights at 96x64 with two iterations and the node's default calibration: their depth there is still
+real (mean relative error about 0.2 against the demo bag's ground truth), and the quantisation of the full graph,
+not the image size, is most of that test's time.
 """
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
-import shutil
 import numpy as np
 import pytest
 import torch
@@ -146,8 +148,8 @@ def test_replay_with_precision_int8_gives_the_fp32_depths_within_tolerance(tmp_p
     from riav_ros.tools.replay import make_params, replay
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    bag = make_demo_bag(tmp_path / "in.mcap", frames=6, width=160, height=128, fps=3.0).path
-    small = {"inference_width": 160, "inference_height": 128, "gru_iters": 2, "n_measurement_frames": 1}
+    bag = make_demo_bag(tmp_path / "in.mcap", frames=6, width=96, height=64, fps=3.0).path
+    small = {"inference_width": 96, "inference_height": 64, "gru_iters": 2, "n_measurement_frames": 1}
     depths = {}
     for name, extra in (("fp32", {}), ("int8", {"backend": "onnxruntime", "precision": "int8",
                                                 "onnx_providers": "CPUExecutionProvider"})):
@@ -161,10 +163,10 @@ def test_replay_with_precision_int8_gives_the_fp32_depths_within_tolerance(tmp_p
     valid = np.isfinite(fp32) & np.isfinite(int8)
     assert valid.mean() > 0.99
     relative = np.abs(int8 - fp32)[valid] / fp32[valid]
-    print(f"replay 160x128 T=2, {len(fp32)} depths: int8 vs fp32 relative difference mean {relative.mean():.4f}, "
+    print(f"replay 96x64 T=2, {len(fp32)} depths: int8 vs fp32 relative difference mean {relative.mean():.4f}, "
           f"median {np.median(relative):.4f}, 95th percentile {np.quantile(relative, 0.95):.4f}")
-    # measured (onnxruntime 1.32, default calibration): mean 0.046, median 0.014, 95th percentile 0.20; at this
-    # size and T=2 a few pixels near depth edges flip to a neighbouring plane, the bulk moves by about 1 %
-    assert relative.mean() <= 0.07 and np.median(relative) <= 0.03
+    # measured (onnxruntime 1.32, default calibration): mean 0.026, median 0.011, 95th percentile 0.097; a few
+    # pixels near depth edges flip to a neighbouring plane, the bulk moves by about 1 %
+    assert relative.mean() <= 0.05 and np.median(relative) <= 0.02
     names = [p.name for p in (tmp_path / "cache" / "riav_ros" / "onnx").glob("*.onnx")]
     assert any("-int8-" in n for n in names)
