@@ -116,9 +116,11 @@ def test_buffer_caps_bound_what_the_pipeline_keeps(tiny_checkpoint, tiny_model, 
     run = Run(tiny_checkpoint, tiny_model, synthetic_stream(), CandidateScorer(),
               adapt_buffer_count=2, adapt_holdout_count=1, adapt_holdout_every=3,
               adapt_buffer_bytes=2 * sample_bytes + 10, adapt_validate_every=1000)
+    # paused: the buffer takes every keyframe as it does while learning, without the learner steps' seconds
+    run.pipeline.update_params(run.pipeline.params.with_changes({"adapt": False}))
     run.feed(range(8))
     status = run.pipeline.adaptation_status()
-    assert status["added"] == 7 and status["bytes"] == 2 * sample_bytes
+    assert status["steps"] == 0 and status["added"] == 7 and status["bytes"] == 2 * sample_bytes
     assert status["buffer"] + status["holdout"] == 2 and status["evicted"] == 5
 
 
