@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 import random
 import threading
 import time
@@ -159,15 +158,17 @@ def test_bad_keyframes_are_counted_and_reported_briefly(tiny_model):
 
 # -- the real objective ------------------------------------------------------------------------------------
 
-def _synthetic_views(height: int = 64, width: int = 96, frames: int = 30):
-    seq = synthetic.make_sequence(1, frames, height=height, width=width)
+@pytest.fixture(scope="module")
+def synthetic_views():
+    """(images, K, cam_to_world) of 30 rendered 96x64 frames of one synthetic sequence, rendered once."""
+    seq = synthetic.make_sequence(1, 30, height=64, width=96)
     images = (seq.images.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
     return images, seq.K.numpy(), seq.cam_to_world.numpy()
 
 
-def test_real_steps_lower_the_photometric_error_and_keep_f_net_frozen():
+def test_real_steps_lower_the_photometric_error_and_keep_f_net_frozen(synthetic_views):
     model = riav_core.load_model()  # the packaged weights
-    images, K, poses = _synthetic_views()
+    images, K, poses = synthetic_views
     learner = OnlineLearner(model, AdaptConfig(enabled=True, iters=1, validate_every=1000))
     views = [12, 6, 0]
     assert learner.observe(images[views], np.stack([K] * 3), poses[views])
@@ -188,8 +189,8 @@ def test_real_steps_lower_the_photometric_error_and_keep_f_net_frozen():
     assert learner.slot.version == 0  # nothing validated, nothing adopted: the predictor keeps its weights
 
 
-def test_synchronous_mode_is_bit_identical_for_a_seed(tiny_model):
-    images, K, poses = _synthetic_views()
+def test_synchronous_mode_is_bit_identical_for_a_seed(tiny_model, synthetic_views):
+    images, K, poses = synthetic_views
 
     def run(seed: int) -> dict[str, torch.Tensor]:
         learner = OnlineLearner(tiny_model, AdaptConfig(enabled=True, iters=1, seed=seed, validate_every=1000))
@@ -321,8 +322,8 @@ def test_the_learner_thread_trains_only_while_inference_is_idle(tiny_model, coun
     assert at_first_step == [7]  # five busy answers, the idle one that let it step, then the next check
 
 
-def test_a_background_step_is_abandoned_when_a_keyframe_arrives_during_it(tiny_model):
-    images, K, poses = _synthetic_views()
+def test_a_background_step_is_abandoned_when_a_keyframe_arrives_during_it(tiny_model, synthetic_views):
+    images, K, poses = synthetic_views
     learner = OnlineLearner(tiny_model, AdaptConfig(enabled=True, iters=1, validate_every=1000))
     learner.observe(images[[12, 6, 0]], np.stack([K] * 3), poses[[12, 6, 0]])
     start = {k: v.clone() for k, v in learner.model.state_dict().items()}
@@ -368,14 +369,19 @@ def test_adapt_threads_caps_the_learner_thread_only(tiny_model):
 
 # -- checkpoint -------------------------------------------------------------------------------------------
 
-def _adopting_learner(model, path, scores, **config):
-    learner = OnlineLearner(model, AdaptConfig(enabled=True, validate_every=1, holdout_every=2,
-                                               checkpoint=str(path), **config),
-                            scorer=QueueScorer(scores), log=lambda text: None)
-    rng = np.random.default_rng(6)
+def _learner_on_two_samples(model, scores, seed: int, **config) -> OnlineLearner:
+    """A learner that validates after every step, holding one training and one held-out random sample;
+    `scores` are its scorer's values in order (the start weights' first)."""
+    settings = dict(enabled=True, validate_every=1, holdout_every=2) | config
+    learner = OnlineLearner(model, AdaptConfig(**settings), scorer=QueueScorer(scores), log=lambda text: None)
+    rng = np.random.default_rng(seed)
     for _ in range(2):
         learner.observe(*_random_sample(rng))
     return learner
+
+
+def _adopting_learner(model, path, scores, **config):
+    return _learner_on_two_samples(model, scores, 6, checkpoint=str(path), **config)
 
 
 def test_adopted_weights_are_saved_loadable_and_resumed(tiny_model, tmp_path, counting_step):
@@ -450,11 +456,7 @@ def test_a_kill_before_the_rename_leaves_the_last_checkpoint(tiny_model, tmp_pat
 # -- pause and reset ---------------------------------------------------------------------------------------
 
 def test_pause_keeps_the_adopted_weights_and_reset_returns_to_the_start(tiny_model, counting_step):
-    learner = OnlineLearner(tiny_model, AdaptConfig(enabled=False, validate_every=1, holdout_every=2),
-                            scorer=QueueScorer([1.0, 0.9, 0.8]))
-    rng = np.random.default_rng(8)
-    for _ in range(2):
-        learner.observe(*_random_sample(rng))
+    learner = _learner_on_two_samples(tiny_model, [1.0, 0.9, 0.8], 8, enabled=False)
     assert learner.snapshot()["paused"] and learner.step_now() == 0 and learner.snapshot()["steps"] == 0
     learner.set_paused(False)
     assert learner.step_now() == 1 and learner.slot.version == 1
@@ -472,11 +474,7 @@ def test_pause_keeps_the_adopted_weights_and_reset_returns_to_the_start(tiny_mod
 
 
 def test_a_reset_during_a_step_is_not_undone_by_that_step(tiny_model, counting_step):
-    learner = OnlineLearner(tiny_model, AdaptConfig(enabled=True, validate_every=1, holdout_every=2),
-                            scorer=QueueScorer([1.0, 0.5, 0.5]))
-    rng = np.random.default_rng(9)
-    for _ in range(2):
-        learner.observe(*_random_sample(rng))
+    learner = _learner_on_two_samples(tiny_model, [1.0, 0.5, 0.5], 9)
     counting_step["during"] = learner.reset               # adapt_reset arrives while a step runs
     learner.step_now()                                     # validates better (0.5) but began before the reset
     consumer = copy.deepcopy(tiny_model)
