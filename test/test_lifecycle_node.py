@@ -8,14 +8,12 @@ from __future__ import annotations
 import signal
 
 import pytest
-import rclpy
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-from rclpy.context import Context
 
 from conftest import unique_namespace
 from node_process import NodeProcess
-from test_node_dds import NODE, Tester
+from test_node_dds import NODE, Tester, make_tester  # noqa: F401 - a fixture
 
 pytestmark = pytest.mark.ros
 
@@ -50,24 +48,6 @@ class LifecycleClient:
         return self._call(self.change, ChangeState.Request(transition=Transition(id=transition_id))).success
 
 
-@pytest.fixture
-def ros_tester():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    made: list[Tester] = []
-
-    def make(namespace: str) -> Tester:
-        made.append(Tester(ctx, namespace))
-        return made[-1]
-
-    try:
-        yield make
-    finally:
-        for tester in made:
-            tester.close()
-        rclpy.try_shutdown(context=ctx)
-
-
 def _send_until_depth(tester: Tester, stream, first: int, tries: int = 6) -> int:
     """Send frames first, first+1, ... until one's depth arrives; the index of the next frame to send."""
     for i in range(first, first + tries):
@@ -79,11 +59,12 @@ def _send_until_depth(tester: Tester, stream, first: int, tries: int = 6) -> int
 
 
 @pytest.mark.timeout(240)
-def test_configure_activate_deactivate_activate_cleanup_shutdown(tiny_checkpoint, ros_tester, synthetic_stream):
+def test_configure_activate_deactivate_activate_cleanup_shutdown(tiny_checkpoint, make_tester,  # noqa: F811
+                                                                 synthetic_stream):
     namespace = unique_namespace("riav_lifecycle")
     proc = lifecycle_node(tiny_checkpoint, namespace)
     try:
-        tester = ros_tester(namespace)
+        tester = make_tester(namespace)
         lifecycle = LifecycleClient(tester)
         lifecycle.wait_ready(proc)
         stream = synthetic_stream(t0=5000.0)
@@ -137,12 +118,13 @@ def test_configure_activate_deactivate_activate_cleanup_shutdown(tiny_checkpoint
 
 
 @pytest.mark.timeout(180)
-def test_a_refused_parameter_fails_configure_and_the_node_stays_unconfigured(tiny_checkpoint, ros_tester):
+def test_a_refused_parameter_fails_configure_and_the_node_stays_unconfigured(tiny_checkpoint,
+                                                                              make_tester):  # noqa: F811
     namespace = unique_namespace("riav_lifecycle_bad")
     # min_confidence needs a confidence head; the tiny base model has none: refused once the model is loaded
     proc = lifecycle_node(tiny_checkpoint, namespace, "-p", "min_confidence:=0.5")
     try:
-        tester = ros_tester(namespace)
+        tester = make_tester(namespace)
         lifecycle = LifecycleClient(tester)
         lifecycle.wait_ready(proc)
         assert lifecycle.transition(Transition.TRANSITION_CONFIGURE) is False
