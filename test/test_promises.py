@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,8 +23,9 @@ from riav_ros.pipeline.params import NodeParams
 from riav_ros.pipeline.depth_pipeline import DepthPipeline
 from riav_ros.tools.replay import main as replay_main, make_params, replay
 
-from conftest import stop_process_group, unique_namespace
+from conftest import unique_namespace
 from node_process import TINY_NODE, NodeProcess
+from replay_process import signal_after_first_progress
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -145,18 +145,9 @@ def test_any_other_error_still_finishes_the_output_and_the_metrics(small_bag, tm
 def test_replay_cli_exits_130_on_sigterm_with_a_finished_output(small_bag, tmp_path, tiny_checkpoint):
     out = tmp_path / "sigterm.mcap"
     args = _tiny_args(tiny_checkpoint)[:-1] + ["-p", "gru_iters:=64", "--threads", "1"]  # slow: still running
-    proc = subprocess.Popen([str(BIN / "riav-replay"), str(small_bag), "-o", str(out), *args], text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    try:
-        line = ""
-        while not line.startswith("replay"):  # the first progress line: the read loop has started
-            line = proc.stderr.readline()
-            assert line, "riav-replay ended before its first progress line"
-        proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=90)
-    finally:
-        stop_process_group(proc)
-    assert proc.returncode == 130, stderr
+    returncode, stdout, stderr = signal_after_first_progress(
+        [str(BIN / "riav-replay"), str(small_bag), "-o", str(out), *args], signal.SIGTERM, timeout=90)
+    assert returncode == 130, stderr
     assert "INTERRUPTED" in stdout
     from mcap.reader import make_reader
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ from riav_core.stop_signal import StopRequest
 
 from conftest import unique_namespace
 from node_process import NodeProcess
+from replay_process import signal_after_first_progress
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -238,20 +238,8 @@ def test_cli_sigint_exits_130_with_a_finished_output(input_bag, bag_dir, tiny_ch
     cmd = [str(BIN / "riav-replay"), str(input_bag), "-o", str(out), "--gt-depth", DEMO_TOPICS.gt_depth,
            "--params-file", str(params_file), "-p", f"checkpoint:={tiny_checkpoint}", "-p", "inference_width:=96",
            "-p", "inference_height:=64", "-p", "gru_iters:=12", "--threads", "1"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, env=os.environ.copy())
-    try:
-        line = ""
-        while not line.startswith("replay"):  # the first progress line: the read loop has started
-            line = proc.stderr.readline()
-            assert line, "riav-replay ended before its first progress line"
-        proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(5)
-    assert proc.returncode == 130, stderr
+    returncode, stdout, stderr = signal_after_first_progress(cmd, signal.SIGINT, timeout=60)
+    assert returncode == 130, stderr
     assert "INTERRUPTED" in stdout and "sigint_metrics.json" in stdout
     counts = _open_with_rosbags(out)
     assert counts.get("/depth/image", 0) < FRAMES - 1
