@@ -74,6 +74,18 @@ def _synchronizer(drops: list, **kwargs) -> FrameSynchronizer:
                              **kwargs)
 
 
+def _tf_synchronizer(stream, drops: list, live: LiveTransforms | None = None) -> tuple[LiveTransforms,
+                                                                                       FrameSynchronizer]:
+    """A synchroniser whose poses come from `live` (LiveTransforms("map") by default) holding the static chain
+    and one odometry transform at the stream's t0; the stream's camera_info already received."""
+    live = live if live is not None else LiveTransforms("map")
+    live.add(static_tf(), "/tf_static")
+    live.add(odom_tf(stream.t0, stream.t0), "/tf")
+    sync = _synchronizer(drops, pose_lookup=live.pose_at)
+    sync.add_camera_info(stream.camera_info(0))
+    return live, sync
+
+
 def test_live_tf_gives_the_same_poses_as_replay_and_the_hand_composed_chain(synthetic_stream):
     """The same transforms fed live (LiveTransforms -> pose_lookup) and as replay does (TfPoses -> add_pose)."""
     stream = synthetic_stream(t0=100.0, dt=0.1)
@@ -104,12 +116,8 @@ def test_live_tf_gives_the_same_poses_as_replay_and_the_hand_composed_chain(synt
 
 def test_an_image_newer_than_the_transforms_waits_for_them(synthetic_stream):
     stream = synthetic_stream(t0=50.0, dt=0.1)
-    live = LiveTransforms("map")
-    live.add(static_tf(), "/tf_static")
-    live.add(odom_tf(50.0, 50.0), "/tf")
     drops: list = []
-    sync = _synchronizer(drops, pose_lookup=live.pose_at)
-    sync.add_camera_info(stream.camera_info(0))
+    live, sync = _tf_synchronizer(stream, drops)
     assert sync.add_image(stream.image(1)) == [] and sync.pending_count == 1  # 50.1 s: TF only reaches 50.0 s
     live.add(odom_tf(50.15, 50.0), "/tf")
     (frame,) = sync.retry_pending()
@@ -119,12 +127,8 @@ def test_an_image_newer_than_the_transforms_waits_for_them(synthetic_stream):
 
 def test_a_missing_link_is_a_counted_drop_naming_the_frames_seen(synthetic_stream):
     stream = synthetic_stream(t0=10.0, frame_id="camera_link_optical")
-    live = LiveTransforms("map")
-    live.add(static_tf(), "/tf_static")
-    live.add(odom_tf(10.0, 10.0), "/tf")
     drops: list = []
-    sync = _synchronizer(drops, pose_lookup=live.pose_at)
-    sync.add_camera_info(stream.camera_info(0))
+    _, sync = _tf_synchronizer(stream, drops)
     assert sync.add_image(stream.image(0)) == [] and sync.pending_count == 0
     ((reason, detail),) = drops
     assert reason == "no_transform" and "'camera_link_optical'" in detail
@@ -133,12 +137,8 @@ def test_a_missing_link_is_a_counted_drop_naming_the_frames_seen(synthetic_strea
 
 def test_camera_frame_overrides_the_image_frame(synthetic_stream):
     stream = synthetic_stream(t0=10.0, frame_id="")
-    live = LiveTransforms("/map", camera_frame="base_link")
-    live.add(static_tf(), "/tf_static")
-    live.add(odom_tf(10.0, 10.0), "/tf")
     drops: list = []
-    sync = _synchronizer(drops, pose_lookup=live.pose_at)
-    sync.add_camera_info(stream.camera_info(0))
+    _, sync = _tf_synchronizer(stream, drops, LiveTransforms("/map", camera_frame="base_link"))
     (frame,) = sync.add_image(stream.image(0))
     np.testing.assert_allclose(frame.cam_to_world, MAP_FROM_ODOM, atol=1e-12)  # base_link at odom's origin
 
