@@ -34,14 +34,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-MIB = 1 << 20
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from mcap_records import (MIB, STRING, cdr_string, mcap_chunk, mcap_end, mcap_head, mcap_messages,  # noqa: E402
+                          string_channel, zstd_bomb)
+
 BOMB_BYTES = 256 * MIB          # what the decompression bombs inflate to
 OUTCOME_SHOWN = 200             # characters of an outcome text kept in the JSON line and the table
 CASE_TIMEOUT_S = 300
 SEP = "\n" + "=" * 80 + "\n"    # separates the definitions of a ros2msg schema text
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-STRING = "std_msgs/msg/String"
 NESTED_TYPE = "bench_msgs/msg/Nest"  # a type no package installs: decoded from the schema the bag carries
 START_NS = 1_700_000_000 * 10**9
 
@@ -181,21 +183,6 @@ def case_compressed_depth_bomb(tmp: Path, probe: Probe) -> Result:
 # -- generators: MCAP files written record by record -----------------------------------------------------------
 
 
-def zstd_bomb(size: int = BOMB_BYTES, prefix: bytes = b"", content_size: bool = False) -> bytes:
-    """``prefix`` and then 0xFF bytes up to ``size``, as one zstd frame of a few KB (streamed, 1 MiB at a time)."""
-    import zstandard
-
-    compressor = zstandard.ZstdCompressor(write_content_size=content_size).compressobj(
-        size=size if content_size else -1)
-    block = b"\xff" * MIB
-    parts, left = [compressor.compress(prefix)], size - len(prefix)
-    while left > 0:
-        parts.append(compressor.compress(block[:min(left, MIB)]))
-        left -= MIB
-    parts.append(compressor.flush())
-    return b"".join(parts)
-
-
 def lz4_bomb(size: int = BOMB_BYTES) -> bytes:
     """``size`` 0xFF bytes as one lz4 frame (about 1 MB: lz4 compresses at most about 255:1)."""
     import lz4.frame
@@ -204,67 +191,6 @@ def lz4_bomb(size: int = BOMB_BYTES) -> bytes:
     block = b"\xff" * MIB
     parts = [compressor.begin()] + [compressor.compress(block) for _ in range(size // MIB)] + [compressor.flush()]
     return b"".join(parts)
-
-
-def cdr_string(text: str) -> bytes:
-    from rclpy.serialization import serialize_message
-    from std_msgs.msg import String
-
-    return bytes(serialize_message(String(data=text)))
-
-
-def mcap_messages(*messages: tuple[int, int, bytes]) -> bytes:
-    """Message records (channel id, log time, CDR) as they sit inside a chunk."""
-    from mcap.data_stream import RecordBuilder
-    from mcap.records import Message
-
-    builder = RecordBuilder()
-    for channel, t, data in messages:
-        Message(channel_id=channel, sequence=0, log_time=t, publish_time=t, data=data).write(builder)
-    return bytes(builder.end())
-
-
-def mcap_chunk(records: bytes, t: int, compression: str = "", compressed: bytes | None = None,
-               claimed: int | None = None) -> bytes:
-    """A chunk record holding ``records`` uncompressed, or ``compressed`` data that claims ``claimed`` bytes."""
-    from mcap.data_stream import RecordBuilder
-    from mcap.records import Chunk
-
-    builder = RecordBuilder()
-    Chunk(message_start_time=t, message_end_time=t,
-          uncompressed_size=len(records) if claimed is None else claimed,
-          uncompressed_crc=zlib.crc32(records) if compressed is None else 0, compression=compression,
-          data=records if compressed is None else compressed).write(builder)
-    return bytes(builder.end())
-
-
-def mcap_head(*definitions: Any) -> bytes:
-    """Magic, Header and the given Schema/Channel records."""
-    from mcap.data_stream import RecordBuilder
-    from mcap.records import Header
-
-    builder = RecordBuilder()
-    Header(profile="ros2", library="hostile_inputs").write(builder)
-    for record in definitions:
-        record.write(builder)
-    return MCAP_MAGIC + bytes(builder.end())
-
-
-def mcap_end() -> bytes:
-    """DataEnd and the closing magic, no summary: readers scan the data section."""
-    from mcap.data_stream import RecordBuilder
-    from mcap.records import DataEnd
-
-    builder = RecordBuilder()
-    DataEnd(data_section_crc=0).write(builder)
-    return bytes(builder.end()) + MCAP_MAGIC
-
-
-def string_channel(cid: int = 1, topic: str = "/good") -> list[Any]:
-    from mcap.records import Channel, Schema
-
-    return [Schema(id=1, name=STRING, encoding="ros2msg", data=b"string data\n"),
-            Channel(id=cid, topic=topic, message_encoding="cdr", schema_id=1, metadata={})]
 
 
 def read_bag(path: Path, limits: Any = None) -> str:
@@ -294,7 +220,8 @@ def build_cut_chunk(tmp: Path) -> Path:
     """Bag of two files: the first ends inside a zstd chunk claiming 8 KB whose stream inflates to 256 MiB."""
     bag = tmp / "bag"
     bag.mkdir()
-    bomb = mcap_chunk(b"", 20, "zstd", zstd_bomb(prefix=mcap_messages((1, 20, cdr_string("inside")))), claimed=8192)
+    bomb = mcap_chunk(b"", 20, "zstd", zstd_bomb(BOMB_BYTES, prefix=mcap_messages((1, 20, cdr_string("inside")))),
+                      claimed=8192)
     (bag / "bag_0.mcap").write_bytes(mcap_head(*string_channel()) + mcap_chunk(mcap_messages(
         (1, 10, cdr_string("before"))), 10) + bomb[:len(bomb) - 64])
     (bag / "bag_1.mcap").write_bytes(mcap_head(*string_channel()) + mcap_chunk(mcap_messages(
@@ -313,7 +240,7 @@ def _build_whole_chunk(tmp: Path, compression: str, compressed: bytes, claimed: 
 
 def build_zstd_whole_chunk(tmp: Path) -> Path:
     """A complete zstd chunk that honestly claims the 256 MiB its frame inflates to."""
-    return _build_whole_chunk(tmp, "zstd", zstd_bomb(content_size=True), BOMB_BYTES)
+    return _build_whole_chunk(tmp, "zstd", zstd_bomb(BOMB_BYTES, content_size=True), BOMB_BYTES)
 
 
 def build_lz4_liar(tmp: Path) -> Path:
@@ -338,7 +265,7 @@ def build_db3_bomb(tmp: Path) -> Path:
             writer.write(conn, 10 * (i + 1), store.serialize_cdr(store.types[STRING](data=text), STRING))
     (db,) = bag.glob("*.db3")
     with sqlite3.connect(db) as con:
-        con.execute("UPDATE messages SET data = ? WHERE timestamp = 20", (zstd_bomb(),))
+        con.execute("UPDATE messages SET data = ? WHERE timestamp = 20", (zstd_bomb(BOMB_BYTES),))
     con.close()
     return bag
 
@@ -760,7 +687,6 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in CASES]
     if unknown:
         parser.error(f"unknown cases {unknown}; known: {', '.join(CASES)}")
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     from stamp import measurement_stamp
 
     started = time.perf_counter()

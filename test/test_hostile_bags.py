@@ -6,33 +6,34 @@ Python bytes, so a reader that inflates a bomb shows it in the peak.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import shutil
 import sqlite3
+import sys
 import tracemalloc
-import zlib
 from pathlib import Path
 
 import pytest
 import yaml
 import zstandard
-from mcap.data_stream import RecordBuilder
-from mcap.records import Channel, Chunk, DataEnd, Header, Message, Schema
-from rclpy.serialization import serialize_message
+from mcap.records import Channel, Schema
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, Writer
 from rosbags.typesys import Stores, get_typestore
-from std_msgs.msg import String
 
 from riav_ros.bag import BagError, BagLimits, BagReader, BagReaderBase, open_bag
 from riav_ros.bag.limits import MIB
 
-MAGIC = b"\x89MCAP0\r\n"
-STRING = "std_msgs/msg/String"
-STRING_SCHEMA = "string data\n"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))  # the MCAP generators of the benchmark
+from mcap_records import STRING, zstd_bomb  # noqa: E402
+from mcap_records import cdr_string as _cdr, mcap_chunk as _chunk, mcap_end as _end, mcap_head as _head  # noqa: E402
+from mcap_records import mcap_messages as _records, string_channel as _string_channel  # noqa: E402
+
 TF = "tf2_msgs/msg/TFMessage"  # decoded from the bag's own schema (see _schema_decoding_for_tf)
 BOMB = 64 * MIB                # what a bomb inflates to; the budget in these tests is 1 MiB
 SMALL = BagLimits(max_decompressed_bytes=1 * MIB)
 SEP = "\n" + "=" * 80 + "\n"
+_zstd_bomb = functools.partial(zstd_bomb, BOMB)
 
 
 @pytest.fixture(autouse=True)
@@ -42,61 +43,6 @@ def _schema_decoding_for_tf(monkeypatch):
     import riav_ros.bag.reader_base as bag_reader
     installed = bag_reader.message_class
     monkeypatch.setattr(bag_reader, "message_class", lambda name: None if name == TF else installed(name))
-
-
-def _cdr(text: str) -> bytes:
-    return bytes(serialize_message(String(data=text)))
-
-
-def _zstd_bomb(size: int = BOMB, prefix: bytes = b"", content_size: bool = False) -> bytes:
-    """``prefix`` + 0xFF bytes up to ``size``, zstd-compressed in a few KB (0xFF never parses as a record)."""
-    compressor = zstandard.ZstdCompressor(write_content_size=content_size)
-    obj = compressor.compressobj(size=size if content_size else -1)
-    parts = [obj.compress(prefix)]
-    block = b"\xff" * MIB
-    left = size - len(prefix)
-    while left > 0:
-        parts.append(obj.compress(block[:min(left, MIB)]))
-        left -= MIB
-    parts.append(obj.flush())
-    return b"".join(parts)
-
-
-def _records(*messages: tuple[int, int, bytes]) -> bytes:
-    """Message records (channel, log time, CDR) as they sit inside a chunk."""
-    rb = RecordBuilder()
-    for channel, t, data in messages:
-        Message(channel_id=channel, sequence=0, log_time=t, publish_time=t, data=data).write(rb)
-    return bytes(rb.end())
-
-
-def _chunk(records: bytes, t: int, compression: str = "", data: bytes | None = None,
-           claimed: int | None = None) -> bytes:
-    """A chunk record: ``records`` stored as is, or the given compressed ``data`` claiming ``claimed`` bytes."""
-    rb = RecordBuilder()
-    Chunk(message_start_time=t, message_end_time=t, uncompressed_size=len(records) if claimed is None else claimed,
-          uncompressed_crc=zlib.crc32(records) if data is None else 0, compression=compression,
-          data=records if data is None else data).write(rb)
-    return bytes(rb.end())
-
-
-def _head(*definitions: Schema | Channel) -> bytes:
-    rb = RecordBuilder()
-    Header(profile="ros2", library="test").write(rb)
-    for record in definitions:
-        record.write(rb)
-    return MAGIC + bytes(rb.end())
-
-
-def _end() -> bytes:
-    rb = RecordBuilder()
-    DataEnd(data_section_crc=0).write(rb)
-    return bytes(rb.end()) + MAGIC  # no summary: the reader scans the data section
-
-
-def _string_channel(cid: int = 1, topic: str = "/good", sid: int = 1) -> list[Schema | Channel]:
-    return [Schema(id=sid, name=STRING, encoding="ros2msg", data=STRING_SCHEMA.encode()),
-            Channel(id=cid, topic=topic, message_encoding="cdr", schema_id=sid, metadata={})]
 
 
 def _read(path: Path, limits: BagLimits | None = None) -> tuple[BagReaderBase, list[tuple[str, int, object]], int]:
@@ -119,16 +65,22 @@ def _texts(got: list[tuple[str, int, object]]) -> list[tuple[int, str]]:
 # -- decompression bombs (MCAP) ------------------------------------------------------------------------
 
 
-def test_a_cut_off_chunk_never_inflates_past_its_header_size(tmp_path: Path) -> None:
-    """A chunk cut by the end of the file, claiming 8 KB, whose zstd stream inflates to 64 MiB: decompression
-    stops at 8 KB + 1 byte and the chunk is refused; the next file of the bag is read."""
+def _bag_ending_in_a_cut_chunk(tmp_path: Path, chunk: bytes) -> Path:
+    """A bag of two files: "before" at 10 then ``chunk`` cut short by the end of the first, "after" at 30 in the
+    second."""
     bag = tmp_path / "bag"
     bag.mkdir()
-    bomb = _zstd_bomb(prefix=_records((1, 20, _cdr("inside the bomb"))))
-    chunk = _chunk(b"", 20, "zstd", bomb, claimed=8192)
     (bag / "bag_0.mcap").write_bytes(_head(*_string_channel()) + _chunk(_records((1, 10, _cdr("before"))), 10)
                                      + chunk[:len(chunk) - 64])
     (bag / "bag_1.mcap").write_bytes(_head(*_string_channel()) + _chunk(_records((1, 30, _cdr("after"))), 30) + _end())
+    return bag
+
+
+def test_a_cut_off_chunk_never_inflates_past_its_header_size(tmp_path: Path) -> None:
+    """A chunk cut by the end of the file, claiming 8 KB, whose zstd stream inflates to 64 MiB: decompression
+    stops at 8 KB + 1 byte and the chunk is refused; the next file of the bag is read."""
+    bomb = _zstd_bomb(prefix=_records((1, 20, _cdr("inside the bomb"))))
+    bag = _bag_ending_in_a_cut_chunk(tmp_path, _chunk(b"", 20, "zstd", bomb, claimed=8192))
     reader, got, peak = _read(bag, SMALL)
     assert _texts(got) == [(10, "before"), (30, "after")]
     assert reader.skipped["truncated_chunk"] == 1
@@ -137,12 +89,7 @@ def test_a_cut_off_chunk_never_inflates_past_its_header_size(tmp_path: Path) -> 
 
 
 def test_a_cut_off_chunk_claiming_more_than_the_budget_is_refused_unread(tmp_path: Path) -> None:
-    bag = tmp_path / "bag"
-    bag.mkdir()
-    chunk = _chunk(b"", 20, "zstd", _zstd_bomb(), claimed=BOMB)
-    (bag / "bag_0.mcap").write_bytes(_head(*_string_channel()) + _chunk(_records((1, 10, _cdr("before"))), 10)
-                                     + chunk[:len(chunk) - 64])
-    (bag / "bag_1.mcap").write_bytes(_head(*_string_channel()) + _chunk(_records((1, 30, _cdr("after"))), 30) + _end())
+    bag = _bag_ending_in_a_cut_chunk(tmp_path, _chunk(b"", 20, "zstd", _zstd_bomb(), claimed=BOMB))
     reader, got, peak = _read(bag, SMALL)
     assert _texts(got) == [(10, "before"), (30, "after")]
     assert reader.skipped["decompression_limit"] == 1
