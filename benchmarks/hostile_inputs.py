@@ -5,11 +5,11 @@
     .venv/bin/python benchmarks/hostile_inputs.py --case tf_cycle                  # one case: one JSON line
 
 Each case runs in a fresh interpreter (``--case NAME``), so its peak RSS is its own: it imports what it needs,
-builds its hostile input in a temporary directory with the generators below and in mcap_records.py
-(streamed: a 256 MiB bomb is never held whole), notes ``ru_maxrss`` (the baseline: imports and building, before the input reaches the
-project's code), feeds it to the entry point the node or the command line tools use, and prints {"case",
-"input_size", "outcome", "peak_rss_mib", "baseline_rss_mib", "seconds"}: ``seconds`` is the time of feeding
-the input, ``outcome`` the drop reason, the exception class with its short text, or the exit code. The
+builds its hostile input in a temporary directory with the generators below and in mcap_records.py (streamed:
+a 256 MiB bomb is never held whole), notes ``ru_maxrss`` (the baseline: imports and building, before the input
+reaches the project's code), feeds it to the entry point the node or the command line tools use, and prints
+{"case", "input_size", "outcome", "peak_rss_mib", "baseline_rss_mib", "seconds"}: ``seconds`` is the time of
+feeding the input, ``outcome`` the drop reason, the exception class with its short text, or the exit code. The
 parent prints the table (added = peak - baseline) under the provenance line of benchmarks/stamp.py. A case
 whose process dies is a row too, with its exit status.
 
