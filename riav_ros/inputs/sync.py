@@ -20,8 +20,9 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from riav_ros.messages.conversions import (CameraModel, ConversionError, camera_info_to_camera, check_rigid_transform,
-                                  copy_header, image_pixel_limit, matrix_to_quaternion, pose_msg_to_cam_to_world,
-                                  quaternion_to_matrix, stamp_to_seconds)
+                                            copy_header, image_pixel_limit, matrix_to_quaternion,
+                                            pose_msg_to_cam_to_world, quaternion_to_matrix, stamp_to_seconds)
+from riav_ros.messages.drop_error import DropError
 from riav_ros.messages.image_codec import any_image_to_rgb8
 
 __all__ = ["SyncedFrame", "PoseLookupError", "slerp", "interpolate_pose", "PoseBuffer", "CameraInfoCache",
@@ -48,13 +49,8 @@ class SyncedFrame:
     receipt_time: float  # caller's clock when the image arrived (for end-to-end latency)
 
 
-class PoseLookupError(LookupError):
+class PoseLookupError(DropError, LookupError):
     """No usable pose for a stamp; ``reason`` tells whether waiting could still help (``pose_not_yet``)."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
-        self.detail = detail
 
 
 # ------------------------------------------------------------------------------------ interpolation
@@ -293,11 +289,7 @@ class FrameSynchronizer:
         except ConversionError as err:
             self._on_drop(err.reason, err.detail)
             return []
-        stamp = stamp_to_seconds(msg.header.stamp)
-        jump = self._image_clock.check(stamp)
-        if jump is not None:
-            self.reset(f"image {jump}")
-            self._image_clock.check(stamp)
+        stamp = self._stamp_after_jump_check(self._image_clock, msg, "image")
         self._pending.append(_PendingImage(copy_header(msg.header), stamp, rgb, receipt_time))
         ready = self._resolve_pending()
         while len(self._pending) > self._max_pending:
@@ -312,13 +304,19 @@ class FrameSynchronizer:
         except ConversionError as err:
             self._on_drop(err.reason, err.detail)
             return []
-        stamp = stamp_to_seconds(msg.header.stamp)
-        jump = self._pose_clock.check(stamp)
-        if jump is not None:
-            self.reset(f"pose {jump}")
-            self._pose_clock.check(stamp)
+        stamp = self._stamp_after_jump_check(self._pose_clock, msg, "pose")
         self.poses.add(stamp, cam_to_world)
         return self._resolve_pending()
+
+    def _stamp_after_jump_check(self, clock: TimeJumpDetector, msg: Any, stream: str) -> float:
+        """The message's stamp (s); a jump of ``stream``'s clock resets the synchroniser first (a bag restarted,
+        a simulator reset), and the clock then starts again from this stamp."""
+        stamp = stamp_to_seconds(msg.header.stamp)
+        jump = clock.check(stamp)
+        if jump is not None:
+            self.reset(f"{stream} {jump}")
+            clock.check(stamp)
+        return stamp
 
     def retry_pending(self) -> list[SyncedFrame]:
         """The pending images that ``pose_lookup`` can now give a pose (call it when new transforms arrive)."""

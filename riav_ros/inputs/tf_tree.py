@@ -42,6 +42,7 @@ import numpy as np
 
 from riav_core.text import clip_repr
 from riav_ros.inputs.sync import interpolate_pose
+from riav_ros.messages.drop_error import DropError
 
 __all__ = ["TransformTree", "TransformLookupError", "TransformRefusedError", "MAX_DEPTH", "DEFAULT_BUFFER_DURATION"]
 
@@ -62,22 +63,12 @@ def _link_text(parent: str, child: str) -> str:
     return f"{_shown(parent)} -> {_shown(child)}"
 
 
-class TransformLookupError(LookupError):
+class TransformLookupError(DropError, LookupError):
     """A lookup the tree cannot answer; ``reason`` is a short code for drop counters."""
 
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
-        self.detail = detail
 
-
-class TransformRefusedError(ValueError):
+class TransformRefusedError(DropError, ValueError):
     """A transform the tree does not take (``reason``: cycle, too_deep, old_data); counted in ``refused``."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
-        self.detail = detail
 
 
 _Entry = tuple[float, int, str, np.ndarray]  # (stamp, arrival number, parent, parent_from_child)

@@ -20,6 +20,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from riav_core.text import clip_repr
+from riav_ros.messages.drop_error import DropError
 
 __all__ = [
     "ConversionError", "ImageError", "CameraInfoError", "PoseError",
@@ -35,13 +36,8 @@ __all__ = [
 ]
 
 
-class ConversionError(ValueError):
+class ConversionError(DropError, ValueError):
     """A message that cannot be converted; ``reason`` is a short, stable code for drop counters."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
-        self.detail = detail
 
 
 class ImageError(ConversionError):
