@@ -11,18 +11,18 @@ import torch
 from riav_core import keyframes
 from riav_core.geometry import resize_intrinsics
 from riav_core.data.datasets import (
-    SampleConfig,
-    SceneDataset,
-    SyntheticDataset,
-    SyntheticDatasetConfig,
-    crawl_subsequences,
-    keyframe_samples,
-    penalty_sources,
-    pose_measures,
-    read_scene,
-    resize_depth,
-    training_triplets,
-)
+                                     SampleConfig,
+                                     SceneDataset,
+                                     SyntheticDataset,
+                                     SyntheticDatasetConfig,
+                                     crawl_subsequences,
+                                     keyframe_samples,
+                                     penalty_sources,
+                                     pose_measures,
+                                     read_scene,
+                                     resize_depth,
+                                     training_triplets,
+                                     )
 
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")

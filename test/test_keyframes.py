@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 
 from riav_core.keyframes import (
-    KeyframeBuffer,
-    KeyframeConfig,
-    KeyframeDecision,
-    is_pose_valid,
-    measurement_penalty,
-    pose_distance,
-    simulate,
-)
+                                 KeyframeBuffer,
+                                 KeyframeConfig,
+                                 KeyframeDecision,
+                                 is_pose_valid,
+                                 measurement_penalty,
+                                 pose_distance,
+                                 simulate,
+                                 )
 
 D = KeyframeDecision
 WALK_STEP = 0.4 / 30.0  # metres per frame

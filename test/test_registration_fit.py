@@ -15,10 +15,10 @@ import torch
 
 from riav_core.data import synthetic
 from rgbd_folders import write_folder
-from riav_core.data.registration_fit import (
-    FitConfig, PairConfig, RegistrationFrames, choose_pairs, fit_registration, main, pair_loss, write_fit)
-from riav_core.data.rgbd_folder import (
-    CameraRegistration, RgbdFolderError, read_registration, read_rgbd_folder, registration_to_dict)
+from riav_core.data.registration_fit import (FitConfig, PairConfig, RegistrationFrames, choose_pairs, fit_registration,
+                                             main, pair_loss, write_fit)
+from riav_core.data.rgbd_folder import (CameraRegistration, RgbdFolderError, read_registration, read_rgbd_folder,
+                                        registration_to_dict)
 
 WIDTH, HEIGHT = 160, 120
 DEPTH_K = np.array([[146.25, 0.0, 79.5], [0.0, 146.25, 59.5], [0.0, 0.0, 1.0]])

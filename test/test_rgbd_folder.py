@@ -9,10 +9,8 @@ import numpy as np
 import pytest
 
 from riav_core.data import datasets
-from riav_core.data.rgbd_folder import (
-    CameraRegistration, FrameRange, RepeatConfig, RgbdFolderError, is_rgbd_folder, parse_frame_range,
-    read_rgbd_folder, register_depth,
-)
+from riav_core.data.rgbd_folder import (CameraRegistration, FrameRange, RepeatConfig, RgbdFolderError, is_rgbd_folder,
+                                        parse_frame_range, read_rgbd_folder, register_depth)
 from rgbd_folders import CX, CY, FX, HEIGHT, WIDTH, K, colour, depth_mm, pose, write_folder
 
 

@@ -11,7 +11,7 @@ from sensor_msgs.msg import CameraInfo
 
 from riav_ros.messages import conversions as cv
 from riav_ros.inputs.sync import (CameraInfoCache, FrameSynchronizer, PoseBuffer, PoseLookupError, TimeJumpDetector,
-                           interpolate_pose, slerp)
+                                  interpolate_pose, slerp)
 
 
 def _rot_z(deg: float) -> np.ndarray:

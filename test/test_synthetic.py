@@ -7,17 +7,17 @@ import pytest
 import torch
 
 from riav_core.data.synthetic import (
-    NoiseConfig,
-    SceneConfig,
-    TrajectoryConfig,
-    cast_rays,
-    clearance,
-    default_intrinsics,
-    make_scene,
-    make_sequence,
-    make_trajectory,
-    render,
-)
+                                      NoiseConfig,
+                                      SceneConfig,
+                                      TrajectoryConfig,
+                                      cast_rays,
+                                      clearance,
+                                      default_intrinsics,
+                                      make_scene,
+                                      make_sequence,
+                                      make_trajectory,
+                                      render,
+                                      )
 
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")

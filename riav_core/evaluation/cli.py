@@ -24,10 +24,9 @@ import torch
 from riav_core.cli_alias import add_hidden_alias
 from riav_core.model.checkpoint import DEFAULT_WEIGHTS, load_model
 from riav_core.data.rgbd_folder import FrameRange, parse_frame_range, read_registration
-from riav_core.evaluation.benchmark import (
-    DEFAULT_CACHE_DIR, BenchmarkConfig, EvalSet, build_benchmark, evaluate_method, metrics_by_baseline,
-    model_method, plane_sweep_method, relative_improvement, renderer_fingerprint, selection_fingerprint,
-)
+from riav_core.evaluation.benchmark import (DEFAULT_CACHE_DIR, BenchmarkConfig, EvalSet, build_benchmark,
+                                            evaluate_method, metrics_by_baseline, model_method, plane_sweep_method,
+                                            relative_improvement, renderer_fingerprint, selection_fingerprint)
 from riav_core.evaluation.metrics import METRIC_NAMES
 
 METHODS = ("model", "plane_sweep")

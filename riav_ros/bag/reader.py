@@ -19,8 +19,8 @@ from mcap.records import Channel, Footer, McapRecord, Message, MessageIndex, Met
 
 from riav_core.text import clip_repr
 
-from riav_ros.bag.mcap_records import (CHUNK_HEADER_MAX, DATA_END_HEADER, FOOTER_SIZE, MAGIC, Corrupt, DecompressionLimit,
-                           chunk_header, chunk_records, is_opcode, read_record)
+from riav_ros.bag.mcap_records import (CHUNK_HEADER_MAX, DATA_END_HEADER, FOOTER_SIZE, MAGIC, Corrupt,
+                                        DecompressionLimit, chunk_header, chunk_records, is_opcode, read_record)
 from riav_ros.bag.limits import BagLimits
 from riav_ros.bag.qos import _parse_qos
 from riav_ros.bag.reader_base import BagError, BagReaderBase, RawMessage, TopicInfo, log

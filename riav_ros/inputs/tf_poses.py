@@ -22,7 +22,7 @@ from std_msgs.msg import Header
 from riav_core.text import clip_repr
 from riav_ros.bag import BagReaderBase
 from riav_ros.messages.conversions import (ConversionError, cam_to_world_to_pose_msg, stamp_to_seconds,
-                                  transform_from_xyz_quat)
+                                           transform_from_xyz_quat)
 from riav_ros.inputs.tf_tree import TransformLookupError, TransformTree
 
 __all__ = ["TF_TYPE", "TF_TOPICS", "add_tf_message", "pose_stamped", "load_transform_tree", "TfPoses",

@@ -37,7 +37,7 @@ from std_msgs.msg import Header
 
 from riav_core.text import clip_repr
 from riav_ros.messages.conversions import (DEFAULT_MAX_IMAGE_PIXELS, DEPTH_ENCODINGS, ImageError, check_image_pixels,
-                                  copy_header, depth_to_millimetres, image_to_rgb8)
+                                           copy_header, depth_to_millimetres, image_to_rgb8)
 
 __all__ = ["COMPRESSED_IMAGE_TYPE", "is_compressed", "compressed_dimensions", "compressed_to_rgb8",
            "any_image_to_rgb8", "is_compressed_depth", "compressed_depth_to_metres", "depth_to_compressed_depth",

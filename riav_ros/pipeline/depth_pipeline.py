@@ -51,9 +51,9 @@ from riav_core.geometry import resize_intrinsics
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
 from riav_core.text import clip_repr
 from riav_ros.pipeline.backend import (DepthBackend, check_device, make_backend, prediction_details,
-                              use_background_exports)
+                                       use_background_exports)
 from riav_ros.messages.conversions import (CameraModel, depth_to_image, depth_to_pointcloud, make_camera_info,
-                                  numpy_to_image, transform_from_xyz_quat)
+                                           numpy_to_image, transform_from_xyz_quat)
 from riav_ros.messages.image_codec import depth_to_compressed_depth
 from riav_ros.pipeline.inference_worker import InferenceWorker, JobSlot
 from riav_ros.pipeline.params import ON_REQUEST_OUTPUTS, OUTPUT_KEYS, NodeParams, ParamError

@@ -36,10 +36,8 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CompressedImage
 from std_msgs.msg import Header
 
-from riav_core.data.rgbd_folder import (
-    CameraRegistration, FrameRange, RepeatConfig, RgbdFolder, parse_frame_range, read_registration,
-    read_rgbd_folder,
-)
+from riav_core.data.rgbd_folder import (CameraRegistration, FrameRange, RepeatConfig, RgbdFolder, parse_frame_range,
+                                         read_registration, read_rgbd_folder)
 from riav_ros.bag import BagWriter
 from riav_ros.messages.conversions import cam_to_world_to_pose_msg, make_camera_info, numpy_to_image
 from riav_ros.tools.demo import CAMERA_FRAME, DEMO_TOPICS, START_NS
