@@ -115,7 +115,7 @@ def measure(variant: str, iters: int, height: int, width: int, repeats: int) -> 
     model = build_model(variant)
     images, K, c2w = inputs(height, width, "cpu")
     relevant = tuple(n for n in OLD_FORMS if variant == "full" or not n.startswith("attention"))
-    configs = {"current": ()} | {f"old {n}": (n,) for n in relevant} | {"all old (previous code)": relevant}
+    configs = {"current": ()} | {f"straightforward {n}": (n,) for n in relevant} | {"all straightforward": relevant}
     times: dict[str, list[float]] = {name: [] for name in configs}
     depth: dict[str, torch.Tensor] = {}
     with torch.no_grad():

@@ -2,8 +2,8 @@
 and the live path that never waits for an export while a graph is ready.
 
 Real exports of the tiny model take seconds each: the corruption and the background tests start from a copy of
-the session's one-iteration graph (conftest.py tiny_fp32_graph) and export once each; the key, record and
-eviction tests write entries with the cache's own writer on fake bytes.
+the one-iteration graph that conftest.py's tiny_fp32_graph exports once for all tests, and export once each; the
+key, record and eviction tests write entries with the cache's own writer on fake bytes.
 """
 from __future__ import annotations
 
