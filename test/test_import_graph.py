@@ -1,4 +1,5 @@
-"""The import graph of riav_core and riav_ros has no cycle, and riav_core depends on nothing of ROS.
+"""The import graph of riav_core and riav_ros has no cycle (that riav_core imports nothing of ROS is
+test_core_is_ros_free.py's check).
 
 Why: a module that imports one which imports it back works only in the order the interpreter happens to
 meet them (a lazy import hides the circle until the other module is imported first), and such a pair can
@@ -114,14 +115,6 @@ def test_no_module_imports_itself_back_through_others():
     assert not found, "import cycles:\n" + "\n".join(
         "  " + ", ".join(component) + "\n    " + "; ".join(
             f"{m} -> {', '.join(sorted(graph[m] & set(component)))}" for m in component) for component in found)
-
-
-def test_riav_core_imports_nothing_of_riav_ros_or_rclpy():
-    modules = module_names()
-    core = {name: path for name, path in modules.items() if name.split(".")[0] == "riav_core"}
-    offending = {f"{module} imports {names[0]}" for module, path in core.items()
-                 for names in imported_names(module, path) if names[-1].split(".")[0] in ("riav_ros", "rclpy")}
-    assert not offending, sorted(offending)
 
 
 def test_the_graph_sees_relative_lazy_and_from_imports(tmp_path):
