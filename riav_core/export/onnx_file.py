@@ -23,7 +23,8 @@ import torch
 from riav_core.model.riavmvs import SIZE_MULTIPLE, RIAVMVS
 from riav_core.export.graph import INPUT_NAMES, FixedIterationForward, output_names
 
-#: GridSample needs opset 16; TensorRT 8.6 (JetPack 6) parses up to 17, newer TensorRT releases more.
+#: GridSample (the pose net's input warp) needs opset 16; TensorRT 8.6 (JetPack 6) parses up to 17, newer
+#: TensorRT releases more.
 DEFAULT_OPSET = 17
 OPSETS = range(16, 21)
 #: fp32: the traced graph; int8: its statically quantised copy (riav_core.export.quantize).

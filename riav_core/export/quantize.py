@@ -2,10 +2,11 @@
 keyframes chosen and rendered deterministically (plus, optionally, keyframes of a real recording).
 
 Why only convolutions: they are where int8 pays (F-Net/FPN, C-Net, the GRU's gates and encoders, the pose
-encoder). The cost-volume lookups (GridSample, GatherElements), the softmaxes, the depth regression and every
-other float operation stay fp32 because they are not Conv; among the convolutions, those whose outputs are read
-as probabilities, upsampling masks, per-iteration depth updates or poses (FLOAT_CONV_SCOPES) stay fp32 too:
-an 8-bit step in them moves the depth directly instead of through the next layers.
+encoder). The cost volume's dot products and corner reads (MatMul, GatherElements), the pyramid lookups, the
+softmaxes, the depth regression and every other float operation stay fp32 because they are not Conv; among the
+convolutions, those whose outputs are read as probabilities, upsampling masks, per-iteration depth updates or
+poses (FLOAT_CONV_SCOPES) stay fp32 too: an 8-bit step in them moves the depth directly instead of through the
+next layers.
 
 Weights are quantised per output channel to 7 bits (signed; ``reduce_range``: a CPU without VNNI multiplies
 u8 x s8 pairs into saturating int16 sums, which 7-bit weights never overflow), activations per tensor (unsigned,
