@@ -10,6 +10,7 @@ import signal
 import pytest
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
+from std_srvs.srv import Trigger
 
 from conftest import unique_namespace
 from node_process import NodeProcess
@@ -31,9 +32,11 @@ class LifecycleClient:
         self.tester = tester
         self.change = tester.node.create_client(ChangeState, f"{tester.fqn}/change_state")
         self.get = tester.node.create_client(GetState, f"{tester.fqn}/get_state")
+        self.reset = tester.node.create_client(Trigger, f"{tester.fqn}/adapt_reset")
 
     def wait_ready(self, proc: NodeProcess) -> None:
-        ok = self.tester.spin_until(lambda: self.change.service_is_ready() and self.get.service_is_ready(), 60.0)
+        ok = self.tester.spin_until(lambda: all(c.service_is_ready() for c in (self.change, self.get, self.reset)),
+                                    60.0)
         assert ok, f"no lifecycle services:\n{proc.output}"
 
     def _call(self, client, request):
@@ -46,6 +49,9 @@ class LifecycleClient:
 
     def transition(self, transition_id: int) -> bool:
         return self._call(self.change, ChangeState.Request(transition=Transition(id=transition_id))).success
+
+    def adapt_reset(self) -> Trigger.Response:
+        return self._call(self.reset, Trigger.Request())
 
 
 def _send_until_depth(tester: Tester, stream, first: int, tries: int = 6) -> int:
@@ -72,10 +78,14 @@ def test_configure_activate_deactivate_activate_cleanup_shutdown(tiny_checkpoint
 
         assert lifecycle.state() == State.PRIMARY_STATE_UNCONFIGURED
         assert tester.node.count_publishers(depth_topic) == 0
+        refused = lifecycle.adapt_reset()  # no model yet: nothing to reset, and the node says so
+        assert not refused.success and "not configured" in refused.message
 
         assert lifecycle.transition(Transition.TRANSITION_CONFIGURE), proc.output
         assert lifecycle.state() == State.PRIMARY_STATE_INACTIVE
         assert "configured: model base" in proc.output  # the model is loaded at configure
+        reset = lifecycle.adapt_reset()  # configured: the pipeline answers (adaptation never ran here)
+        assert reset.success and "start weights are in use" in reset.message, reset.message
         # inactive: nothing subscribed, nothing published yet
         assert tester.node.count_publishers(depth_topic) == 0
         assert tester.pub_image.get_subscription_count() == 0

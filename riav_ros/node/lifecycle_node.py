@@ -13,6 +13,10 @@ node (riav_ros.node.cameras); only when things happen differs:
                                            model and each camera's keyframes stay
     inactive --cleanup--> unconfigured     the model released
     any --shutdown--> finalized            everything released; the process exits on SIGINT/SIGTERM (0)
+
+``~/adapt_reset`` (std_srvs/Trigger) exists in every state, as in the plain node: configured (inactive or
+active) it returns online adaptation to the start weights; unconfigured it answers success=false, since
+there is no model to reset.
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ from typing import Any
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
+from std_srvs.srv import Trigger
 
 from riav_ros.node.cameras import NODE_NAME, START_UP_ERRORS, WORKER_STOP_TIMEOUT_S, DepthCameras, declare_node_params
 from riav_ros.pipeline.params import NodeParams, ParamError
@@ -39,6 +44,7 @@ class DepthLifecycleNode(LifecycleNode):
         self.cameras: DepthCameras | None = None
         self._params: NodeParams | None = None  # as read at the latest configure
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_service(Trigger, "~/adapt_reset", self._on_adapt_reset)
 
     # -- transitions (executor thread) -------------------------------------------------------------
 
@@ -104,6 +110,13 @@ class DepthLifecycleNode(LifecycleNode):
             except ParamError as err:
                 return SetParametersResult(successful=False, reason=str(err))
         return SetParametersResult(successful=True)
+
+    def _on_adapt_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if self.cameras is None:
+            response.success = False
+            response.message = "not configured: no model is loaded, nothing to reset"
+            return response
+        return self.cameras.on_adapt_reset(request, response)
 
     # -- what main() calls -------------------------------------------------------------------------
 
