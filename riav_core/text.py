@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import reprlib
 
-__all__ = ["clip_repr"]
+__all__ = ["clip_repr", "first_line"]
 
 _REPR = reprlib.Repr()  # containers and strings are cut while the repr is built, never after
 _REPR.maxlevel = 3
@@ -22,3 +22,9 @@ def clip_repr(value: object, limit: int = 80) -> str:
     """``repr(value)`` for a message, at most ``limit`` characters (``...`` marks a cut)."""
     text = _REPR.repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def first_line(exc: BaseException, limit: int = 200) -> str:
+    """An exception's first line for a log or status, at most ``limit`` characters (its type if it has no text)."""
+    text = str(exc).strip()
+    return text.splitlines()[0][:limit] if text else type(exc).__name__

@@ -53,9 +53,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from riav_core.text import clip_repr
+from riav_core.text import clip_repr, first_line
 from riav_core.train.finetune import UNBOUNDED_STEPS, FinetuneConfig, FinetuneTrainer
-from riav_core.train.trainer import _first_line  # an exception's first line, at most 200 characters
 from riav_core.train.self_supervised import SelfSupervisedConfig, validation_photometric_error
 from riav_core.adapt.buffer import AdaptationBuffer, AdaptSample, make_sample
 from riav_core.adapt.config import AdaptConfig
@@ -243,7 +242,7 @@ class OnlineLearner:
             state = load_adaptation_checkpoint(path, self.model)
         except Exception as err:  # noqa: BLE001 - a bad file must not stop the node: it starts from its weights
             self._report(f"adaptation: not resuming from {clip_repr(path)}: {type(err).__name__}: "
-                         f"{_first_line(err)}; learning starts from the start weights")
+                         f"{first_line(err)}; learning starts from the start weights")
             return
         self.model.load_state_dict(state)
         self._engine = _StepEngine(self.model, self._finetune_config, self.device)
@@ -275,7 +274,7 @@ class OnlineLearner:
                 self.save_errors += 1
                 self._failed_change = change
                 self._report(f"adaptation: could not save the adopted weights: {type(err).__name__}: "
-                             f"{_first_line(err)}")
+                             f"{first_line(err)}")
                 return False
             if path == self.config.checkpoint:
                 self._owns_checkpoint = True
@@ -300,7 +299,7 @@ class OnlineLearner:
             self.buffer.add(make_sample(images, intrinsics, cam_to_world))
         except ValueError as err:
             self.rejected += 1
-            self._report(f"adaptation: keyframe not buffered: {_first_line(err)}")
+            self._report(f"adaptation: keyframe not buffered: {first_line(err)}")
             return False
         self._wake.set()
         return True
@@ -380,7 +379,7 @@ class OnlineLearner:
                 return 0
             except Exception as err:  # noqa: BLE001 - counted and reported; learning goes on from the weights in use
                 self.errors += 1
-                self.last_error = f"{type(err).__name__}: {_first_line(err)}"
+                self.last_error = f"{type(err).__name__}: {first_line(err)}"
                 self._report(f"adaptation: learner step failed ({self.last_error}); restarting from the weights in use")
                 with self._state_lock:
                     state = self._in_use_state()
@@ -458,7 +457,7 @@ class OnlineLearner:
                     self._wake.clear()
             except Exception as err:  # noqa: BLE001 - e.g. should_yield failing: counted, the thread goes on
                 self.errors += 1
-                self.last_error = f"{type(err).__name__}: {_first_line(err)}"
+                self.last_error = f"{type(err).__name__}: {first_line(err)}"
                 self._report(f"adaptation: learner thread error ({self.last_error})")
                 self._stop.wait(_IDLE_WAIT_S)
 

@@ -33,7 +33,7 @@ from riav_core.atomic_file import torch_save_atomically
 from riav_core.model.checkpoint import build_model, load_model, save_checkpoint
 from riav_core.model.config import DEFAULT_ITERS
 from riav_core.model.riavmvs import RIAVMVS
-from riav_core.text import clip_repr
+from riav_core.text import clip_repr, first_line
 from riav_core.train.augment import color_augment, scale_augment
 from riav_core.train.averaging import WeightAverage
 from riav_core.train.batchnorm import recalibrate_batchnorm, set_batchnorm_momentum
@@ -218,11 +218,6 @@ def _batches(loader: DataLoader, sampler: DistributedSampler | None) -> Iterator
         epoch += 1
 
 
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0][:200] if text else type(exc).__name__
-
-
 def load_train_state(path: Path, mmap: bool = False) -> dict[str, Any]:
     """Read `last.pt` without running code from it: tensors and plain Python data only (weights_only).
 
@@ -235,9 +230,9 @@ def load_train_state(path: Path, mmap: bool = False) -> dict[str, Any]:
         state = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as exc:
         raise ValueError(f"{path}: refusing to load it: it holds more than tensors and plain data "
-                         f"({_first_line(exc)})") from None
+                         f"({first_line(exc)})") from None
     except (RuntimeError, EOFError, ValueError) as exc:  # no torch file, or a truncated one
-        raise ValueError(f"{path}: cannot read it as a training state ({_first_line(exc)})") from None
+        raise ValueError(f"{path}: cannot read it as a training state ({first_line(exc)})") from None
     if not isinstance(state, dict):
         raise ValueError(f"{path} is not a training state (a {type(state).__name__}, not a dict)")
     return state
