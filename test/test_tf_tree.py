@@ -45,6 +45,15 @@ def test_chain_composes_static_and_dynamic_links(robot):
     assert robot.frames == ["base_link", "camera", "lidar", "map", "odom"]
 
 
+def test_the_tree_keeps_its_own_copy_of_each_transform():
+    tree = TransformTree()
+    static, dynamic = _T(z=1.0), _T(x=2.0)
+    tree.add("base_link", "camera", static, static=True)
+    tree.add("odom", "base_link", dynamic, 5.0)
+    static[:3, 3] = dynamic[:3, 3] = 99.0  # a caller reusing its buffers for the next message
+    np.testing.assert_allclose(tree.lookup("odom", "camera", 5.0), _T(x=2.0, z=1.0), atol=1e-12)
+
+
 def test_interpolation_lerps_translation_and_slerps_rotation(robot):
     # half-way from (x=1, yaw 0) at 100.5 to (x=2, yaw 90) at 101.0: x=1.5, yaw 45 degrees
     got = robot.lookup("odom", "base_link", 100.75, max_gap=1.0)

@@ -221,7 +221,7 @@ class TransformTree:
         if not (isinstance(parent, str) and isinstance(child, str) and parent and child and parent != child):
             raise ValueError(f"a transform needs two different frame names, got {clip_repr(parent)} -> "
                              f"{clip_repr(child)}")
-        T = np.asarray(parent_from_child, dtype=np.float64)
+        T = np.array(parent_from_child, dtype=np.float64)  # a copy: the caller may reuse its array
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"transform {_link_text(parent, child)} is not a finite 4x4 matrix")
         stamp = float(stamp)
