@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import hashlib
 import importlib.metadata
+import os
+import subprocess
 import sys
 
 import numpy as np
@@ -17,6 +19,7 @@ from depth_parity import DEPTH_TOL_M, near_integer, off_boundary_error
 from riav_core import build_model, load_model
 from riav_core.export import OnnxRuntimeMissing, OnnxRuntimeModel, read_metadata, select_providers
 from riav_core.export.cli import main as export_main
+from riav_core.export.onnx_file import remove_stale_partials
 from riav_core.export.runtime import import_onnxruntime
 from riav_core.geometry import pose_from_axis_angle
 
@@ -162,3 +165,26 @@ def test_missing_onnxruntime_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # makes `import onnxruntime` fail
     with pytest.raises(OnnxRuntimeMissing, match=r"pip install 'riav_ros\[onnx\]'"):
         import_onnxruntime()
+
+
+def test_an_export_removes_what_killed_exports_left_and_nothing_else(tmp_path):
+    """kill -9 during an export leaves its .partial file; the next export of that path deletes it, but never a
+    live process's file, a link, or a file of another name."""
+    finished = subprocess.Popen(["true"])
+    finished.wait()
+    dead = finished.pid
+    target = tmp_path / "graph.onnx"
+    target.write_bytes(b"finished graph")
+    stale = [tmp_path / f".graph.onnx.{dead}-0a1b2c3d.partial", tmp_path / f".graph.onnx.{dead}-0a1b2c3d.fp32.partial"]
+    live = tmp_path / f".graph.onnx.{os.getpid()}-0a1b2c3d.partial"
+    other = tmp_path / f".other.onnx.{dead}-0a1b2c3d.partial"
+    outside = tmp_path / "outside.bin"
+    link = tmp_path / f".graph.onnx.{dead}-99999999.partial"
+    for path in (*stale, live, other, outside):
+        path.write_bytes(b"x")
+    link.symlink_to(outside)
+
+    assert sorted(remove_stale_partials(target)) == sorted(stale)
+    assert not any(p.exists() for p in stale)
+    assert live.exists() and other.exists() and link.is_symlink() and outside.read_bytes() == b"x"
+    assert target.read_bytes() == b"finished graph"

@@ -117,6 +117,7 @@ def export_onnx(model: RIAVMVS, path: str | Path, spec: ExportSpec, checkpoint_s
     spec.validate()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_partials(path)
     if spec.precision == "int8":
         source = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.fp32.partial")
         try:
@@ -152,6 +153,32 @@ def export_onnx(model: RIAVMVS, path: str | Path, spec: ExportSpec, checkpoint_s
         tmp.unlink(missing_ok=True)
         model.train(was_training)
     return path
+
+
+def remove_stale_partials(path: Path) -> list[Path]:
+    """Delete the temporary files an export of `path` left when its process was killed (kill -9, power loss).
+
+    Only files named as export_onnx names them (``.NAME.PID-HEX[.fp32].partial`` beside `path`) whose process
+    no longer exists; a live process's file, a symbolic link and any other name are left alone.
+    """
+    removed = []
+    for candidate in path.parent.glob(f".{path.name}.*.partial"):
+        pid_text = candidate.name[len(path.name) + 2:].split("-", 1)[0]
+        if not pid_text.isdigit() or candidate.is_symlink() or not candidate.is_file() or _alive(int(pid_text)):
+            continue
+        candidate.unlink(missing_ok=True)
+        removed.append(candidate)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True  # another user's process, or a number no process has: not provably gone, so kept
+    return True
 
 
 def _quantizer() -> Any:
