@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import statistics
 import sys
 import time
@@ -26,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import riav_core.model.depth_net as depth_net  # noqa: E402
 from riav_core import build_model  # noqa: E402
-from riav_core.geometry import project_to_grid, projection_matrices  # noqa: E402
+import riav_core.model.cost_volume as cost_volume  # noqa: E402
 from riav_core.model.update_block import ConvGRU  # noqa: E402
 from riav_core.model.config import DEFAULT_ITERS
 from bench_model import inputs  # noqa: E402
@@ -56,23 +57,6 @@ class GridSampleMatchingPyramid:
             sampled = F.grid_sample(signal, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
             out.append(sampled.view(b, h, w, -1))
         return torch.cat(out, -1).permute(0, 3, 1, 2).contiguous()
-
-
-def grid_sample_correlation(ref, src, T, K_quarter, bins, scale, planes_per_chunk=16):
-    """The cost volume as grid_sample of every source channel on every plane, then a dot product with the
-    reference (replaced by one matrix of reference-by-source dot products read at the bilinear corners)."""
-    b, v, c, h, w = src.shape
-    d = bins.shape[0]
-    ref_flat = ref.reshape(b, c, 1, h * w)
-    depths = bins.view(1, d, 1).expand(b, d, h * w)
-    volume = 0
-    for j in range(v):
-        grid = project_to_grid(projection_matrices(K_quarter[:, j + 1], T[:, j], K_quarter[:, 0]), depths, h, w)
-        chunks = [(F.grid_sample(src[:, j], grid[:, start:start + planes_per_chunk], mode="bilinear",
-                                 padding_mode="zeros", align_corners=True) * ref_flat).sum(1) * scale
-                  for start in range(0, d, planes_per_chunk)]
-        volume = volume + torch.cat(chunks, 1)
-    return (volume / v).view(b, d, h, w)
 
 
 def out_of_place_attention(fmap, weights, aggregator, query_block=1024):
@@ -113,8 +97,8 @@ def three_op_gru_forward(self, h, context, *inputs):
 
 
 OLD_FORMS = {
-    "cost volume: grid_sample": lambda: mock.patch.object(depth_net, "plane_sweep_correlation",
-                                                          grid_sample_correlation),
+    "cost volume: grid_sample": lambda: mock.patch.object(
+        depth_net, "plane_sweep_correlation", functools.partial(cost_volume.plane_sweep_correlation, form="sampling")),
     "lookup: grid_sample": lambda: mock.patch.object(depth_net, "MatchingPyramid", GridSampleMatchingPyramid),
     "attention: out-of-place adds": lambda: mock.patch.object(depth_net, "asymmetric_attention",
                                                               out_of_place_attention),

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from riav_core.model import cost_volume
 from riav_core.model.cost_volume import plane_sweep_correlation
 
 
@@ -74,9 +75,10 @@ def scene():
     return as_torch, torch.tensor(bins, dtype=torch.float32), expected
 
 
-def test_volume_matches_the_per_pixel_definition(scene):
+@pytest.mark.parametrize("form", ["dot_products", "sampling"])
+def test_volume_matches_the_per_pixel_definition(scene, form):
     (ref, src, T, K), bins, expected = scene
-    volume = plane_sweep_correlation(ref, src, T, K, bins, 0.25)[0].double().numpy()
+    volume = plane_sweep_correlation(ref, src, T, K, bins, 0.25, form=form)[0].double().numpy()
     assert volume.shape == expected.shape == (4, 6, 8)
     assert np.abs(volume - expected).max() < 1e-5
     # The scene exercises every case: reads outside the image (exact zeros), inside, and both views.
@@ -86,17 +88,39 @@ def test_volume_matches_the_per_pixel_definition(scene):
 @pytest.mark.parametrize("block_floats", [1, 48, 100])
 def test_blocks_of_reference_pixels_give_the_same_volume(scene, block_floats):
     (ref, src, T, K), bins, expected = scene
-    volume = plane_sweep_correlation(ref, src, T, K, bins, 0.25, block_floats=block_floats)[0].double().numpy()
+    volume = plane_sweep_correlation(ref, src, T, K, bins, 0.25, form="dot_products",
+                                     block_floats=block_floats)[0].double().numpy()
     assert np.abs(volume - expected).max() < 1e-5
 
 
-def test_gradients_reach_both_features(scene):
+@pytest.mark.parametrize("form", ["dot_products", "sampling"])
+def test_gradients_reach_both_features(scene, form):
     (ref, src, T, K), bins, _ = scene
     ref, src = ref.clone().requires_grad_(True), src.clone().requires_grad_(True)
-    plane_sweep_correlation(ref, src, T, K, bins, 0.25).sum().backward()
+    plane_sweep_correlation(ref, src, T, K, bins, 0.25, form=form).sum().backward()
     # d(sum)/d(ref) at a pixel = scale/V · Σ over planes of the bilinear source reads there: checked at one pixel.
-    volume_of_ones = plane_sweep_correlation(torch.ones_like(ref), src.detach(), T, K, bins, 0.25)
+    volume_of_ones = plane_sweep_correlation(torch.ones_like(ref), src.detach(), T, K, bins, 0.25, form=form)
     assert ref.grad is not None and src.grad is not None
     per_pixel = ref.grad[0].sum(0)           # Σ_c ∂/∂ref_c = Σ_planes Σ_c read_c · scale / V
     assert torch.allclose(per_pixel, volume_of_ones[0].sum(0), atol=1e-5)
     assert src.grad.abs().sum() > 0
+
+
+def test_auto_picks_the_dot_products_for_wide_features_on_small_images(monkeypatch):
+    """The full variant's 128 channels at 320x256 (80x64 at 1/4) take the dot-product form, the base variant's 32
+    channels and anything above 128x96 feature pixels the sampling form."""
+    used = []
+    monkeypatch.setattr(cost_volume, "_read_dot_products", lambda *a: used.append("dot_products") or _zeros(a[2]))
+    monkeypatch.setattr(cost_volume, "_sample_and_dot", lambda *a: used.append("sampling") or _zeros(a[2]))
+    bins = torch.tensor([1.0, 2.0])
+    T = torch.eye(4).expand(1, 1, 4, 4)
+    for channels, (h, w) in [(128, (64, 80)), (32, (64, 80)), (128, (96, 128)), (128, (120, 160)), (64, (8, 8))]:
+        K = torch.tensor([[w / 2, 0, w / 2], [0, w / 2, h / 2], [0, 0, 1.0]]).expand(1, 2, 3, 3)
+        plane_sweep_correlation(torch.zeros(1, channels, h, w), torch.zeros(1, 1, channels, h, w), T, K, bins, 1.0)
+    assert used == ["dot_products", "sampling", "dot_products", "sampling", "dot_products"]
+    with pytest.raises(ValueError, match="form"):
+        plane_sweep_correlation(torch.zeros(1, 4, 2, 2), torch.zeros(1, 1, 4, 2, 2), T, K, bins, 1.0, form="fast")
+
+
+def _zeros(grid: torch.Tensor) -> torch.Tensor:
+    return torch.zeros(grid.shape[0], grid.shape[1], grid.shape[2])

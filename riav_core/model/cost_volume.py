@@ -14,13 +14,21 @@ import torch.nn.functional as F
 from riav_core.geometry import project_to_grid, projection_matrices
 
 
-#: Largest reference-by-source block of dot products held at once (floats): 2^25 is 128 MiB, one block for
-#: every reference pixel of a 320x256 input (80x64 at 1/4), a few blocks at 640x480.
-CORRELATION_BLOCK_FLOATS = 2 ** 25
+#: Largest block of reference-by-source dot products held at once (floats): 2^21 is 8 MiB, which the allocator
+#: reuses from block to block (larger blocks cost page faults on every call and measured slower).
+CORRELATION_BLOCK_FLOATS = 2 ** 21
+#: Where the dot-product form is used (see plane_sweep_correlation): features of at least this many channels on
+#: at most this many pixels. Measured on a 2-core AVX2 CPU against sampling: 128 channels 3.4x faster at
+#: 80x64 feature pixels (320x256 input), 2.4x at 104x80, 1.9x at 128x96, 0.95x at 160x120 (640x480); 32
+#: channels (the base variant) 1.2x at 80x64, which is within the spread of a whole forward, and 1.5-3x slower
+#: beyond (benchmarks/bench_headroom.py times the forward both ways).
+DOT_PRODUCT_MIN_CHANNELS = 64
+DOT_PRODUCT_MAX_PIXELS = 128 * 96
+FORMS = ("auto", "dot_products", "sampling")
 
 
 def plane_sweep_correlation(ref: torch.Tensor, src: torch.Tensor, T: torch.Tensor, K_quarter: torch.Tensor,
-                            bins: torch.Tensor, scale: float,
+                            bins: torch.Tensor, scale: float, form: str = "auto",
                             block_floats: int = CORRELATION_BLOCK_FLOATS) -> torch.Tensor:
     """Correlation volume [B, D, H, W] averaged over V source views.
 
@@ -30,28 +38,60 @@ def plane_sweep_correlation(ref: torch.Tensor, src: torch.Tensor, T: torch.Tenso
     with the reference feature times `scale`: the authors' `grid_sample(align_corners=True)` of the source
     feature followed by a dot product.
 
-    Bilinear reading is linear in the feature, so the dot product of the read feature is the bilinear reading of
-    the dot products: this computes every reference-by-source-pixel dot product with one matrix product (per
-    block of reference pixels, at most `block_floats` of them at once) and reads the four corners of each
-    (pixel, plane) from it. That does the same arithmetic as sampling C channels D times, in a fraction of the
-    time on a CPU, and exports to ONNX as MatMul and GatherElements (onnxruntime's GridSample is slow).
+    Two forms of the same arithmetic (equal up to float rounding). "sampling" is the authors': grid_sample of
+    all C channels on every plane, then the dot product. "dot_products" uses that bilinear reading is linear in
+    the feature, so the dot product of the read feature is the bilinear reading of the dot products: one
+    matrix product per block of reference pixels (at most `block_floats` dot products at once) gives every
+    reference-by-source-pixel dot product, and each (pixel, plane) reads its four corners. Its matrix product
+    grows with the square of the pixel count, so it pays on wide features at small sizes; "auto" picks it
+    there (DOT_PRODUCT_MIN_CHANNELS, DOT_PRODUCT_MAX_PIXELS). It also exports to ONNX as MatMul and
+    GatherElements, where onnxruntime's GridSample kernel is slow. The choice depends on shapes only, so an
+    exported graph (fixed size) holds one form.
     """
+    if form not in FORMS:
+        raise ValueError(f"form must be one of {FORMS}, got {form!r}")
     b, v, c, h, w = src.shape
+    if form == "auto":
+        form = "dot_products" if c >= DOT_PRODUCT_MIN_CHANNELS and h * w <= DOT_PRODUCT_MAX_PIXELS else "sampling"
     d, hw = bins.shape[0], h * w
-    ref_rows = ref.reshape(b, c, hw).transpose(1, 2)                     # [B,HW,C]
     depths = bins.view(1, d, 1).expand(b, d, hw)
-    block = max(1, block_floats // (b * hw))
+    ref_rows = ref.reshape(b, c, hw).transpose(1, 2)                     # [B,HW,C]
     volume = None
     for j in range(v):
-        P = projection_matrices(K_quarter[:, j + 1], T[:, j], K_quarter[:, 0])
-        corners, weights = bilinear_corners(project_to_grid(P, depths, h, w), h, w)   # [B,HW,4D] each
-        src_cols = src[:, j].reshape(b, c, hw)
-        parts = [_read_dot_products(ref_rows[:, start:start + block], src_cols,
-                                    corners[:, start:start + block], weights[:, start:start + block], d)
-                 for start in range(0, hw, block)]
-        view_volume = torch.cat(parts, 2) * scale                            # [B,D,HW]
-        volume = view_volume if volume is None else volume + view_volume
+        grid = project_to_grid(projection_matrices(K_quarter[:, j + 1], T[:, j], K_quarter[:, 0]), depths, h, w)
+        if form == "dot_products":
+            view_volume = _read_dot_products(ref_rows, src[:, j].reshape(b, c, hw), grid, h, w, block_floats)
+        else:
+            view_volume = _sample_and_dot(ref, src[:, j], grid)
+        volume = view_volume * scale if volume is None else volume + view_volume * scale
     return (volume / v).view(b, d, h, w)
+
+
+def _sample_and_dot(ref: torch.Tensor, src: torch.Tensor, grid: torch.Tensor,
+                    planes_per_chunk: int = 16) -> torch.Tensor:
+    """grid_sample of src [B,C,H,W] at grid [B,D,HW,2], dotted with ref [B,C,H,W] -> [B,D,HW], in plane chunks
+    (bounds the [B,C,chunk,HW] temporary)."""
+    b, c = ref.shape[:2]
+    ref_flat = ref.reshape(b, c, 1, -1)
+    chunks = [(F.grid_sample(src, grid[:, start:start + planes_per_chunk], mode="bilinear", padding_mode="zeros",
+                             align_corners=True) * ref_flat).sum(1)
+              for start in range(0, grid.shape[1], planes_per_chunk)]
+    return torch.cat(chunks, 1)
+
+
+def _read_dot_products(ref_rows: torch.Tensor, src_cols: torch.Tensor, grid: torch.Tensor, height: int,
+                       width: int, block_floats: int) -> torch.Tensor:
+    """Blocks of reference pixels: [B,n,C] · [B,C,HW] dot products, read at each plane's corners -> [B,D,HW]."""
+    b, hw, planes = ref_rows.shape[0], ref_rows.shape[1], grid.shape[1]
+    corners, weights = bilinear_corners(grid, height, width)              # [B,HW,4D] each
+    block = max(1, block_floats // (b * hw))
+    parts = []
+    for start in range(0, hw, block):
+        rows = slice(start, start + block)
+        dots = torch.bmm(ref_rows[:, rows], src_cols)                     # [B,n,HW]
+        read = torch.gather(dots, 2, corners[:, rows]) * weights[:, rows]  # [B,n,4D]
+        parts.append(read.view(b, read.shape[1], 4, planes).sum(2).transpose(1, 2))
+    return torch.cat(parts, 2)
 
 
 def bilinear_corners(grid: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -71,15 +111,6 @@ def bilinear_corners(grid: torch.Tensor, height: int, width: int) -> tuple[torch
     index = torch.cat([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1], 1)
     weight = torch.cat([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1) * inside.repeat(1, 4, 1)
     return index.transpose(1, 2), weight.transpose(1, 2)
-
-
-def _read_dot_products(ref_rows: torch.Tensor, src_cols: torch.Tensor, corners: torch.Tensor,
-                       weights: torch.Tensor, planes: int) -> torch.Tensor:
-    """One block of reference pixels: [B,n,C] · [B,C,HW] dot products, read at the corners -> [B, D, n]."""
-    dots = torch.bmm(ref_rows, src_cols)                                  # [B,n,HW]
-    read = torch.gather(dots, 2, corners) * weights                       # [B,n,4D]
-    b, n = read.shape[:2]
-    return read.view(b, n, 4, planes).sum(2).transpose(1, 2)
 
 
 class MatchingPyramid:
