@@ -94,6 +94,13 @@ class TrainConfig:
     scene: dict[str, Any] = field(default_factory=dict)
     pose_noise_rotation_deg: float = 0.0   #: noise on the *given* poses (what the pose net learns to fix)
     pose_noise_translation_m: float = 0.0
+    #: A second source mixed into `data` (a scene folder, or rgbd_folder:PATH[@START:END]); its samples make up
+    #: `real_share` of the training samples and get the same given-pose noise (riav_core/data/mixing.py).
+    real_data: str = ""
+    real_share: float = 0.0
+    #: riav-fit-registration JSON for the frame-NNNNNN folders of `data` and `real_data`: depth registered into
+    #: the colour camera, the colour K and colour-camera poses ("" = the files as they are).
+    registration: str = ""
     gt_pose_input_prob: float = 0.4        #: warp the pose-net input with ground truth this often (else pass 1)
     color_augment: bool = True
     scale_augment: bool = True
@@ -143,6 +150,9 @@ class TrainConfig:
             raise ValueError(f"grad_accumulation is a number of batches (>= 1), got {self.grad_accumulation}")
         if self.average_start is not None and not 0.0 <= self.average_start <= 1.0:
             raise ValueError(f"average_start is a fraction of the run (0-1) or None, got {self.average_start}")
+        if bool(self.real_data) != (0.0 < self.real_share < 1.0):
+            raise ValueError(f"real_data and a real_share in (0, 1) go together, got real_data "
+                             f"{clip_repr(self.real_data)} and real_share {clip_repr(self.real_share)}")
 
 
 def learning_rate(config: TrainConfig, step: int) -> float:
@@ -155,17 +165,30 @@ def learning_rate(config: TrainConfig, step: int) -> float:
 
 
 def build_dataset(config: TrainConfig) -> Dataset:
-    """Synthetic sequences (seeds offset + i), or every scene at or under `config.data` (DVMVS poses.txt scenes
+    """The training samples of `config.data`, with `config.real_data` mixed in at `config.real_share`."""
+    primary = _source_dataset(config, config.data)
+    if not config.real_data:
+        return primary
+    from riav_core.data.mixing import MixedDataset
+
+    if config.real_data == "synthetic":
+        raise ValueError("real_data must be recorded scenes (a folder or rgbd_folder:PATH), not synthetic")
+    return MixedDataset(primary, _source_dataset(config, config.real_data), config.real_share,
+                        (config.pose_noise_rotation_deg, config.pose_noise_translation_m), config.seed)
+
+
+def _source_dataset(config: TrainConfig, source: str) -> Dataset:
+    """Synthetic sequences (seeds offset + i), or every scene at or under `source` (DVMVS poses.txt scenes
     and frame-NNNNNN folders; ``rgbd_folder:PATH@START:END`` limits the frame numbers).
 
     Synthetic seeds must stay below the benchmark's first seed, or the held-out figures would be scored on
     training scenes; an offset override that reaches it is refused rather than trained on.
     """
-    from riav_core.data import datasets, realism, synthetic
+    from riav_core.data import datasets, realism, rgbd_folder, synthetic
     from riav_core.evaluation.benchmark import TRAINING_SEED_LIMIT
 
     sample = datasets.SampleConfig(height=config.height, width=config.width)
-    if config.data == "synthetic":
+    if source == "synthetic":
         noise = synthetic.NoiseConfig(pose_rotation_deg=config.pose_noise_rotation_deg,
                                       pose_translation_m=config.pose_noise_translation_m)
         camera = _options(realism.RealismConfig, config.realism, "realism")
@@ -181,13 +204,14 @@ def build_dataset(config: TrainConfig) -> Dataset:
                              "held-out benchmark's and validation's")
         return datasets.SyntheticDataset(range(config.synthetic_seed_offset, config.synthetic_seed_offset + sequences),
                                          data_config)
-    if config.keyframe_sample_share:
+    if config.keyframe_sample_share and config.data != "synthetic":
         raise ValueError("keyframe_sample_share applies to synthetic data only; scene folders use the crawler")
-    if config.data.startswith(datasets.RGBD_FOLDER_PREFIX):
-        folder, frames = datasets.parse_rgbd_folder_spec(config.data)
+    if source.startswith(datasets.RGBD_FOLDER_PREFIX):
+        folder, frames = datasets.parse_rgbd_folder_spec(source)
     else:
-        folder, frames = Path(config.data), None
-    dataset = datasets.SceneDataset(datasets.read_scenes(folder, frames), sample)  # FileNotFoundError if none
+        folder, frames = Path(source), None
+    registration = rgbd_folder.read_registration(config.registration) if config.registration else None
+    dataset = datasets.SceneDataset(datasets.read_scenes(folder, frames, registration), sample)  # FileNotFoundError
     if len(dataset) == 0:
         raise ValueError(f"{folder}: the crawler found no training triplets (too few frames or too little motion)")
     return dataset
