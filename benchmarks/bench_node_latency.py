@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_node_latency.py                       # 320x256, 12 GRU iterations, 2 meas.
     .venv/bin/python benchmarks/bench_node_latency.py --width 96 --height 64 --iters 2 --n-meas 1 --frames 10
+    .venv/bin/python benchmarks/bench_node_latency.py --variant full -p backend:=onnxruntime   # any node parameter
 
 1. Bare model: model(images [1, 1 + n_meas, 3, H, W], ...) on random input, after warm-up, timed on one
    long-lived worker thread as the node runs it, and on the main thread. (On a loaded 2-core machine the
@@ -84,7 +85,7 @@ def node_latency(checkpoint: Path, args, bare: BareModel) -> tuple[list[float], 
            "--params-file", str(REPO / "config" / "riav_node.yaml"), "-p", f"checkpoint:={checkpoint}",
            "-p", f"inference_width:={args.width}", "-p", f"inference_height:={args.height}",
            "-p", f"gru_iters:={args.iters}", "-p", f"n_measurement_frames:={args.n_meas}",
-           "-r", "__node:=riav_bench_node"]
+           *(arg for param in args.node_params for arg in ("-p", param)), "-r", "__node:=riav_bench_node"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True,
                             env=os.environ.copy())
     rclpy.init()
@@ -101,6 +102,8 @@ def node_latency(checkpoint: Path, args, bare: BareModel) -> tuple[list[float], 
         for status in msg.status:
             if status.name.endswith("riav_bench_node: inference"):
                 diagnostics.update({kv.key: kv.value for kv in status.values})
+            elif status.name.endswith("riav_bench_node: adaptation"):  # with -p adapt:=true
+                diagnostics.update({f"adaptation {kv.key}": kv.value for kv in status.values})
 
     pub_info, pub_pose, pub_image = stream_publishers(node)
     node.create_subscription(Image, "depth/image", on_depth,
@@ -161,6 +164,8 @@ def main() -> None:
     parser.add_argument("--n-meas", type=int, default=2)
     parser.add_argument("--frames", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("-p", dest="node_params", action="append", default=[], metavar="NAME:=VALUE",
+                        help="a further node parameter, e.g. -p backend:=onnxruntime or -p adapt:=true (repeatable)")
     args = parser.parse_args()
 
     import riav_core
@@ -177,7 +182,8 @@ def main() -> None:
     print(measurement_stamp())
     print(f"riav-depth-node latency: variant {args.variant}, inference {args.width}x{args.height}, "
           f"gru_iters {args.iters}, {1 + args.n_meas} views, camera {camera}, torch threads "
-          f"{torch.get_num_threads()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
+          f"{torch.get_num_threads()}, {os.cpu_count()} CPUs, torch {torch.__version__}"
+          + "".join(f", -p {param}" for param in args.node_params))
     worker, main_thread = [b[0] for b in bare], [b[1] for b in bare]
     print(f"  bare model, worker thread          {_summary(worker)}")
     print(f"  bare model, main thread            {_summary(main_thread)}")
@@ -187,6 +193,8 @@ def main() -> None:
     print(f"  node-internal (diagnostics)        end-to-end median {diag.get('end-to-end latency median (ms)')} ms, "
           f"model median {diag.get('model latency median (ms)')} ms, predictions {diag.get('predictions')}, "
           f"drops total {diag.get('drops total')}")
+    if "adaptation steps" in diag:
+        print(f"  adaptation (diagnostics)           learner steps {diag['adaptation steps']}")
 
 
 if __name__ == "__main__":
