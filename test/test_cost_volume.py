@@ -118,6 +118,12 @@ def test_auto_picks_the_dot_products_for_wide_features_on_small_images(monkeypat
         K = torch.tensor([[w / 2, 0, w / 2], [0, w / 2, h / 2], [0, 0, 1.0]]).expand(1, 2, 3, 3)
         plane_sweep_correlation(torch.zeros(1, channels, h, w), torch.zeros(1, 1, channels, h, w), T, K, bins, 1.0)
     assert used == ["dot_products", "sampling", "dot_products", "sampling", "dot_products"]
+    used.clear()  # an exported graph: onnxruntime's GridSample is slow at any width, so only the size decides
+    for channels, (h, w) in [(32, (64, 80)), (128, (120, 160))]:
+        K = torch.tensor([[w / 2, 0, w / 2], [0, w / 2, h / 2], [0, 0, 1.0]]).expand(1, 2, 3, 3)
+        plane_sweep_correlation(torch.zeros(1, channels, h, w), torch.zeros(1, 1, channels, h, w), T, K, bins, 1.0,
+                                form="onnxruntime")
+    assert used == ["dot_products", "sampling"]
     with pytest.raises(ValueError, match="form"):
         plane_sweep_correlation(torch.zeros(1, 4, 2, 2), torch.zeros(1, 1, 4, 2, 2), T, K, bins, 1.0, form="fast")
 

@@ -118,6 +118,10 @@ def test_inference_graphs_are_cached_per_iteration_count_and_exported_once(tmp_p
     first = runtime(images, K, cam_to_world, iters=2, depth_range=(0.25, 20.0))
     files = sorted(p.name for p in tmp_path.glob("*.onnx"))
     assert len(files) == 1 and "-T2-96x64-N2-" in files[0] and files[0].startswith("base-")
+    # The cost volume is exported as dot products read at the corners: the base graph has no GridSample at all.
+    ops = {node.op_type for node in onnx.load(str(tmp_path / files[0])).graph.node}
+    assert {"MatMul", "GatherElements"} <= ops and "GridSample" not in ops
+    assert tiny_model.depth.correlation_form == "auto"          # the torch model keeps its own choice
     stamp = (tmp_path / files[0]).stat().st_mtime_ns
     runtime(images, K, cam_to_world, iters=3, depth_range=(0.25, 20.0))
     assert sorted(p.name for p in tmp_path.glob("*.onnx")) == sorted(files + [files[0].replace("-T2-", "-T3-")])

@@ -37,5 +37,10 @@ class FixedIterationForward(nn.Module):
         near, far = depth_range[0], depth_range[1]
         planes = (inverse_depth_bins(near, far, config.num_bins, images.device),
                   inverse_depth_bins(near, far, config.num_fine_bins, images.device))
-        out: ModelOutput = self.model.predict(images, intrinsics, cam_to_world, self.iters, planes)
+        depth_net = self.model.depth
+        form, depth_net.correlation_form = depth_net.correlation_form, "onnxruntime"  # the form for the graph
+        try:
+            out: ModelOutput = self.model.predict(images, intrinsics, cam_to_world, self.iters, planes)
+        finally:
+            depth_net.correlation_form = form
         return tuple(out[name] for name in output_names(self.model))

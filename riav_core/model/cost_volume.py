@@ -24,7 +24,9 @@ CORRELATION_BLOCK_FLOATS = 2 ** 21
 #: beyond (benchmarks/bench_headroom.py times the forward both ways).
 DOT_PRODUCT_MIN_CHANNELS = 64
 DOT_PRODUCT_MAX_PIXELS = 128 * 96
-FORMS = ("auto", "dot_products", "sampling")
+#: "auto" is the choice for torch; "onnxruntime" the choice for an exported graph, whose GridSample kernel is slow
+#: at any channel count (3x torch's at 128 channels), so there only the pixel count decides.
+FORMS = ("auto", "onnxruntime", "dot_products", "sampling")
 
 
 def plane_sweep_correlation(ref: torch.Tensor, src: torch.Tensor, T: torch.Tensor, K_quarter: torch.Tensor,
@@ -44,15 +46,16 @@ def plane_sweep_correlation(ref: torch.Tensor, src: torch.Tensor, T: torch.Tenso
     matrix product per block of reference pixels (at most `block_floats` dot products at once) gives every
     reference-by-source-pixel dot product, and each (pixel, plane) reads its four corners. Its matrix product
     grows with the square of the pixel count, so it pays on wide features at small sizes; "auto" picks it
-    there (DOT_PRODUCT_MIN_CHANNELS, DOT_PRODUCT_MAX_PIXELS). It also exports to ONNX as MatMul and
-    GatherElements, where onnxruntime's GridSample kernel is slow. The choice depends on shapes only, so an
-    exported graph (fixed size) holds one form.
+    there (DOT_PRODUCT_MIN_CHANNELS, DOT_PRODUCT_MAX_PIXELS). It exports to ONNX as MatMul and
+    GatherElements, where onnxruntime's GridSample kernel is slow, so "onnxruntime" (what the export traces)
+    takes it at any channel count. The choice depends on shapes only, so a graph of fixed size holds one form.
     """
     if form not in FORMS:
         raise ValueError(f"form must be one of {FORMS}, got {form!r}")
     b, v, c, h, w = src.shape
-    if form == "auto":
-        form = "dot_products" if c >= DOT_PRODUCT_MIN_CHANNELS and h * w <= DOT_PRODUCT_MAX_PIXELS else "sampling"
+    if form in ("auto", "onnxruntime"):
+        wide = c >= DOT_PRODUCT_MIN_CHANNELS or form == "onnxruntime"
+        form = "dot_products" if wide and h * w <= DOT_PRODUCT_MAX_PIXELS else "sampling"
     d, hw = bins.shape[0], h * w
     depths = bins.view(1, d, 1).expand(b, d, hw)
     ref_rows = ref.reshape(b, c, hw).transpose(1, 2)                     # [B,HW,C]

@@ -57,6 +57,8 @@ class DepthNet(nn.Module):
         self.config = config
         #: Queries per attention block: bounds peak memory at query_block × HW × heads floats.
         self.attention_query_block = 1024
+        #: How the cost volume is computed (riav_core.model.cost_volume.FORMS); the ONNX export traces "onnxruntime".
+        self.correlation_form = "auto"
         hidden = config.hidden_dim
         self.feature_extractor = MnasNetFeatures()
         self.feature_shrinker = FeatureShrinker()
@@ -131,7 +133,7 @@ class DepthNet(nn.Module):
         """
         cfg = self.config
         volume = plane_sweep_correlation(encoding.ref_feature, encoding.src_features, T, K_quarter, bins,
-                                         cfg.correlation_scale)
+                                         cfg.correlation_scale, form=self.correlation_form)
         pyramid = MatchingPyramid(volume, cfg.corr_levels, cfg.corr_radius)
         index, softargmin_depth = self.initial_index(volume, bins)
         initial = F.interpolate(_coarse_depth(bins, index), scale_factor=UPSAMPLE, mode="bilinear",
