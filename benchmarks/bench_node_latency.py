@@ -88,7 +88,7 @@ def node_latency(checkpoint: Path, args, bare: BareModel) -> tuple[list[float], 
            *(arg for param in args.node_params for arg in ("-p", param)), "-r", "__node:=riav_bench_node"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True,
                             env=os.environ.copy())
-    rclpy.init()
+    rclpy.init(args=[sys.argv[0]])  # the benchmark's own -p options are not ROS arguments
     node = rclpy.create_node("riav_latency_bench")
     executor = SingleThreadedExecutor()
     executor.add_node(node)

@@ -101,7 +101,7 @@ def soak(args, writer: csv.DictWriter, out) -> dict:
 
     reader = threading.Thread(target=read_log, daemon=True)
     reader.start()
-    rclpy.init()
+    rclpy.init(args=[sys.argv[0]])  # the benchmark's own -p options are not ROS arguments
     node = rclpy.create_node("riav_soak_driver")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
