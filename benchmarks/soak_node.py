@@ -35,7 +35,8 @@ from synthetic_publisher import WallStream, stream_publishers  # noqa: E402
 
 NODE_NAME = "riav_soak_node"
 COLUMNS = ("elapsed_s", "rss_mb", "frames_sent", "image_rate_hz", "keyframes", "predictions",
-           "depth_received", "e2e_median_ms", "e2e_p95_ms", "model_median_ms", "drops_total", "drops")
+           "depth_received", "e2e_median_ms", "e2e_p95_ms", "model_median_ms", "drops_total", "drops",
+           "adapt_steps", "adapt_buffer", "adapt_buffer_bytes")  # the adapt_* columns: with -p adapt:=true
 
 
 def rss_mb(pid: int) -> float:
@@ -162,7 +163,7 @@ def soak(args, writer: csv.DictWriter, out) -> dict:
 
 
 def _sample(elapsed: float, pid: int, sent: int, depth_received: int, status: dict[str, dict[str, str]]) -> dict:
-    inference, inputs = status.get("inference", {}), status.get("inputs", {})
+    inference, inputs, adapt = status.get("inference", {}), status.get("inputs", {}), status.get("adaptation", {})
     drops = {k[len("drops "):]: int(v) for k, v in inference.items() if k.startswith("drops ") and k != "drops total"}
     return {"elapsed_s": round(elapsed, 1), "rss_mb": round(rss_mb(pid), 1), "frames_sent": sent,
             "image_rate_hz": inputs.get("image rate (Hz)", ""), "keyframes": inference.get("keyframes", ""),
@@ -171,7 +172,9 @@ def _sample(elapsed: float, pid: int, sent: int, depth_received: int, status: di
             "e2e_p95_ms": inference.get("end-to-end latency p95 (ms)", ""),
             "model_median_ms": inference.get("model latency median (ms)", ""),
             "drops_total": inference.get("drops total", ""),
-            "drops": ";".join(f"{reason}={n}" for reason, n in sorted(drops.items()))}
+            "drops": ";".join(f"{reason}={n}" for reason, n in sorted(drops.items())),
+            "adapt_steps": adapt.get("steps", ""), "adapt_buffer": adapt.get("buffer", ""),
+            "adapt_buffer_bytes": adapt.get("buffer bytes", "")}
 
 
 def _row(sample: dict) -> str:
@@ -179,7 +182,9 @@ def _row(sample: dict) -> str:
             f"{sample['image_rate_hz']:>7} {sample['keyframes']:>6} {sample['predictions']:>6} "
             f"{sample['depth_received']:>6} "
             f"{sample['e2e_median_ms']:>10} {sample['e2e_p95_ms']:>10} {sample['model_median_ms']:>10}  "
-            f"{sample['drops'] or '-'}")
+            f"{sample['drops'] or '-'}"
+            + (f"  adapt: {sample['adapt_steps']} steps, buffer {sample['adapt_buffer']} "
+               f"({sample['adapt_buffer_bytes']} B)" if sample["adapt_steps"] != "" else ""))
 
 
 def main() -> int:

@@ -2,12 +2,14 @@
 and a few steps that sharpen the volume on a fixed batch."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
 import pytest
 import torch
 
+from riav_core.data.datasets import parse_rgbd_folder_spec
 from riav_core.model.checkpoint import build_model
 from riav_core.geometry import inverse_depth_bins
 from riav_core.train.matching import matching_loss, plane_position, quarter_resolution_depth, two_hot_targets
@@ -130,11 +132,15 @@ def test_every_recipe_stage_is_shipped_and_each_starts_from_the_previous_one():
 
     stages = ["1_matching.yaml", "2_whole_model.yaml", "3_matching_continue.yaml", "4_whole_model_continue.yaml",
               "5_plane_range.yaml", "6_pose_noise.yaml", "7_finetune_320.yaml"]
-    assert set(stages) | {"gpu.yaml"} == set(SHIPPED_TRAINING_CONFIGS)
+    continuations = ["8_real_pose_noise.yaml", "gpu.yaml"]  # from the packaged weights, the end of stage 7
+    assert set(stages) | set(continuations) == set(SHIPPED_TRAINING_CONFIGS)
     values = [yaml.safe_load((TRAINING_CONFIG_DIR / name).read_text()) for name in stages]
     assert "init_checkpoint" not in values[0]
     for previous, current in zip(values, values[1:]):
         assert current["init_checkpoint"] == previous["out_dir"] + "/model.pt"
+    for name in continuations:
+        assert yaml.safe_load((TRAINING_CONFIG_DIR / name).read_text())["init_checkpoint"] == \
+            "riav_core/weights/riav_default.pt"
 
 
 @pytest.mark.parametrize("name", SHIPPED_TRAINING_CONFIGS)
@@ -151,5 +157,10 @@ def test_shipped_training_configs_parse_and_never_train_on_benchmark_seeds(name)
         assert config.objective == "matching"
     else:
         assert config.objective == "paper" and config.matching_weight > 0
+    if config.real_data:  # real frames: only the part of the recording before its held-out tail
+        folder, frames = parse_rgbd_folder_spec(config.real_data)
+        assert folder == Path("data/real/redkitchen") and frames is not None and frames.end <= 800
+        assert config.registration and (TRAINING_CONFIG_DIR.parents[1] / config.registration).is_file()
+        config = dataclasses.replace(config, real_data="", real_share=0.0)   # the synthetic part alone
     if config.data == "synthetic":
         assert max(build_dataset(config).seeds) < TRAINING_SEED_LIMIT
