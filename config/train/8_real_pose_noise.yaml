@@ -7,7 +7,7 @@
 # has to correct the poses for the cost volume to agree with the labels. Needs the data:
 #   scripts/fetch_real_data.sh                                   # -> data/real/redkitchen
 #   riav-train --config config/train/8_real_pose_noise.yaml      # resumable: run it again to continue
-# About 22 s per step on 2 CPU threads (600 steps: ~4 h, in runs of max_minutes; SIGTERM stops cleanly).
+# About 12 s per step on 2 idle CPU threads (600 steps: ~2 h, in sittings of max_minutes; SIGTERM stops cleanly).
 # Score model.pt and model_averaged.pt on the held-out tail, the synthetic benchmark and the pose-noise table
 # (docs/training.md) before replacing the packaged weights.
 min_depth: 0.4
