@@ -21,6 +21,7 @@ import yaml
 from riav_core.data import datasets
 from riav_core.text import clip_repr
 from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
+from riav_core.train.run_state import RunStateError
 from riav_core.train.trainer import TrainConfig, Trainer, build_dataset
 
 
@@ -64,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"steps {trainer.step}->{config.steps}, device {trainer.device}, out {config.out_dir}", flush=True)
             with stop.deferred():
                 trainer.run()
+    except RunStateError as err:  # out_dir/last.pt is another run's: say which fields differ, train nothing
+        raise SystemExit(f"riav-train: {err}") from None
     except KeyboardInterrupt:  # outside trainer.run (setting up): no step to finish
         print(f"riav-train: interrupted ({stop.name}) before training", file=sys.stderr, flush=True)
         return INTERRUPTED_EXIT_CODE

@@ -51,6 +51,7 @@ from riav_core.geometry import resize_intrinsics
 from riav_core.text import clip_repr
 from riav_core.train.augment import color_augment
 from riav_core.train.self_supervised import SelfSupervisedConfig, self_supervised_loss, validation_photometric_error
+from riav_core.train.run_state import RunStateError, identity_differences, plain, summarise
 from riav_core.train.trainer import RUN_FILES, TRAIN_STATE_FORMAT, TrainConfig, Trainer, load_train_state
 
 SUPERVISION = ("auto", "supervised", "self_supervised")
@@ -251,22 +252,10 @@ class FinetuneDataset(Dataset):
 
 # ------------------------------------------------------------------------------------------ resuming
 
-class RunStateError(ValueError):
-    """out_dir holds something this run will not resume: a foreign or unsafe last.pt, or another run's state."""
-
-
 #: FinetuneConfig fields a resumed run may change: its budget, where it runs, how often it reports, and the
 #: fields `prepare` takes from the start checkpoint (whose sha256 the identity holds instead).
 _FREE_ON_RESUME = frozenset({"steps", "max_minutes", "device", "num_threads", "num_workers", "out_dir", "resume",
                              "log_every", "preview_every", "init_checkpoint", "variant", "min_depth", "max_depth"})
-_LABELS = {"checkpoint_sha256": "start checkpoint (sha256)",
-           "data_sha256": "training data (sha256 of the frames, poses, ground truth and samples)"}
-_SHOWN_DIFFERENCES = 4
-
-
-def _plain(value: Any) -> Any:
-    """JSON-shaped data (tuples become lists): what last.pt stores and what a comparison sees."""
-    return json.loads(json.dumps(value, sort_keys=True, default=str))
 
 
 def sequences_sha256(sequences: Sequence[PosedSequence]) -> str:
@@ -301,23 +290,7 @@ def run_identity(config: FinetuneConfig, sequences: Sequence[PosedSequence] | No
         if key in identity:
             raise ValueError(f"source entry {key!r} would hide the run's own {key!r}")
         identity[key] = value
-    return _plain(identity)
-
-
-def _shown(key: str, value: Any) -> str:
-    return value[:12] + "…" if key in _LABELS and isinstance(value, str) else clip_repr(value, 60)
-
-
-def identity_differences(recorded: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
-    """'field: value there, value now' for every entry of `current` that `recorded` does not share."""
-    out = []
-    for key, value in current.items():
-        label = _LABELS.get(key, key)
-        if key not in recorded:
-            out.append(f"{label}: not recorded there")
-        elif _plain(recorded[key]) != value:
-            out.append(f"{label}: {_shown(key, recorded[key])} there, {_shown(key, value)} now")
-    return out
+    return plain(identity)
 
 
 def recorded_identity(out_dir: str | Path) -> dict[str, Any]:
@@ -331,6 +304,11 @@ def recorded_identity(out_dir: str | Path) -> dict[str, Any]:
     if state.get("format") != TRAIN_STATE_FORMAT:
         raise RunStateError(f"{out_dir} cannot be resumed: its last.pt is not a training state "
                             f"(format {clip_repr(state.get('format'))})")
+    return identity_in(state)
+
+
+def identity_in(state: Mapping[str, Any]) -> dict[str, Any]:
+    """The run identity a fine-tuning state records ({} for one written without it)."""
     identity = (state.get("finetune") or {}).get("identity") if isinstance(state.get("finetune"), dict) else None
     return identity if isinstance(identity, dict) else {}
 
@@ -358,10 +336,8 @@ def plan_resume(out_dir: str | Path, identity: Mapping[str, Any], overwrite: boo
             return True
         if overwrite:
             return False
-        more = len(differences) - _SHOWN_DIFFERENCES
         raise RunStateError(f"{out_dir} holds a fine-tuning run with another configuration: "
-                            + "; ".join(differences[:_SHOWN_DIFFERENCES])
-                            + (f"; and {more} more" if more > 0 else "") + f". Not resuming it: {afresh}")
+                            f"{summarise(differences)}. Not resuming it: {afresh}")
     if overwrite:
         return False
     reason = "holds no fine-tuning run to resume" if resume else "holds files and resume is off"
@@ -533,6 +509,12 @@ class FinetuneTrainer(Trainer):
         if not self.stop_requested and not (self.validations and self.validations[-1]["step"] == self.step):
             self.validate_and_keep_best()
         super().save()
+
+    def run_identity(self) -> dict[str, Any]:
+        return self.identity
+
+    def recorded_identity(self, state: Mapping[str, Any]) -> Mapping[str, Any]:
+        return identity_in(state)
 
     def extra_state(self) -> dict[str, Any]:
         return {"finetune": {"validations": self.validations, "best": self.best, "identity": self.identity}}

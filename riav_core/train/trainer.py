@@ -39,11 +39,15 @@ from riav_core.train.averaging import WeightAverage
 from riav_core.train.batchnorm import recalibrate_batchnorm, set_batchnorm_momentum
 from riav_core.train.losses import LossConfig, total_loss
 from riav_core.train.matching import matching_loss
+from riav_core.train.run_state import RunStateError, identity_differences, summarise
 
 TRAIN_STATE_FORMAT = "riav_ros.train_state/1"
 #: The files a run writes in `out_dir` (previews aside): what starting a run afresh may remove, nothing else.
 RUN_FILES = ("last.pt", "model.pt", "model_averaged.pt", "log.csv")
 OBJECTIVES = ("paper", "matching")
+#: TrainConfig fields a resumed run may change: its budget, where it runs and how often it reports.
+FREE_ON_RESUME = frozenset({"steps", "max_minutes", "device", "num_threads", "num_workers", "out_dir", "resume",
+                            "checkpoint_every", "log_every", "preview_every"})
 
 
 class MatchingStage(nn.Module):
@@ -336,6 +340,11 @@ class Trainer:
         state = load_train_state(path)
         if state.get("format") != TRAIN_STATE_FORMAT:
             raise ValueError(f"{path} is not a training state ({state.get('format')})")
+        recorded = self.recorded_identity(state)
+        differences = identity_differences(recorded, self.run_identity()) if recorded else []
+        if differences:
+            raise RunStateError(f"{path} belongs to a run with another configuration: {summarise(differences)}. "
+                                "Not resuming it: choose another out_dir, or set resume false to start over there")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.step = int(state["step"])
@@ -345,6 +354,15 @@ class Trainer:
             self.average = WeightAverage.restore(state["average"]["weights"])
             self._averaged_step = int(state["average"]["step"])
         self.restore_extra_state(state)
+
+    def run_identity(self) -> dict[str, Any]:
+        """What makes two sittings one run: every config field but those a resumed run may change."""
+        return {k: v for k, v in dataclasses.asdict(self.config).items() if k not in FREE_ON_RESUME}
+
+    def recorded_identity(self, state: Mapping[str, Any]) -> Mapping[str, Any]:
+        """The identity a last.pt recorded: the config it was written with ({} if none)."""
+        recorded = state.get("train_config")
+        return recorded if isinstance(recorded, Mapping) else {}
 
     def extra_state(self) -> dict[str, Any]:
         """Entries a subclass adds to last.pt (e.g. fine-tuning's validation history); restored on resume."""
