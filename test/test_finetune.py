@@ -12,7 +12,8 @@ import riav_core
 from riav_core import keyframes
 from riav_core.data import synthetic
 from riav_core.train.finetune import (FinetuneConfig, FinetuneDataset, PosedSequence, build_samples,
-                                      choose_supervision, prepare, replaces_output, split_tail)
+                                      choose_supervision, prepare, replaces_output, split_tail,
+                                      train_mode_except_frozen)
 
 SEED = 10**6 + 5000  # held out: never a training seed
 
@@ -210,3 +211,16 @@ def test_lr_milestones_of_a_time_limited_run_are_refused():
     with pytest.raises(ValueError, match="step budget"):
         FinetuneConfig(lr_milestones=(0.5,), steps=10**9, max_minutes=5.0)
     assert FinetuneConfig(lr_milestones=(0.5,), steps=400).lr_milestones == (0.5,)
+
+
+def test_frozen_modules_keep_their_batchnorm_statistics_in_train_mode():
+    torch.manual_seed(0)
+    frozen, trained = torch.nn.BatchNorm2d(3), torch.nn.BatchNorm2d(3)
+    model = torch.nn.Sequential(torch.nn.Conv2d(3, 3, 1), frozen, trained)
+    for parameter in frozen.parameters():
+        parameter.requires_grad_(False)
+    train_mode_except_frozen(model)
+    assert model.training and model[0].training and trained.training and not frozen.training
+    model(torch.randn(2, 3, 4, 4) * 5 + 3)
+    assert torch.equal(frozen.running_mean, torch.zeros(3)) and torch.equal(frozen.running_var, torch.ones(3))
+    assert not torch.equal(trained.running_mean, torch.zeros(3))   # the learning module's statistics move

@@ -54,7 +54,7 @@ import torch
 from torch import nn
 
 from riav_core.text import clip_repr, first_line
-from riav_core.train.finetune import UNBOUNDED_STEPS, FinetuneConfig, FinetuneTrainer
+from riav_core.train.finetune import UNBOUNDED_STEPS, FinetuneConfig, FinetuneTrainer, train_mode_except_frozen
 from riav_core.train.self_supervised import SelfSupervisedConfig, validation_photometric_error
 from riav_core.adapt.buffer import AdaptationBuffer, AdaptSample, make_sample
 from riav_core.adapt.config import AdaptConfig
@@ -120,7 +120,7 @@ class _StepEngine(FinetuneTrainer):
 
     Trainer.__init__ is deliberately not called: it creates out_dir, seeds the process's generators and sets
     the process's thread count, none of which a running node may have done to it. These are the attributes
-    train_step, _loss, _optimise, _freeze and _set_train_mode read.
+    train_step, _loss, _optimise and _freeze read.
     """
 
     def __init__(self, model: nn.Module, config: FinetuneConfig, device: torch.device) -> None:  # noqa: D107
@@ -410,7 +410,7 @@ class OnlineLearner:
         try:
             candidate_scores = [float(v) for v in self._scorer(self.model, holdout)]
         finally:
-            self._engine._set_train_mode()
+            train_mode_except_frozen(self.model)
         candidate = _mean(candidate_scores)
         serials = {s.serial for s in holdout}
         with self._state_lock:

@@ -382,6 +382,16 @@ def replaces_output(choice: str, score: float, kept: float | None, start: float 
     raise ValueError(f"choice must be 'best', 'latest' or 'average', got {choice!r}")
 
 
+def train_mode_except_frozen(model: torch.nn.Module) -> None:
+    """Train mode, except modules whose own parameters are all frozen: their BatchNorm statistics stay the
+    start's (a frozen F-Net whose running statistics drifted would no longer be the F-Net that was frozen)."""
+    model.train()
+    for module in model.modules():
+        own = list(module.parameters(recurse=False))
+        if own and not any(p.requires_grad for p in own):
+            module.eval()
+
+
 class FinetuneTrainer(Trainer):
     """Trainer with the self-supervised objective, frozen parts, and validation that keeps the best weights."""
 
@@ -414,12 +424,7 @@ class FinetuneTrainer(Trainer):
         self._set_train_mode()
 
     def _set_train_mode(self) -> None:
-        """Train mode, except frozen modules: their BatchNorm statistics stay the start's."""
-        self.model.train()
-        for name, module in self.model.named_modules():
-            own = list(module.parameters(recurse=False))
-            if own and not any(p.requires_grad for p in own):
-                module.eval()
+        train_mode_except_frozen(self.model)
 
     # -- objective -----------------------------------------------------------------------------------
     def _loss(self, batch):
