@@ -18,7 +18,7 @@ import torch
 
 from riav_ros.messages import conversions as cv
 from riav_ros.bag import BagReader, BagWriter
-from riav_ros.tools.demo import DEMO_TOPICS, make_demo_bag
+from riav_ros.tools.demo import BAG_NAME, DEMO_TOPICS, OUTPUT_NAME, make_demo_bag
 from riav_ros.pipeline.params import NodeParams
 from riav_ros.pipeline.depth_pipeline import DepthPipeline
 from riav_ros.tools.replay import main as replay_main, make_params, replay
@@ -155,6 +155,24 @@ def test_replay_cli_exits_130_on_sigterm_with_a_finished_output(small_bag, tmp_p
         summary = make_reader(fh).get_summary()
     assert summary is not None
     assert {c.topic for c in summary.channels.values()} <= {"/depth/image", "/depth/camera_info", "/points"}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_demo_cli_exits_130_on_sigterm_with_a_finished_output(small_bag, tmp_path, tiny_checkpoint):
+    out_dir = tmp_path / "demo"
+    out_dir.mkdir()
+    (out_dir / BAG_NAME).write_bytes(small_bag.read_bytes())  # riav-demo replays a bag it finds in place
+    nodes = [a for k, v in TINY_NODE.items() if k != "gru_iters" for a in ("-p", f"{k}:={v}")]
+    returncode, stdout, stderr = signal_after_first_progress(
+        [str(BIN / "riav-demo"), "--output-dir", str(out_dir), "--checkpoint", str(tiny_checkpoint), *nodes,
+         "-p", "gru_iters:=64"], signal.SIGTERM, timeout=90)
+    assert returncode == 130, stderr
+    from mcap.reader import make_reader
+
+    with open(out_dir / OUTPUT_NAME, "rb") as fh:  # finished: an independent reader finds the summary section
+        assert make_reader(fh).get_summary() is not None
+    assert (out_dir / "demo_depth_metrics.json").is_file()
 
 
 # ------------------------------------------------------------------------------------------- the pipeline

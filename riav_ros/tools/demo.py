@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +37,7 @@ from std_msgs.msg import Header
 from riav_core.model.checkpoint import DEFAULT_WEIGHTS
 from riav_core.data.synthetic import NoiseConfig, make_sequence
 from riav_core.evaluation.metrics import METRIC_NAMES
-from riav_core.stop_signal import INTERRUPTED_EXIT_CODE
+from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_ros.bag import BagWriter
 from riav_ros.messages.conversions import cam_to_world_to_pose_msg, depth_to_image, make_camera_info, numpy_to_image
 from riav_ros.pipeline.params import ParamError
@@ -186,8 +187,9 @@ def format_table(summary: ReplaySummary) -> str:
 
 def run_demo(output_dir: str | Path = "demo_output", *, checkpoint: str | None = None,
              overrides: dict[str, Any] | None = None, progress: TextIO | None = None,
-             bag_kwargs: dict[str, Any] | None = None) -> ReplaySummary:
-    """Make the demo bag if absent, replay it with the evaluation; ``bag_kwargs`` go to make_demo_bag."""
+             bag_kwargs: dict[str, Any] | None = None, stop: threading.Event | None = None) -> ReplaySummary:
+    """Make the demo bag if absent, replay it with the evaluation; ``bag_kwargs`` go to make_demo_bag;
+    ``stop`` set ends the replay early with a finished output (riav_core.stop_signal)."""
     output_dir = Path(output_dir)
     bag = output_dir / BAG_NAME
     params = make_params(overrides=overrides, base={**DEMO_PARAMS, "checkpoint": checkpoint or ""})
@@ -196,7 +198,7 @@ def run_demo(output_dir: str | Path = "demo_output", *, checkpoint: str | None =
         make_demo_bag(partial, progress=progress, overwrite=True, **(bag_kwargs or {}))
         partial.replace(bag)
     return replay(bag, output_dir / OUTPUT_NAME, topics=DEMO_TOPICS, params=params, overwrite=True,
-                  progress=progress)
+                  progress=progress, stop=stop)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -221,15 +223,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"riav-demo: checkpoint not found: {args.checkpoint}", file=sys.stderr)
         return 2
     started = time.monotonic()
+    stop = StopRequest()  # SIGINT and SIGTERM alike: the output bag and the metrics are still finished
+    restore_handlers = stop.install()
     try:
         summary = run_demo(args.output_dir, checkpoint=args.checkpoint, overrides=parse_overrides(args.overrides),
-                           progress=sys.stderr)
+                           progress=sys.stderr, stop=stop.event)
     except ParamError as err:
         print(f"riav-demo: parameter error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # while the bag renders or the model loads: nothing of the output written yet
         print("riav-demo: interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT_CODE
+    finally:
+        restore_handlers()
     print(summary.format())
     print()
     print(format_table(summary))
