@@ -8,8 +8,9 @@ import torch
 
 from riav_core.geometry import pose_from_axis_angle
 from riav_core.train.augment import color_augment, scale_augment
-from riav_core.train.losses import (inverse_depth_l1, photometric_error, photometric_loss, sequence_loss,
-                                    sequence_weights, softargmin_loss, ssim_dissimilarity, warp_for_loss)
+from riav_core.train.losses import (inverse_depth_l1, photometric_error, photometric_loss, pose_errors, pose_loss,
+                                    sequence_loss, sequence_weights, softargmin_loss, ssim_dissimilarity,
+                                    warp_for_loss)
 
 
 def test_sequence_weights_have_the_authors_off_by_one():
@@ -203,3 +204,46 @@ def test_a_stop_request_ends_the_run_after_the_current_step_and_saves(tmp_path):
     trainer.run()
     assert trainer.step == 2
     assert torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=True)["step"] == 2
+
+
+def test_pose_loss_and_errors_hand_computed():
+    # 0.1 rad about z and (3, 0, 4) cm against the identity: |R - I|_F = 2·sqrt(2)·sin(0.05) = 0.1413615,
+    # translation 0.05 m; a second view that is exact adds nothing but halves the mean.
+    T = torch.eye(4).repeat(1, 2, 1, 1)
+    T[0, 0] = pose_from_axis_angle(torch.tensor([0.0, 0.0, 0.1]), torch.tensor([0.03, 0.0, 0.04]))
+    truth = torch.eye(4).repeat(1, 2, 1, 1)
+    assert pose_loss(T, truth).item() == pytest.approx((0.1413615 + 0.05) / 2, abs=1e-6)
+    assert pose_loss(T, truth, translation_weight=10.0).item() == pytest.approx((0.1413615 + 0.5) / 2, abs=1e-6)
+    angle, distance = pose_errors(T, truth)
+    assert angle[0].tolist() == pytest.approx([0.1, 0.0], abs=1e-3)
+    assert distance[0].tolist() == pytest.approx([0.05, 0.0], abs=1e-7)
+
+
+@pytest.mark.slow
+def test_the_pose_objective_trains_the_pose_net_alone_towards_the_true_poses(tmp_path):
+    from riav_core.data.datasets import SampleConfig, SyntheticDataset, SyntheticDatasetConfig
+    from riav_core.data.synthetic import NoiseConfig
+    from riav_core.train.trainer import TrainConfig, Trainer
+
+    data = SyntheticDataset([5], SyntheticDatasetConfig(num_frames=60, samples_per_sequence=1,
+                                                        noise=NoiseConfig(pose_rotation_deg=1.0,
+                                                                          pose_translation_m=0.02),
+                                                        sample=SampleConfig(height=64, width=64)))
+    batch = {k: v[None] for k, v in data[0].items()}
+    assert not torch.equal(batch["cam_to_world_noisy"], batch["cam_to_world"])
+    config = TrainConfig(variant="pose", height=64, width=64, iters=2, steps=15, lr=1e-3, out_dir=str(tmp_path),
+                         color_augment=False, scale_augment=False, preview_every=0, checkpoint_every=1000,
+                         resume=False, gt_pose_input_prob=0.0, objective="pose")
+    torch.manual_seed(0)
+    trainer = Trainer(config, dataset=data)
+    start = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    rows = [trainer.train_step(batch) for _ in range(15)]
+    # The given poses err by the same amount every step; the corrected ones approach the truth.
+    assert rows[0]["given_rotation_deg"] == pytest.approx(rows[-1]["given_rotation_deg"])
+    assert rows[-1]["loss"] < 0.5 * rows[0]["loss"], [r["loss"] for r in rows]
+    assert rows[-1]["rotation_deg"] < rows[-1]["given_rotation_deg"]
+    changed = {k for k, v in trainer.model.state_dict().items() if not torch.equal(v, start[k])}
+    assert changed and all(k.startswith(("pose_encoder.", "pose.")) for k in changed), sorted(changed)[:5]
+    assert any(k.startswith("pose_encoder.") and k.endswith("running_mean") for k in changed)
+    with pytest.raises(ValueError, match="needs a variant with a pose net"):
+        Trainer(TrainConfig(**{**config.__dict__, "variant": "base"}), dataset=data)

@@ -132,7 +132,8 @@ def test_every_recipe_stage_is_shipped_and_each_starts_from_the_previous_one():
 
     stages = ["1_matching.yaml", "2_whole_model.yaml", "3_matching_continue.yaml", "4_whole_model_continue.yaml",
               "5_plane_range.yaml", "6_pose_noise.yaml", "7_finetune_320.yaml"]
-    continuations = ["8_real_pose_noise.yaml", "gpu.yaml"]  # from the packaged weights, the end of stage 7
+    # from the packaged weights, the end of stage 7
+    continuations = ["8_real_pose_noise.yaml", "9_pose_net.yaml", "gpu.yaml"]
     assert set(stages) | set(continuations) == set(SHIPPED_TRAINING_CONFIGS)
     values = [yaml.safe_load((TRAINING_CONFIG_DIR / name).read_text()) for name in stages]
     assert "init_checkpoint" not in values[0]
@@ -155,6 +156,8 @@ def test_shipped_training_configs_parse_and_never_train_on_benchmark_seeds(name)
     assert config.steps > 0 and config.height % 32 == 0 and config.width % 32 == 0
     if "matching" in name:
         assert config.objective == "matching"
+    elif "pose_net" in name:
+        assert config.objective == "pose" and config.gt_pose_input_prob == 0.0   # pass 1's depth, as at test time
     else:
         assert config.objective == "paper" and config.matching_weight > 0
     if config.real_data:  # real frames: only the part of the recording before its held-out tail

@@ -105,6 +105,37 @@ class RIAVMVS(nn.Module):
                                      for k, v in out.items()})
         return out
 
+    def correct_poses(self, images: torch.Tensor, intrinsics: torch.Tensor, T: torch.Tensor,
+                      warp_depth: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The residual pose net on every source (paper §3.6): warp it into the reference with `warp_depth`
+        [B,1,H,W], predict ΔT_j and correct T_j [B,V,4,4] (reference-to-source) to ΔT_j · T_j."""
+        residuals, warped = [], []
+        for j in range(T.shape[1]):
+            src_warped = warp_with_depth(images[:, j + 1], warp_depth, T[:, j], intrinsics[:, j + 1], intrinsics[:, 0])
+            residuals.append(residual_pose(self.pose_encoder, self.pose, images[:, 0], src_warped))
+            warped.append(src_warped)
+        delta_T = torch.stack([r[0] for r in residuals], 1)                      # [B,V,4,4]
+        return {"residual_pose": delta_T, "relative_pose_corrected": delta_T @ T,
+                "residual_axis_angle": torch.stack([r[1] for r in residuals], 1),
+                "residual_translation": torch.stack([r[2] for r in residuals], 1),
+                "warped_sources": torch.stack(warped, 1)}
+
+    def pose_pass(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, iters: int,
+                  depth_range: tuple[float, float] | None = None,
+                  pose_input_depth: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Depth pass 1 (no gradient) and the pose net on its depth, without pass 2: what training the pose net
+        on its own needs (`relative_pose` as given, `relative_pose_corrected` and the rest of correct_poses)."""
+        if not self.config.use_pose_net:
+            raise ValueError(f"the {self.variant} variant has no pose net")
+        bins, fine_bins = self._validated_planes(images, intrinsics, cam_to_world, depth_range)
+        T = relative_poses(cam_to_world)
+        with torch.no_grad():
+            encoding = self.depth.encode(images)
+            K_quarter = pyramid_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
+            first = self.depth.refine(encoding, T, K_quarter, bins, fine_bins, iters, False)
+        warp_depth = first.depth if pose_input_depth is None else pose_input_depth
+        return {"relative_pose": T, "depth_pass1": first.depth, **self.correct_poses(images, intrinsics, T, warp_depth)}
+
     def predict(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, iters: int,
                 planes: tuple[torch.Tensor, torch.Tensor], return_iterations: bool = False,
                 pose_input_depth: torch.Tensor | None = None,
@@ -116,7 +147,6 @@ class RIAVMVS(nn.Module):
         bins, fine_bins = planes
         K_quarter = pyramid_intrinsics(intrinsics, 1.0 / UPSAMPLE, 1.0 / UPSAMPLE)
         T = relative_poses(cam_to_world)
-        n = images.shape[1]
         all_iters = return_iterations or self.training
         encoding = self.depth.encode(images, keep_debug)
         out = cast(ModelOutput, {"relative_pose": T})  # `depth` is set below, whatever the variant
@@ -127,22 +157,10 @@ class RIAVMVS(nn.Module):
             with torch.no_grad():
                 first = self.depth.refine(encoding, T, K_quarter, bins, fine_bins, iters, return_iterations)
             warp_depth = first.depth.detach() if pose_input_depth is None else pose_input_depth
-            residuals, warped = [], []
-            for j in range(n - 1):
-                src_warped = warp_with_depth(images[:, j + 1], warp_depth, T[:, j], intrinsics[:, j + 1],
-                                             intrinsics[:, 0])
-                delta, axis_angle, translation = residual_pose(self.pose_encoder, self.pose, images[:, 0],
-                                                               src_warped)
-                residuals.append((delta, axis_angle, translation))
-                warped.append(src_warped)
-            delta_T = torch.stack([r[0] for r in residuals], 1)                      # [B,V,4,4]
-            T_corrected = delta_T @ T
-            final = self.depth.refine(encoding, T_corrected, K_quarter, bins, fine_bins, iters, all_iters,
-                                      with_confidence=self.has_confidence)
-            out.update(residual_pose=delta_T, relative_pose_corrected=T_corrected,
-                       residual_axis_angle=torch.stack([r[1] for r in residuals], 1),
-                       residual_translation=torch.stack([r[2] for r in residuals], 1),
-                       depth_pass1=first.depth, warped_sources=torch.stack(warped, 1))
+            correction = self.correct_poses(images, intrinsics, T, warp_depth)
+            final = self.depth.refine(encoding, correction["relative_pose_corrected"], K_quarter, bins, fine_bins,
+                                      iters, all_iters, with_confidence=self.has_confidence)
+            out.update(correction, depth_pass1=first.depth)
             if return_iterations:
                 out["depth_iters_pass1"] = first.depth_iters
             if keep_debug:

@@ -4,6 +4,8 @@ total = Σ_t γ^(T−t−1) · L1inv(depth_t)            sequence loss over the 
       + γ^(T−2) · L1inv(upsampled soft-argmin)     the cost volume's own depth, masked by gt > 0
       + photometric(SSIM + L1, min over sources)   pose variants only; trains the pose net and the depth
       [+ w · two-hot CE on the cost volume]          optional (matching_weight, 0 = the authors' objective)
+
+`pose_loss` is the project's supervised objective for the pose net alone (TrainConfig objective "pose").
 """
 from __future__ import annotations
 
@@ -140,3 +142,21 @@ def total_loss(out: dict, batch: dict, depth_range: tuple[float, float], num_ite
             config.ssim_weight)
     loss = sum(parts.values())
     return loss, {k: float(v.detach()) for k, v in parts.items()}
+
+
+def pose_errors(T: torch.Tensor, T_true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per view [...]: rotation angle (radians) and translation distance (metres) between two sets of rigid
+    transforms [..., 4, 4]; for logging (the angle's arccos has no useful gradient at zero)."""
+    R = T[..., :3, :3] @ T_true[..., :3, :3].transpose(-1, -2)
+    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+    return torch.arccos(cos), (T[..., :3, 3] - T_true[..., :3, 3]).norm(dim=-1)
+
+
+def pose_loss(T: torch.Tensor, T_true: torch.Tensor, translation_weight: float = 1.0) -> torch.Tensor:
+    """Supervised relative-pose error of the corrected poses T [B,V,4,4] against the truth: the Frobenius
+    distance of the rotations (√2·angle for small angles, smooth at zero) plus the translation distance in
+    metres × `translation_weight`, averaged over views. At the scale of SLAM error (1°, 2 cm) both terms
+    are about 0.02, so neither dominates."""
+    rotation = (T[..., :3, :3] - T_true[..., :3, :3]).flatten(-2).norm(dim=-1)
+    translation = (T[..., :3, 3] - T_true[..., :3, 3]).norm(dim=-1)
+    return (rotation + translation_weight * translation).mean()

@@ -30,6 +30,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from riav_core.atomic_file import torch_save_atomically
+from riav_core.geometry import relative_poses
 from riav_core.model.checkpoint import build_model, load_model, save_checkpoint
 from riav_core.model.config import DEFAULT_ITERS
 from riav_core.model.riavmvs import RIAVMVS
@@ -37,14 +38,14 @@ from riav_core.text import clip_repr, first_line
 from riav_core.train.augment import color_augment, scale_augment
 from riav_core.train.averaging import WeightAverage
 from riav_core.train.batchnorm import recalibrate_batchnorm, set_batchnorm_momentum
-from riav_core.train.losses import LossConfig, total_loss
+from riav_core.train.losses import LossConfig, pose_errors, pose_loss, total_loss
 from riav_core.train.matching import matching_loss
 from riav_core.train.run_state import RunStateError, identity_differences, summarise
 
 TRAIN_STATE_FORMAT = "riav_ros.train_state/1"
 #: The files a run writes in `out_dir` (previews aside): what starting a run afresh may remove, nothing else.
 RUN_FILES = ("last.pt", "model.pt", "model_averaged.pt", "log.csv")
-OBJECTIVES = ("paper", "matching")
+OBJECTIVES = ("paper", "matching", "pose")
 #: TrainConfig fields a resumed run may change: its budget, where it runs and how often it reports.
 FREE_ON_RESUME = frozenset({"steps", "max_minutes", "device", "num_threads", "num_workers", "out_dir", "resume",
                             "checkpoint_every", "log_every", "preview_every"})
@@ -123,6 +124,8 @@ class TrainConfig:
     seed: int = 0
     #: "paper": the authors' objective on the whole model. "matching": matching pre-training of F-Net alone
     #: (two-hot cross-entropy on the cost volume, see matching.py), the stand-in for an ImageNet start.
+    #: "pose": the pose net alone, supervised by the true relative poses (losses.pose_loss) from the given
+    #: (noisy) ones and depth pass 1; the depth net, BatchNorm statistics included, stays as it started.
     objective: str = "paper"
     #: BatchNorm momentum for F-Net while training (0 = keep MnasNet's 0.0003, right only for a pretrained
     #: start; from scratch its running statistics lag far behind, see batchnorm.py).
@@ -154,6 +157,9 @@ class TrainConfig:
             raise ValueError(f"grad_accumulation is a number of batches (>= 1), got {self.grad_accumulation}")
         if self.average_start is not None and not 0.0 <= self.average_start <= 1.0:
             raise ValueError(f"average_start is a fraction of the run (0-1) or None, got {self.average_start}")
+        if self.objective == "pose" and self.bn_recalibration_samples:
+            raise ValueError("objective 'pose' keeps the depth net's BatchNorm statistics as they started; "
+                             "bn_recalibration_samples would re-measure them")
         if bool(self.real_data) != (0.0 < self.real_share < 1.0):
             raise ValueError(f"real_data and a real_share in (0, 1) go together, got real_data "
                              f"{clip_repr(self.real_data)} and real_share {clip_repr(self.real_share)}")
@@ -317,6 +323,9 @@ class Trainer:
         #: Called with every step's row (loss parts, seconds, step) after the step: progress bars, monitors.
         self.on_step: Callable[[dict[str, float]], None] | None = None
         self._resume()
+        if config.objective == "pose" and not (self.model.config.use_pose_net and not self.distributed):
+            raise ValueError(f"objective 'pose' needs a variant with a pose net (this is {self.model.variant}) "
+                             "and one process (it trains without DistributedDataParallel)")
         trained = MatchingStage(self.model) if config.objective == "matching" else self.model
         self.net = (DistributedDataParallel(trained, device_ids=[self.device.index] if self.device.type == "cuda"
                                             else None, find_unused_parameters=True)
@@ -434,6 +443,8 @@ class Trainer:
         images = color_augment(batch["images"]) if cfg.color_augment else batch["images"]
         if cfg.objective == "matching":
             return self._matching_loss(batch, images)
+        if cfg.objective == "pose":
+            return self._pose_loss(batch, images)
         pose_input_depth = None
         if self.model.config.use_pose_net and random.random() < cfg.gt_pose_input_prob:
             pose_input_depth = batch["depth"]
@@ -462,6 +473,26 @@ class Trainer:
             row["skipped_nonfinite"] = 1.0
         self.step += 1
         return grad_norm
+
+    def _pose_loss(self, batch: dict[str, torch.Tensor], images: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """The pose objective on one batch: pass 1 and the pose net from the given poses, as at test time (pass 1's
+        depth warps the pose-net input, ground truth `gt_pose_input_prob` of the time), against the true poses."""
+        cfg = self.config
+        pose_input_depth = batch["depth"] if random.random() < cfg.gt_pose_input_prob else None
+        self.model.depth.eval()  # not trained: in train mode its BatchNorm statistics would still move
+        given = batch.get("cam_to_world_noisy", batch["cam_to_world"])
+        out = self.model.pose_pass(images, batch["intrinsics"], given, cfg.iters, (cfg.min_depth, cfg.max_depth),
+                                   pose_input_depth)
+        truth = relative_poses(batch["cam_to_world"])
+        loss = pose_loss(out["relative_pose_corrected"], truth)
+        self._last = (batch, out["depth_pass1"])  # the depth the pose net saw, for previews
+        with torch.no_grad():
+            rotation, translation = pose_errors(out["relative_pose_corrected"], truth)
+            given_rotation, given_translation = pose_errors(out["relative_pose"], truth)
+        return loss, {"loss": float(loss.detach()), "rotation_deg": math.degrees(float(rotation.mean())),
+                      "translation_cm": 100 * float(translation.mean()),
+                      "given_rotation_deg": math.degrees(float(given_rotation.mean())),
+                      "given_translation_cm": 100 * float(given_translation.mean())}
 
     def _matching_loss(self, batch: dict[str, torch.Tensor], images: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Matching pre-training's loss on one batch, with the true poses (the pose net is not part of it)."""
@@ -538,8 +569,11 @@ class Trainer:
 
     def log_keys(self) -> list[str]:
         """Columns of log.csv and the printed log line."""
-        return (["step", "loss", "matching", "plane_error", "peak_probability"] if self.config.objective == "matching"
-                else ["step", "loss", "sequence", "softargmin", "photometric", "matching", "abs_rel"]) + ["grad_norm", "lr", "seconds"]
+        columns = {"matching": ["step", "loss", "matching", "plane_error", "peak_probability"],
+                   "pose": ["step", "loss", "rotation_deg", "translation_cm", "given_rotation_deg",
+                            "given_translation_cm"]}
+        default = ["step", "loss", "sequence", "softargmin", "photometric", "matching", "abs_rel"]
+        return columns.get(self.config.objective, default) + ["grad_norm", "lr", "seconds"]
 
     def _log(self, path: Path, window: list[dict[str, float]], writer):
         keys = self.log_keys()
