@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from riav_core import load_model  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
+from riav_core.pose_alignment import PoseAlignmentConfig  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from stamp import measurement_stamp  # noqa: E402
@@ -52,6 +53,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--sequences", type=int, default=8)
     p.add_argument("--max-predictions", type=int, default=None, help="cap per level, round-robin over sequences")
     p.add_argument("--no-sweep", action="store_true", help="leave the plane sweep out")
+    p.add_argument("--pose-alignment", action="store_true",
+                   help="also score each checkpoint with photometric pose alignment (riav_core.pose_alignment)")
+    p.add_argument("--alignment-rounds", type=int, default=PoseAlignmentConfig().rounds,
+                   help="with --pose-alignment: at most this many align-and-predict rounds")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--cache-dir", type=Path, default=bm.DEFAULT_CACHE_DIR, help="where rendered levels are kept")
     return p.parse_args(argv)
@@ -75,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     models = {label: load_model(path).eval() for label, path in checkpoints(args.checkpoint).items()}
     depth_range = next(iter(models.values())).config.trained_depth_range
     methods = {label: bm.model_method(model, args.iters) for label, model in models.items()}
+    if args.pose_alignment:
+        methods.update({f"{label} + pose alignment": bm.model_method(model, args.iters,
+                                                                      pose_alignment=PoseAlignmentConfig(rounds=args.alignment_rounds))
+                        for label, model in models.items()})
     if not args.no_sweep:
         methods[SWEEP] = bm.plane_sweep_method(depth_range, 64)
     started = time.monotonic()

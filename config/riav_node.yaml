@@ -18,6 +18,7 @@
     min_depth: 0.0                # metres; 0 = the checkpoint's trained range (official ScanNet: 0.25-20; packaged: 0.4-10)
     max_depth: 0.0
     depth_range_mode: fixed       # fixed | auto (planes follow the previous prediction within min..max)
+    pose_alignment: false         # runtime; true: align each given pose to the first depth pass (SLAM-level pose error)
     # keyframes (DeepVideoMVS rules)
     keyframe_buffer_size: 30      # read-only
     keyframe_pose_distance: 0.1

@@ -296,3 +296,27 @@ def test_evaluation_reads_a_16uc1_prediction_as_millimetres():
     evaluator.add_prediction(cv.depth_to_image(np.full((32, 32), 2.2, np.float32), header, "16UC1"))  # 2200 mm
     (frame,) = evaluator.finish().frames
     assert frame.status == "scored" and frame.metrics["abs_rel"] == pytest.approx(0.1, abs=1e-6)
+
+
+def test_pose_alignment_reaches_the_model_and_is_refused_where_it_cannot_run(tiny_checkpoint, tiny_model,
+                                                                              synthetic_stream):
+    from riav_core.pose_alignment import PoseAlignmentConfig
+
+    model = riav_core.build_model("full")
+    calls: list[dict] = []
+
+    def recorded(images, intrinsics, cam_to_world, **kwargs):
+        calls.append(kwargs)
+        return model(images, intrinsics, cam_to_world, **kwargs)
+
+    recorded.variant, recorded.has_confidence, recorded.config = model.variant, model.has_confidence, model.config
+    run = Run(_params(tiny_checkpoint, pose_alignment=True), recorded, synthetic_stream())
+    run.feed(range(2))
+    assert len(run.of("depth")) == 1 and calls[-1]["pose_alignment"] == PoseAlignmentConfig()
+    run.pipeline.update_params(run.pipeline.params.with_changes({"pose_alignment": False}))   # runtime
+    run.feed(range(2, 12))
+    assert len(calls) >= 2 and "pose_alignment" not in calls[-1]
+    with pytest.raises(ParamError, match="pose_alignment needs a variant with a pose net"):
+        DepthPipeline(_params(tiny_checkpoint, pose_alignment=True), lambda key, msg: None, model=tiny_model)
+    with pytest.raises(ParamError, match="pose_alignment needs backend torch"):
+        _params(tiny_checkpoint, pose_alignment=True, backend="onnxruntime").validate()

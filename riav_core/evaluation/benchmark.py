@@ -41,6 +41,7 @@ from riav_core.data import realism, synthetic
 from riav_core.evaluation.metrics import METRIC_NAMES, MetricsAccumulator, MetricsConfig
 from riav_core.evaluation.plane_sweep import plane_sweep_depth
 from riav_core.model.config import DEFAULT_ITERS
+from riav_core.pose_alignment import PoseAlignmentConfig
 
 TRAINING_SEED_LIMIT = 10**6  # synthetic training draws seeds below this; the benchmark only at or above it
 CACHE_VERSION = 1  # bump when rendering or the stored layout changes, so stale caches are not reused
@@ -285,17 +286,18 @@ def _sequence_from_dict(d: dict) -> RenderedSequence:
 
 
 def model_method(model: torch.nn.Module, iters: int = DEFAULT_ITERS, depth_range: tuple[float, float] | None = None,
-                 precision: str = "fp32") -> Method:
+                 precision: str = "fp32", pose_alignment: PoseAlignmentConfig | None = None) -> Method:
     """The learned model as a method; runs on the model's device, returns CPU depth (so timing includes sync).
 
-    depth_range: the planes in metres; None = the range the checkpoint was trained with.
+    depth_range: the planes in metres; None = the range the checkpoint was trained with. pose_alignment: see
+    RIAVMVS.forward.
     """
     device = next(model.parameters()).device
 
     def run(images: Tensor, intrinsics: Tensor, cam_to_world: Tensor) -> Tensor:
         with torch.inference_mode():
             out = model(images.to(device), intrinsics.to(device), cam_to_world.to(device), iters=iters,
-                        depth_range=depth_range, precision=precision)
+                        depth_range=depth_range, precision=precision, pose_alignment=pose_alignment)
         return out["depth"].float().cpu()
 
     return run

@@ -24,6 +24,7 @@ import torch
 from riav_core.cli_alias import add_hidden_alias
 from riav_core.model.checkpoint import DEFAULT_WEIGHTS, load_model
 from riav_core.data.rgbd_folder import FrameRange, parse_frame_range, read_registration
+from riav_core.pose_alignment import PoseAlignmentConfig
 from riav_core.evaluation.benchmark import (DEFAULT_CACHE_DIR, BenchmarkConfig, EvalSet, build_benchmark,
                                             evaluate_method, metrics_by_baseline, model_method, plane_sweep_method,
                                             relative_improvement, renderer_fingerprint, selection_fingerprint)
@@ -107,6 +108,9 @@ def build_parser(add_sources: SourceHook | None = None) -> argparse.ArgumentPars
                         "into the colour camera, colour K and colour-camera poses")
     p.add_argument("--pose-noise", type=parse_pose_noise, default=(0.0, 0.0), metavar="DEG,METRES",
                    help="noise on the given synthetic poses (default 0,0)")
+    p.add_argument("--pose-alignment", action="store_true",
+                   help="model: align each given pose photometrically to the first depth pass before the pose "
+                        "net (riav_core.pose_alignment; a guard against SLAM-level pose error)")
     p.add_argument("--planes", type=int, help="plane-sweep planes (default: the model's coarse bins, else 64)")
     p.add_argument("--plane-range", type=float, nargs=2, metavar=("MIN", "MAX"),
                    help="depth range of both methods' planes, metres (default: the checkpoint's trained range, "
@@ -197,11 +201,13 @@ def evaluate(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     setup = dict(setup, checkpoint=None if checkpoint is None else str(checkpoint), device=str(device))
     plane_range = _plane_range(args, model)
     setup["plane_range"] = list(plane_range)
+    setup["pose_alignment"] = bool(args.pose_alignment)
     planes = args.planes or (model.config.num_bins if model is not None else 64)
     log_progress(args, f"riav-eval: planes {plane_range[0]:g}-{plane_range[1]:g} m; ground truth scored over "
                f"{eval_set.metrics_config.min_depth:g}-{eval_set.metrics_config.max_depth:g} m")
     methods = {
-        "model": lambda: model_method(model, args.gru_iters, plane_range),
+        "model": lambda: model_method(model, args.gru_iters, plane_range,
+                                      pose_alignment=PoseAlignmentConfig() if args.pose_alignment else None),
         "plane_sweep": lambda: plane_sweep_method(plane_range, planes, device=device),
     }
     results: dict[str, dict[str, Any]] = {}

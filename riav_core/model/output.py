@@ -36,6 +36,7 @@ class ModelOutput(_Always, total=False):
     residual_translation: Tensor  #: [B,V,3] metres
     depth_pass1: Tensor  #: [B,1,H,W] the first pass's depth (with the given poses)
     warped_sources: Tensor  #: [B,V,3,H,W] the sources warped into the reference with that depth
+    relative_pose_aligned: Tensor  #: [B,V,4,4] the poses after photometric alignment; with pose_alignment only
 
     # -- return_iterations (or training) ----------------------------------------------------------------------
     depth_iters: List[Tensor]  #: T + 1 of [B,1,H,W]: the start, then after every iteration

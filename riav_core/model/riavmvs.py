@@ -12,6 +12,8 @@ Pass 2 reuses the pose-independent encoding of pass 1 (the authors recompute it;
 """
 from __future__ import annotations
 
+import dataclasses
+
 from typing import cast
 
 import torch
@@ -23,6 +25,7 @@ from riav_core.model.depth_net import DepthNet, DepthPass, UPSAMPLE
 from riav_core.model.output import ModelOutput
 from riav_core.geometry import inverse_depth_bins, pyramid_intrinsics, relative_poses, warp_with_depth
 from riav_core.model.pose_net import PoseDecoder, PoseEncoder, residual_pose
+from riav_core.pose_alignment import PoseAlignmentConfig, align_poses
 from riav_core.model.precision import autocast_dtype
 
 SIZE_MULTIPLE = 32
@@ -82,7 +85,8 @@ class RIAVMVS(nn.Module):
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                 iters: int | None = None, depth_range: tuple[float, float] | None = None,
                 return_iterations: bool = False, pose_input_depth: torch.Tensor | None = None,
-                keep_debug: bool = False, precision: str = "fp32") -> ModelOutput:
+                keep_debug: bool = False, precision: str = "fp32",
+                pose_alignment: PoseAlignmentConfig | None = None) -> ModelOutput:
         """Depth of view 0 from N ≥ 2 posed views.
 
         iters: GRU iterations per depth pass (default: the config's). depth_range: (min, max) metres of the
@@ -92,14 +96,18 @@ class RIAVMVS(nn.Module):
         instead of the pass-1 prediction (the authors' training does so with ground truth 40% of the time).
         precision: "fp32" (default; what parity is defined for), or "bf16"/"fp16" autocast where the device runs
         them natively (riav_core.model.precision; elsewhere a ValueError, never a silently emulated slow path).
+        pose_alignment: align each given pose photometrically to pass 1's depth before the pose net
+        (riav_core.pose_alignment; pose variants only; None, the default, is the authors' inference).
         """
+        if pose_alignment is not None and not self.config.use_pose_net:
+            raise ValueError(f"pose_alignment needs the first depth pass of a pose variant; {self.variant} has one pass")
         dtype = autocast_dtype(precision, images.device)
         iters = self.config.default_iters if iters is None else int(iters)
         validate_iters(iters)
         planes = self._validated_planes(images, intrinsics, cam_to_world, depth_range)
         with torch.autocast(images.device.type, dtype=dtype, enabled=dtype is not None):
             out = self.predict(images, intrinsics, cam_to_world, iters, planes, return_iterations,
-                               pose_input_depth, keep_debug)
+                               pose_input_depth, keep_debug, pose_alignment)
         if dtype is not None:
             out = cast(ModelOutput, {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v)
                                      for k, v in out.items()})
@@ -136,10 +144,22 @@ class RIAVMVS(nn.Module):
         warp_depth = first.depth if pose_input_depth is None else pose_input_depth
         return {"relative_pose": T, "depth_pass1": first.depth, **self.correct_poses(images, intrinsics, T, warp_depth)}
 
+    def _aligned_poses(self, encoding, images, intrinsics, T, depth, K_quarter, planes, iters,
+                       config: PoseAlignmentConfig, pose_input_depth) -> tuple[torch.Tensor, torch.Tensor]:
+        """Photometric alignment rounds (riav_core.pose_alignment): align T to `depth`, and while an alignment
+        was adopted run pass 1 again with the aligned poses and align to its depth. Returns the poses and the
+        depth that warps the pose-net input (the last pass's, or pose_input_depth when given)."""
+        with torch.no_grad():
+            T, adopted = align_poses(images, intrinsics, T, depth, config)
+            for _ in range(config.rounds - 1 if adopted else 0):  # the given poses were wrong: keep refining
+                depth = self.depth.refine(encoding, T, K_quarter, planes[0], planes[1], iters, False).depth
+                T, _ = align_poses(images, intrinsics, T, depth, dataclasses.replace(config, accept_below=1.0))
+        return T, depth if pose_input_depth is None else pose_input_depth
+
     def predict(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, iters: int,
                 planes: tuple[torch.Tensor, torch.Tensor], return_iterations: bool = False,
                 pose_input_depth: torch.Tensor | None = None,
-                keep_debug: bool = False) -> ModelOutput:
+                keep_debug: bool = False, pose_alignment: PoseAlignmentConfig | None = None) -> ModelOutput:
         """The forward pass proper, for already validated inputs and given (coarse, fine) planes [D], [D_fine].
 
         No Python branch here depends on a tensor's value, so a tracer (the ONNX export) records it as one graph.
@@ -157,6 +177,10 @@ class RIAVMVS(nn.Module):
             with torch.no_grad():
                 first = self.depth.refine(encoding, T, K_quarter, bins, fine_bins, iters, return_iterations)
             warp_depth = first.depth.detach() if pose_input_depth is None else pose_input_depth
+            if pose_alignment is not None:  # a Python choice, not a tensor's value: traced exports pass None
+                T, warp_depth = self._aligned_poses(encoding, images, intrinsics, T, first.depth, K_quarter, planes,
+                                                    iters, pose_alignment, pose_input_depth)
+                out["relative_pose_aligned"] = T
             correction = self.correct_poses(images, intrinsics, T, warp_depth)
             final = self.depth.refine(encoding, correction["relative_pose_corrected"], K_quarter, bins, fine_bins,
                                       iters, all_iters, with_confidence=self.has_confidence)

@@ -49,6 +49,7 @@ from riav_core.adapt.learner import Scorer
 from riav_core.auto_plane_range import AutoPlaneRange
 from riav_core.geometry import resize_intrinsics
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
+from riav_core.pose_alignment import PoseAlignmentConfig
 from riav_core.text import clip_repr
 from riav_ros.pipeline.backend import (DepthBackend, check_device, make_backend, prediction_details,
                                        use_background_exports)
@@ -353,7 +354,7 @@ class DepthPipeline:
         shared = model is not None and hasattr(model, "background_exports")
         self.model: DepthBackend = model if shared else make_backend(
             params, model if model is not None else load_model_for(params))
-        self._check_min_confidence(params)
+        self._check_model_params(params)
         self._active = _Active(params, params.depth_range(self.model.config.trained_depth_range))
         self.device = torch.device(params.device)
         self.wanted_outputs: frozenset[str] = frozenset(OUTPUT_KEYS) - frozenset(ON_REQUEST_OUTPUTS)
@@ -416,16 +417,20 @@ class DepthPipeline:
             optimal_t_score=params.optimal_t_score, optimal_R_score=params.optimal_R_score,
             tracking_lost_timeout_s=params.tracking_lost_timeout or None)
 
-    def _check_min_confidence(self, params: NodeParams) -> None:
-        """Refuse min_confidence > 0 without a confidence head: silently ignoring it would publish unfiltered depth."""
+    def _check_model_params(self, params: NodeParams) -> None:
+        """Refuse what the loaded model cannot do: silently ignoring min_confidence would publish unfiltered
+        depth, silently ignoring pose_alignment would trust the given poses."""
         if params.min_confidence > 0 and not self.model.has_confidence:
             raise ParamError(f"min_confidence={params.min_confidence:g} needs a model with a confidence head, but "
                              f"the {self.model.variant} variant has none (set min_confidence to 0 or load a "
                              f"full-variant checkpoint)")
+        if params.pose_alignment and not self.model.config.use_pose_net:
+            raise ParamError(f"pose_alignment needs a variant with a pose net (pose or full), but the "
+                             f"{self.model.variant} variant has one depth pass only")
 
     def update_params(self, params: NodeParams) -> None:
         """Apply runtime-changeable parameters; the next prediction uses them (read-only ones must not differ)."""
-        self._check_min_confidence(params)
+        self._check_model_params(params)
         planes = params.depth_range(self.model.config.trained_depth_range)  # a crossed range is refused
         old, self._active = self.params, _Active(params, planes)
         self._sync.max_pose_gap = params.max_pose_gap
@@ -724,8 +729,9 @@ class DepthPipeline:
         if self._learner is not None:  # the newest adopted weights, whole, between two predictions
             self._learner.slot.apply_if_newer(self.model)  # type: ignore[arg-type]
         with torch.inference_mode():
+            alignment = {"pose_alignment": PoseAlignmentConfig()} if params.pose_alignment else {}
             out = self.model(images, intrinsics, poses, iters=params.gru_iters, depth_range=planes,
-                             precision=params.precision)
+                             precision=params.precision, **alignment)
         depth = out["depth"][0, 0].float().cpu().numpy()
         confidence = out.get("confidence")
         if confidence is not None:

@@ -119,6 +119,10 @@ class NodeParams:
     depth_range_mode: str = _p("fixed", "fixed: planes over min_depth-max_depth; auto: planes follow the previous "
                                "prediction's depth percentiles within that range (reset on tracking loss, time "
                                "jumps, low confidence)", runtime=True, choices=("fixed", "auto"))
+    pose_alignment: bool = _p(False, "Align each given pose photometrically to the first depth pass before the "
+                              "pose net (riav_core.pose_alignment): a guard against SLAM-level pose error, the same "
+                              "depth where the poses are right, about 1 s more per prediction at 320x256 on 2 CPU "
+                              "threads; torch backend, pose and full variants", runtime=True)
     # -- keyframes (DeepVideoMVS rules) ------------------------------------------------------------
     keyframe_buffer_size: int = _p(30, "Keyframes kept for measurement-frame selection", min=2, max=200, step=1)
     keyframe_pose_distance: float = _p(0.1, "Combined pose distance from the last keyframe that makes a new "
@@ -330,6 +334,9 @@ class NodeParams:
         reason = backend_precision_reason(self.precision, self.backend, self.device.split(":")[0])
         if reason is not None:
             raise ParamError(reason)
+        if self.pose_alignment and self.backend != "torch":
+            raise ParamError(f"pose_alignment needs backend torch (an exported graph runs the authors' inference "
+                             f"only), not {clip_repr(self.backend)}")
         if self.adapt and self.backend != "torch":
             raise ParamError(f"adapt needs backend torch (the learner trains the torch model), not "
                              f"{clip_repr(self.backend)}")
