@@ -176,6 +176,16 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("finetune_scale_augmented_by_default", "fine-tuning", "riav_core/train/finetune.py",
            "    scale_augment: bool = False\n", "    scale_augment: bool = True\n",
            ("test/test_finetune.py", "-k", "recorded_metric_scale")),
+    # -- training runs and pose alignment ------------------------------------------------------------------
+    Mutant("train_resumes_another_configuration", "training", "riav_core/train/trainer.py",
+           "        if differences:\n            raise RunStateError", "        if False:\n            raise RunStateError",
+           ("test/test_train_state.py", "-k", "another_configuration")),
+    Mutant("pose_alignment_always_adopted", "pose alignment", "riav_core/pose_alignment.py",
+           "    if ratio < config.accept_below:\n", "    if ratio < 10.0:\n",
+           ("test/test_pose_alignment.py",)),
+    Mutant("pose_alignment_step_uphill", "pose alignment", "riav_core/pose_alignment.py",
+           "            update = -torch.linalg.solve(H, g)", "            update = torch.linalg.solve(H, g)",
+           ("test/test_pose_alignment.py",)),
 )
 
 

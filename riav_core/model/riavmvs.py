@@ -13,7 +13,6 @@ Pass 2 reuses the pose-independent encoding of pass 1 (the authors recompute it;
 from __future__ import annotations
 
 import dataclasses
-
 from typing import cast
 
 import torch
