@@ -58,18 +58,25 @@ def _delta(xi: torch.Tensor) -> torch.Tensor:
     return pose_from_axis_angle(xi[:3], xi[3:])
 
 
-def _residuals(reference: torch.Tensor, source: torch.Tensor, depth: torch.Tensor, K_ref: torch.Tensor,
-               K_src: torch.Tensor, T: torch.Tensor, xi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-pixel reference − warped source [H*W] and whether the pixel lands inside the source [H*W].
+def _back_projected(depth: torch.Tensor, K_ref: torch.Tensor) -> torch.Tensor:
+    """The reference pixels' 3-D points [3, H*W] in the reference camera (pixel centres at integer coordinates)."""
+    h, w = depth.shape[-2:]
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=depth.dtype), torch.arange(w, dtype=depth.dtype), indexing="ij")
+    pixels = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(h * w, dtype=depth.dtype)])
+    return torch.linalg.inv(K_ref) @ pixels * depth.reshape(1, -1)
 
-    Pixel centres at integer coordinates, sampled with align_corners=True: the identity pose warps every pixel
-    onto itself (the cost volume's authors' convention is half a pixel off that, which alignment must not learn).
+
+def _residuals(reference: torch.Tensor, source: torch.Tensor, depth: torch.Tensor, points_ref: torch.Tensor,
+               K_src: torch.Tensor, T: torch.Tensor, xi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel reference − warped source [H*W] and whether the pixel lands inside the source [H*W], for the
+    reference's back-projected points (`_back_projected`).
+
+    Sampled with align_corners=True: the identity pose warps every pixel onto itself (the cost volume's
+    authors' convention is half a pixel off that, which alignment must not learn).
     """
     h, w = reference.shape[-2:]
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=xi.dtype), torch.arange(w, dtype=xi.dtype), indexing="ij")
-    pixels = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(h * w, dtype=xi.dtype)])
     moved = _delta(xi) @ T
-    points = moved[:3, :3] @ (torch.linalg.inv(K_ref) @ pixels * depth.reshape(1, -1)) + moved[:3, 3:]
+    points = moved[:3, :3] @ points_ref + moved[:3, 3:]
     projected = K_src @ points
     z = projected[2]
     in_front = z > 1e-6
@@ -116,15 +123,17 @@ def align_relative_pose(reference: torch.Tensor, source: torch.Tensor, depth: to
     ref_grey, src_grey = grey(reference).to(dtype), grey(source).to(dtype)
     depth, K_ref, K_src, T64 = depth.to(dtype), K_ref.to(dtype), K_src.to(dtype), T.to(dtype)
     zero = torch.zeros(6, dtype=dtype)
-    r0, inside0 = _residuals(ref_grey, src_grey, depth, K_ref, K_src, T64, zero)
+    points = _back_projected(depth, K_ref)
+    r0, inside0 = _residuals(ref_grey, src_grey, depth, points, K_src, T64, zero)
     if not inside0.any():
         return T, 1.0
     xi = zero
     for scale in config.scales:
         ref_l, depth_l, K_ref_l = _pyramid_level(ref_grey, depth, K_ref, scale)
         src_l, _, K_src_l = _pyramid_level(src_grey, depth, K_src, scale)
+        points_l = _back_projected(depth_l, K_ref_l)
         for _ in range(config.iterations):
-            r, inside = _residuals(ref_l, src_l, depth_l, K_ref_l, K_src_l, T64, xi)
+            r, inside = _residuals(ref_l, src_l, depth_l, points_l, K_src_l, T64, xi)
             if int(inside.sum()) < 12:
                 break
             r = r[inside]
@@ -132,7 +141,7 @@ def align_relative_pose(reference: torch.Tensor, source: torch.Tensor, depth: to
             for k in range(6):
                 step = torch.zeros(6, dtype=dtype)
                 step[k] = _DIFFERENCE_STEP
-                rk, _ = _residuals(ref_l, src_l, depth_l, K_ref_l, K_src_l, T64, xi + step)
+                rk, _ = _residuals(ref_l, src_l, depth_l, points_l, K_src_l, T64, xi + step)
                 columns.append((rk[inside] - r) / _DIFFERENCE_STEP)
             J = torch.stack(columns, 1)
             weights = _huber_weights(r, config.huber_delta)
@@ -146,7 +155,7 @@ def align_relative_pose(reference: torch.Tensor, source: torch.Tensor, depth: to
             if float(update.abs().max()) < 1e-7:
                 break
     aligned = _delta(xi) @ T64
-    r1, inside1 = _residuals(ref_grey, src_grey, depth, K_ref, K_src, aligned, zero)
+    r1, inside1 = _residuals(ref_grey, src_grey, depth, points, K_src, aligned, zero)
     # Both costs over the pixels both poses see, so leaving the image is no way of lowering the cost.
     common = inside0 & inside1
     if not common.any():

@@ -121,7 +121,7 @@ class NodeParams:
                                "jumps, low confidence)", runtime=True, choices=("fixed", "auto"))
     pose_alignment: bool = _p(False, "Align each given pose photometrically to the first depth pass before the "
                               "pose net (riav_core.pose_alignment): a guard against SLAM-level pose error, the same "
-                              "depth where the poses are right; 0.8-2.9 s more per prediction at 320x256 on 2 CPU "
+                              "depth where the poses are right; 0.4-1.9 s more per prediction at 320x256 on 2 CPU "
                               "threads; torch backend, pose and full variants", runtime=True)
     # -- keyframes (DeepVideoMVS rules) ------------------------------------------------------------
     keyframe_buffer_size: int = _p(30, "Keyframes kept for measurement-frame selection", min=2, max=200, step=1)
