@@ -34,7 +34,7 @@ class PoseAlignmentConfig:
     scales: tuple[int, ...] = (4, 2, 1)   #: pyramid levels, coarse to fine, as downsampling factors
     huber_delta: float = 0.05             #: residuals above this (images in [0, 1]) count linearly
     #: Adopt the aligned pose only when its photometric cost is below this share of the given pose's: with the
-    #: true pose the cost falls by 5-25 % (the depth's own errors), with a degree of error by 30-85 %.
+    #: true pose the cost falls by 2-25 % (the depth's own errors), with a degree of error by 16-86 %.
     accept_below: float = 0.7
     #: Align, run the depth pass again with the aligned poses, align to that depth, ...: at most this many
     #: alignments, the next only while the last one was adopted for some source (exact poses cost one).
