@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from riav_core.geometry import pose_from_axis_angle
+from riav_core.image import grey
 
 _DIFFERENCE_STEP = 1e-6   # radians / metres of the forward differences
 _DAMPING = 1e-3           # Levenberg-style: the diagonal of the normal equations grows by this fraction
@@ -36,8 +37,9 @@ class PoseAlignmentConfig:
     #: Adopt the aligned pose only when its photometric cost is below this share of the given pose's: with the
     #: true pose the cost falls by 2-25 % (the depth's own errors), with a degree of error by 16-86 %.
     accept_below: float = 0.7
-    #: Align, run the depth pass again with the aligned poses, align to that depth, ...: at most this many
-    #: alignments, the next only while the last one was adopted for some source (exact poses cost one).
+    #: Alignments at most: once the first is adopted for some source (the given poses were wrong), the depth
+    #: pass runs again with the aligned poses and the poses are aligned to that depth, up to this many times in
+    #: all, each adopted unless it raises the photometric cost. Exact poses cost one alignment.
     rounds: int = 2
 
     def __post_init__(self) -> None:
@@ -47,11 +49,6 @@ class PoseAlignmentConfig:
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
         if not 0.0 < self.accept_below <= 1.0:
             raise ValueError(f"accept_below is a share of the cost in (0, 1], got {self.accept_below}")
-
-
-def grey(images: torch.Tensor) -> torch.Tensor:
-    """[..., 3, H, W] RGB -> [..., 1, H, W] luma (Rec. 601)."""
-    return 0.299 * images[..., 0:1, :, :] + 0.587 * images[..., 1:2, :, :] + 0.114 * images[..., 2:3, :, :]
 
 
 def _delta(xi: torch.Tensor) -> torch.Tensor:
@@ -97,20 +94,28 @@ def _huber_cost(r: torch.Tensor, delta: float) -> torch.Tensor:
     return torch.where(a < delta, 0.5 * a * a, delta * (a - 0.5 * delta)).mean()
 
 
-def _pyramid_level(image: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
-                   scale: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Average-pooled image and depth (the mean of the valid depths) and K for pixel centres of that level."""
+def _pooled(image: torch.Tensor, scale: int) -> torch.Tensor:
+    """The image [C,H,W] average-pooled by `scale`."""
+    return image if scale == 1 else F.avg_pool2d(image[None], scale)[0]
+
+
+def _pooled_depth(depth: torch.Tensor, scale: int) -> torch.Tensor:
+    """Depth [1,H,W] pooled by `scale`: the mean of the valid (> 0) depths, 0 where there are none."""
     if scale == 1:
-        return image, depth, K
-    pooled = F.avg_pool2d(image[None], scale)[0]
+        return depth
     valid = (depth > 0).to(depth.dtype)
-    weight = F.avg_pool2d(valid[None], scale)[0]
-    pooled_depth = torch.where(weight > 0, F.avg_pool2d((depth * valid)[None], scale)[0] / weight.clamp_min(1e-12),
-                               torch.zeros_like(weight))
+    weight = _pooled(valid, scale)
+    return torch.where(weight > 0, _pooled(depth * valid, scale) / weight.clamp_min(1e-12), torch.zeros_like(weight))
+
+
+def _pooled_intrinsics(K: torch.Tensor, scale: int) -> torch.Tensor:
+    """K [3,3] for the pixel centres of an image pooled by `scale`."""
+    if scale == 1:
+        return K
     K = K.clone()
     K[:2] /= scale
     K[:2, 2] -= 0.5 * (1 - 1 / scale)
-    return pooled, pooled_depth, K
+    return K
 
 
 def align_relative_pose(reference: torch.Tensor, source: torch.Tensor, depth: torch.Tensor, K_ref: torch.Tensor,
@@ -129,8 +134,8 @@ def align_relative_pose(reference: torch.Tensor, source: torch.Tensor, depth: to
         return T, 1.0
     xi = zero
     for scale in config.scales:
-        ref_l, depth_l, K_ref_l = _pyramid_level(ref_grey, depth, K_ref, scale)
-        src_l, _, K_src_l = _pyramid_level(src_grey, depth, K_src, scale)
+        ref_l, src_l, depth_l = _pooled(ref_grey, scale), _pooled(src_grey, scale), _pooled_depth(depth, scale)
+        K_ref_l, K_src_l = _pooled_intrinsics(K_ref, scale), _pooled_intrinsics(K_src, scale)
         points_l = _back_projected(depth_l, K_ref_l)
         for _ in range(config.iterations):
             r, inside = _residuals(ref_l, src_l, depth_l, points_l, K_src_l, T64, xi)

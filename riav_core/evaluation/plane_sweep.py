@@ -23,6 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from riav_core.image import grey
+
 _INVALID_COST = 2.0  # worse than the worst ZNCC cost (1 − (−1))
 
 
@@ -70,9 +72,8 @@ def _plane_index_to_depth(index: Tensor, depth_range: tuple[float, float], num_p
 
 
 def _grey(images: Tensor) -> Tensor:
-    """[...,3,H,W] RGB -> [...,H,W] luma (Rec. 601 weights), centred on 0 to keep box sums small."""
-    weights = torch.tensor([0.299, 0.587, 0.114], device=images.device, dtype=images.dtype)
-    return (images * weights[:, None, None]).sum(dim=-3) - 0.5
+    """[...,3,H,W] RGB -> [...,H,W] luma, centred on 0 to keep box sums small."""
+    return grey(images)[..., 0, :, :] - 0.5
 
 
 def _box_mean(x: Tensor, window: int) -> Tensor:

@@ -145,9 +145,10 @@ class RIAVMVS(nn.Module):
 
     def _aligned_poses(self, encoding, images, intrinsics, T, depth, K_quarter, planes, iters,
                        config: PoseAlignmentConfig, pose_input_depth) -> tuple[torch.Tensor, torch.Tensor]:
-        """Photometric alignment rounds (riav_core.pose_alignment): align T to `depth`, and while an alignment
-        was adopted run pass 1 again with the aligned poses and align to its depth. Returns the poses and the
-        depth that warps the pose-net input (the last pass's, or pose_input_depth when given)."""
+        """Photometric alignment rounds (riav_core.pose_alignment): align T to `depth`; once that is adopted,
+        run pass 1 again with the aligned poses and align to its depth, up to config.rounds alignments (the later
+        ones without the adoption threshold). Returns the poses and the depth that warps the pose-net input (the
+        last pass's, or pose_input_depth when given)."""
         with torch.no_grad():
             T, adopted = align_poses(images, intrinsics, T, depth, config)
             for _ in range(config.rounds - 1 if adopted else 0):  # the given poses were wrong: keep refining

@@ -71,6 +71,8 @@ _MODEL_OUTPUTS = frozenset({"depth", "depth/compressedDepth", "points", "confide
 _DEPTH_OUTPUTS = frozenset({"depth", "depth/compressedDepth"})  # what the outputs diagnostic counts as depth
 _RATE_WINDOW_S = 5.0  # rates in diagnostics count the messages of the last 5 s
 INPUT_NAMES = ("image", "camera_info", "pose")
+#: What pose_alignment:=true runs: the alignment at its measured defaults (riav_core.pose_alignment).
+POSE_ALIGNMENT = PoseAlignmentConfig()
 
 
 # ------------------------------------------------------------------------------------------- statistics
@@ -729,7 +731,7 @@ class DepthPipeline:
         if self._learner is not None:  # the newest adopted weights, whole, between two predictions
             self._learner.slot.apply_if_newer(self.model)  # type: ignore[arg-type]
         with torch.inference_mode():
-            alignment = {"pose_alignment": PoseAlignmentConfig()} if params.pose_alignment else {}
+            alignment = {"pose_alignment": POSE_ALIGNMENT} if params.pose_alignment else {}  # torch backend only
             out = self.model(images, intrinsics, poses, iters=params.gru_iters, depth_range=planes,
                              precision=params.precision, **alignment)
         depth = out["depth"][0, 0].float().cpu().numpy()
