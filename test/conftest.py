@@ -13,6 +13,8 @@ os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(REPO_ROOT / "config" / "fastd
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SYSTEM_DEFAULT"
 os.environ["ROS_DOMAIN_ID"] = os.environ.get("TEST_ROS_DOMAIN_ID") or str(10 + os.getpid() % 90)
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+# A subprocess that crashes in C (a segfault) prints every thread's Python stack, so the failure says where.
+os.environ.setdefault("PYTHONFAULTHANDLER", "1")
 
 import uuid  # noqa: E402
 

@@ -3,6 +3,13 @@
 Why apart from the node classes: the plain and the lifecycle node start, stop and exit the same way, and
 this is the one place that maps how a run ended to the exit status (docs/node.md): 0 on SIGINT/SIGTERM
 once ready, INTERRUPTED_EXIT_CODE before, 2 for a refused configuration, 1 for anything else.
+
+Why the node spins in short turns under ``stop.deferred()``, and rclpy gets no signal handlers: a
+KeyboardInterrupt raised inside rclpy's executor (in the middle of its wait set or a callback), or rclpy's
+own signal thread shutting the context down while the main thread destroys the node, can crash the
+process (seen: a segfault on SIGINT while a posed stream arrived). Once ready, a signal only sets
+``stop.event``; the loop sees it within SPIN_TURN_S and the main thread tears everything down in order,
+alone.
 """
 from __future__ import annotations
 
@@ -14,19 +21,22 @@ from typing import Any, Callable
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 
 from riav_core.stop_signal import INTERRUPTED_EXIT_CODE, StopRequest
 from riav_ros.node.cameras import NODE_NAME, START_UP_ERRORS, WORKER_STOP_TIMEOUT_S
 
-__all__ = ["run_node"]
+__all__ = ["run_node", "SPIN_TURN_S"]
+
+SPIN_TURN_S = 0.1  # the longest the executor waits for work before it checks for a stop request
 
 
 def run_node(make_node: Callable[[], Any], argv: list[str], stop: StopRequest) -> int:
     """Start rclpy with ``argv`` (sys.argv's form), build the node with ``make_node`` and spin it; the exit code.
 
-    ``stop`` is installed already (riav_ros.node.cli). An exception raised after a signal shut the context
-    down (a publisher, the executor's wait set or the diagnostics timer finding the context invalid) is part
-    of that shutdown, not a failure.
+    ``stop`` is installed already (riav_ros.node.cli): during start-up a signal raises KeyboardInterrupt,
+    which cuts a model load short; once ready it only ends the spin loop. An exception raised after a
+    signal is part of that stop, not a failure.
     """
     args = list(argv)
     log = rclpy.logging.get_logger(NODE_NAME)
@@ -37,7 +47,7 @@ def run_node(make_node: Callable[[], Any], argv: list[str], stop: StopRequest) -
     code = 0
     try:
         try:
-            rclpy.init(args=args, context=context)
+            rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
             initialised = True
             node = make_node()
             log = node.get_logger()  # the namespaced name ('robot1.riav_depth_node') for the lines below
@@ -45,7 +55,9 @@ def run_node(make_node: Callable[[], Any], argv: list[str], stop: StopRequest) -
             executor.add_node(node)
             ready = True
             node.log_ready()
-            executor.spin()  # returns (or raises) once a signal has shut the context down
+            with stop.deferred():  # from here a signal only sets stop.event
+                while context.ok() and not stop.event.is_set():
+                    executor.spin_once(timeout_sec=SPIN_TURN_S)
         finally:
             stop.disarm()  # clean-up below is bounded and runs to the end whatever else arrives
     except (KeyboardInterrupt, Exception) as err:
