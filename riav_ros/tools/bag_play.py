@@ -19,7 +19,9 @@ none), paced by the messages' log times divided by ``--rate`` (0 = as fast as po
 * INPUT is an MCAP or a sqlite3 (``.db3``) bag (riav_ros.bag.open_bag); topics whose type is not installed
   here (e.g. ``/tf``: no tf2_msgs wheel) are not played.
 * Exit status 0 at the end of the bag and on SIGINT/SIGTERM; 1 if the bag cannot be opened or the
-  subscribers never came; 2 for usage.
+  subscribers never came; 2 for usage. A signal only sets a stop request (riav_core.stop_signal), which
+  every wait and the playback loop poll within SLICE_S; rclpy installs no signal handlers, so nothing
+  shuts the context down under a publish.
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ import logging
 import os
 import select
 import sys
+import threading
 import time
 from typing import Sequence
 
@@ -37,8 +40,10 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
+from riav_core.stop_signal import StopRequest
 from riav_core.text import clip_repr
 from riav_ros.bag import BagError, BagReaderBase, message_class, open_bag, playback_qos
 
@@ -81,8 +86,10 @@ class SubscriberTimeout(RuntimeError):
 class Player:
     """Publishers for the bag's topics and the paced publishing loop (no executor needed: publish only)."""
 
-    def __init__(self, node: Node, reader: BagReaderBase, args: argparse.Namespace) -> None:
+    def __init__(self, node: Node, reader: BagReaderBase, args: argparse.Namespace,
+                 stop_event: threading.Event | None = None) -> None:
         self.node, self.reader, self.args = node, reader, args
+        self.stop_event = stop_event or threading.Event()  # set by SIGINT/SIGTERM: playback ends
         self.log = node.get_logger()
         self.pubs: dict[str, Publisher] = {}
         wanted = set(args.topics) if args.topics else None
@@ -108,10 +115,10 @@ class Player:
 
     @property
     def ok(self) -> bool:
-        return self.node.context.ok()
+        return self.node.context.ok() and not self.stop_event.is_set()
 
     def _sleep(self, seconds: float) -> bool:
-        """Sleep in slices so SIGTERM (context shut down) is noticed; False once shutting down."""
+        """Sleep in slices so a stop request is noticed; False once stopping."""
         end = time.monotonic() + seconds
         while self.ok:
             left = end - time.monotonic()
@@ -224,11 +231,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if leftover := remove_ros_args(rclpy_args)[1:]:
         print(f"riav-bag-play: not ROS arguments inside --ros-args: {leftover}", file=sys.stderr)
         return 2
-    rclpy.init(args=rclpy_args)  # the default context: only it gets rclpy's SIGINT/SIGTERM handlers
+    stop = StopRequest()
+    with stop.installed(), stop.deferred():  # a signal only sets stop.event, which the player polls
+        return _play(reader, args, rclpy_args, stop.event)
+
+
+def _play(reader: BagReaderBase, args: argparse.Namespace, rclpy_args: list[str],
+          stop_event: threading.Event) -> int:
+    """rclpy up, the bag played until its end or ``stop_event``, everything released; the exit status."""
+    rclpy.init(args=rclpy_args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
         node = rclpy.create_node("riav_bag_play")
-        player = Player(node, reader, args)
+        player = Player(node, reader, args, stop_event)
         if not player.pubs:
             node.get_logger().error("nothing to play")
             return 1
