@@ -87,18 +87,20 @@ def run_node(make_node: Callable[[], Any], argv: list[str], stop: StopRequest) -
 
 
 def _release(executor: SingleThreadedExecutor | None, node: Any | None) -> bool:
-    """Executor, inference worker, node and rclpy, in that order; each step runs even if one before failed.
+    """Inference worker, executor, node and rclpy, in that order; each step runs even if one before failed.
 
-    Failures here come from a context that a signal has already shut down, so they are not reported.
+    The worker goes first so that no prediction publishes while the rest is torn down. Failures here come
+    from a half-built node or context and change nothing about the exit, so they are not reported.
     Returns False when the inference worker was still inside a prediction at the end of the wait.
     """
     worker_stopped = True
+    if node is not None:
+        with contextlib.suppress(Exception):
+            worker_stopped = node.stop_inference(timeout=WORKER_STOP_TIMEOUT_S)
     if executor is not None:
         with contextlib.suppress(Exception):
             executor.shutdown(timeout_sec=1.0)
     if node is not None:
-        with contextlib.suppress(Exception):
-            worker_stopped = node.stop_inference(timeout=WORKER_STOP_TIMEOUT_S)
         with contextlib.suppress(Exception):
             node.destroy_node()
     with contextlib.suppress(Exception):
