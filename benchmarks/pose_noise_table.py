@@ -8,6 +8,10 @@ there to correct that, the plane sweep has nothing to correct it with. Every lev
 benchmark scenes (seeds 10^6 ...) with independent errors of that size on each *given* pose (the rotation's
 std in degrees, the camera centre's per axis in metres) while ground truth stays exact. Keyframes are chosen
 on the true poses, so every level scores the same predictions: the ratio to the noise-free row is paired.
+
+The "exact matches, given poses" row triangulates every pixel's exact correspondences (true depth and poses)
+with the given poses (riav_core.evaluation.exact_matching): the error the poses alone cause a method that
+trusts them, however well it matches. It is 0 without noise, so its ratio column is empty.
 """
 from __future__ import annotations
 
@@ -22,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from riav_core import load_model  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
+from riav_core.evaluation.exact_matching import evaluate_exact_matching  # noqa: E402
 from riav_core.pose_alignment import PoseAlignmentConfig  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -29,6 +34,7 @@ from stamp import measurement_stamp  # noqa: E402
 
 DEFAULT_LEVELS = "0,0;0.25,0.005;0.5,0.01;1,0.02"
 SWEEP = "plane sweep"
+EXACT = "exact matches, given poses"
 
 
 def parse_levels(text: str) -> list[tuple[float, float]]:
@@ -100,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             results[level][name] = bm.evaluate_method(method, frames)[1]
             print(f"{level[0]:g} deg, {100 * level[1]:g} cm: {name} abs-rel {results[level][name]['abs_rel']:.4f} "
                   f"({time.monotonic() - started:.0f} s)", file=sys.stderr, flush=True)
+        results[level][EXACT] = evaluate_exact_matching(frames, frames.metrics_config)
 
     print(measurement_stamp(args.threads))
     print(f"{args.iters} GRU iterations, plane sweep 64 planes over {depth_range[0]:g}-{depth_range[1]:g} m; "
@@ -108,10 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|")
     reference = results[args.levels[0]]
     for level in args.levels:
-        for name in methods:
-            m = results[level][name]
-            ratio = m["abs_rel"] / reference[name]["abs_rel"]
-            print(f"| {level[0]:g}°, {100 * level[1]:g} cm | {name} | {m['abs_rel']:.4f} | {ratio:.2f}× | "
+        for name in [*methods, EXACT]:
+            m, noise_free = results[level][name], reference[name]["abs_rel"]
+            ratio = f"{m['abs_rel'] / noise_free:.2f}×" if noise_free > 1e-6 else "–"
+            print(f"| {level[0]:g}°, {100 * level[1]:g} cm | {name} | {m['abs_rel']:.4f} | {ratio} | "
                   f"{m['a1']:.4f} |")
     return 0
 

@@ -129,6 +129,7 @@ class EvalSample:
     intrinsics: Tensor  # [1,N,3,3] pixels
     cam_to_world: Tensor  # [1,N,4,4] the given poses
     depth: Tensor  # [1,1,H,W] ground-truth metres, 0 = invalid
+    true_cam_to_world: Tensor | None = None  # [1,N,4,4] where known (synthetic): what the given poses should be
 
 
 class EvalSet(Protocol):
@@ -206,7 +207,8 @@ class SyntheticBenchmark:
                     images=(seq.images[idx].float() / 255.0)[None],
                     intrinsics=seq.K.expand(len(idx), 3, 3)[None].clone(),
                     cam_to_world=seq.cam_to_world[idx][None].clone(),
-                    depth=seq.depths[row[reference]][None].clone())
+                    depth=seq.depths[row[reference]][None].clone(),
+                    true_cam_to_world=seq.cam_to_world_true[idx][None].clone())
 
 
 def render_sequence(config: BenchmarkConfig, seed: int, predictions: Selection,
