@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from riav_core.geometry import pose_from_axis_angle
+from riav_core.geometry import pixel_grid, pose_from_axis_angle
 from riav_core.image import grey
 
 _DIFFERENCE_STEP = 1e-6   # radians / metres of the forward differences
@@ -57,9 +57,7 @@ def _delta(xi: torch.Tensor) -> torch.Tensor:
 
 def _back_projected(depth: torch.Tensor, K_ref: torch.Tensor) -> torch.Tensor:
     """The reference pixels' 3-D points [3, H*W] in the reference camera (pixel centres at integer coordinates)."""
-    h, w = depth.shape[-2:]
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=depth.dtype), torch.arange(w, dtype=depth.dtype), indexing="ij")
-    pixels = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(h * w, dtype=depth.dtype)])
+    pixels = pixel_grid(*depth.shape[-2:]).to(depth.dtype)  # integer coordinates: exact in any float type
     return torch.linalg.inv(K_ref) @ pixels * depth.reshape(1, -1)
 
 

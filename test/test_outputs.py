@@ -315,7 +315,7 @@ def test_pose_alignment_reaches_the_model_and_is_refused_where_it_cannot_run(tin
     assert len(run.of("depth")) == 1 and calls[-1]["pose_alignment"] == PoseAlignmentConfig()
     run.pipeline.update_params(run.pipeline.params.with_changes({"pose_alignment": False}))   # runtime
     run.feed(range(2, 12))
-    assert len(calls) >= 2 and "pose_alignment" not in calls[-1]
+    assert len(calls) >= 2 and calls[-1].get("pose_alignment") is None  # off: the authors' inference
     with pytest.raises(ParamError, match="pose_alignment needs a variant with a pose net"):
         DepthPipeline(_params(tiny_checkpoint, pose_alignment=True), lambda key, msg: None, model=tiny_model)
     with pytest.raises(ParamError, match="pose_alignment needs backend torch"):

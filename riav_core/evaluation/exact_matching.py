@@ -35,7 +35,7 @@ def triangulate_exact_matches(depth: Tensor, K: Tensor, true_cam_to_world: Tenso
     height, width = depth.shape
     z = depth.double().reshape(-1)
     K64 = K.double()
-    rays = torch.linalg.inv(K64) @ pixel_grid(height, width).double().reshape(3, -1)  # [3,P], z = 1
+    rays = torch.linalg.inv(K64) @ pixel_grid(height, width).double()  # [3,P], z = 1
     true, given = true_cam_to_world.double(), given_cam_to_world.double()
 
     world = true[0, :3, :3] @ (rays * z) + true[0, :3, 3:4]  # the true 3D points [3,P]

@@ -36,6 +36,7 @@ import torch
 
 from riav_core.model.output import ModelOutput
 from riav_core.model.riavmvs import RIAVMVS, validate_inputs, validate_iters
+from riav_core.pose_alignment import PoseAlignmentConfig
 from riav_core.text import clip_repr
 from riav_core.export.cache import CacheEntry, CacheLimits, OnnxCache
 from riav_core.export.child_export import export_in_child
@@ -264,8 +265,10 @@ class OnnxRuntimeModel:
 
     def __call__(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                  iters: int | None = None, depth_range: tuple[float, float] | None = None,
-                 precision: str = "fp32") -> ModelOutput:
+                 precision: str = "fp32", pose_alignment: PoseAlignmentConfig | None = None) -> ModelOutput:
         """The forward's ModelOutput, restricted to what a graph returns (`depth`, and `confidence` for full)."""
+        if pose_alignment is not None:  # the graph is the authors' inference; alignment runs in torch only
+            raise ValueError("pose_alignment runs in the torch model only, not in an exported graph")
         if precision not in GRAPH_PRECISIONS:  # the same call as the torch model otherwise
             raise ValueError(f"the onnxruntime backend runs {' or '.join(GRAPH_PRECISIONS)} graphs, not "
                              f"{clip_repr(precision)}")

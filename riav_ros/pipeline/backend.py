@@ -15,6 +15,7 @@ from typing import Any, Protocol
 import torch
 
 from riav_core.model.output import ModelOutput
+from riav_core.pose_alignment import PoseAlignmentConfig
 from riav_ros.pipeline.params import NodeParams, ParamError
 
 __all__ = ["DepthBackend", "make_backend", "check_device", "use_background_exports", "prediction_details"]
@@ -28,7 +29,8 @@ class DepthBackend(Protocol):
     has_confidence: bool
 
     def __call__(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor, *,
-                 iters: int, depth_range: tuple[float, float], precision: str) -> ModelOutput: ...
+                 iters: int, depth_range: tuple[float, float], precision: str,
+                 pose_alignment: PoseAlignmentConfig | None) -> ModelOutput: ...
 
 
 def check_device(device: str) -> None:

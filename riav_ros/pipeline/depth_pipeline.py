@@ -731,9 +731,9 @@ class DepthPipeline:
         if self._learner is not None:  # the newest adopted weights, whole, between two predictions
             self._learner.slot.apply_if_newer(self.model)  # type: ignore[arg-type]
         with torch.inference_mode():
-            alignment = {"pose_alignment": POSE_ALIGNMENT} if params.pose_alignment else {}  # torch backend only
             out = self.model(images, intrinsics, poses, iters=params.gru_iters, depth_range=planes,
-                             precision=params.precision, **alignment)
+                             precision=params.precision,
+                             pose_alignment=POSE_ALIGNMENT if params.pose_alignment else None)
         depth = out["depth"][0, 0].float().cpu().numpy()
         confidence = out.get("confidence")
         if confidence is not None:
