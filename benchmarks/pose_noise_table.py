@@ -9,6 +9,9 @@ benchmark scenes (seeds 10^6 ...) with independent errors of that size on each *
 std in degrees, the camera centre's per axis in metres) while ground truth stays exact. Keyframes are chosen
 on the true poses, so every level scores the same predictions: the ratio to the noise-free row is paired.
 
+With --pose-correction every method is also scored on poses re-estimated from SIFT matches first
+(riav_core.pose_correction), and the exact matches are triangulated with those poses as well.
+
 The "exact matches, given poses" row triangulates every pixel's exact correspondences (true depth and poses)
 with the given poses (riav_core.evaluation.exact_matching): the error the poses alone cause a method that
 trusts them, however well it matches. It is 0 without noise, so its ratio column is empty.
@@ -16,6 +19,7 @@ trusts them, however well it matches. It is 0 without noise, so its ratio column
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -28,6 +32,7 @@ from riav_core import load_model  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.exact_matching import evaluate_exact_matching  # noqa: E402
 from riav_core.pose_alignment import PoseAlignmentConfig  # noqa: E402
+from riav_core.pose_correction import correct_poses  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from stamp import measurement_stamp  # noqa: E402
@@ -35,6 +40,7 @@ from stamp import measurement_stamp  # noqa: E402
 DEFAULT_LEVELS = "0,0;0.25,0.005;0.5,0.01;1,0.02"
 SWEEP = "plane sweep"
 EXACT = "exact matches, given poses"
+EXACT_CORRECTED = "exact matches, corrected poses"
 
 
 def parse_levels(text: str) -> list[tuple[float, float]]:
@@ -61,6 +67,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-sweep", action="store_true", help="leave the plane sweep out")
     p.add_argument("--pose-alignment", action="store_true",
                    help="also score each checkpoint with photometric pose alignment (riav_core.pose_alignment)")
+    p.add_argument("--pose-correction", action="store_true",
+                   help="also score each method on poses corrected from image features (riav_core.pose_correction)")
     p.add_argument("--alignment-rounds", type=int, default=PoseAlignmentConfig().rounds,
                    help="with --pose-alignment: at most this many align-and-predict rounds")
     p.add_argument("--threads", type=int, default=2)
@@ -92,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
                         for label, model in models.items()})
     if not args.no_sweep:
         methods[SWEEP] = bm.plane_sweep_method(depth_range, 64)
+    if args.pose_correction:
+        methods.update({f"{label} + pose correction": bm.pose_corrected(method) for label, method in list(methods.items())})
     started = time.monotonic()
     results: dict[tuple[float, float], dict[str, dict]] = {}
     predictions = 0
@@ -107,6 +117,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{level[0]:g} deg, {100 * level[1]:g} cm: {name} abs-rel {results[level][name]['abs_rel']:.4f} "
                   f"({time.monotonic() - started:.0f} s)", file=sys.stderr, flush=True)
         results[level][EXACT] = evaluate_exact_matching(frames, frames.metrics_config)
+        if args.pose_correction:
+            corrected = [dataclasses.replace(s, cam_to_world=correct_poses(s.images, s.intrinsics, s.cam_to_world)[0])
+                         for s in frames]
+            results[level][EXACT_CORRECTED] = evaluate_exact_matching(corrected, frames.metrics_config)
 
     print(measurement_stamp(args.threads))
     print(f"{args.iters} GRU iterations, plane sweep 64 planes over {depth_range[0]:g}-{depth_range[1]:g} m; "
@@ -115,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|")
     reference = results[args.levels[0]]
     for level in args.levels:
-        for name in [*methods, EXACT]:
+        for name in [*methods, EXACT, *([EXACT_CORRECTED] if args.pose_correction else [])]:
             m, noise_free = results[level][name], reference[name]["abs_rel"]
             ratio = f"{m['abs_rel'] / noise_free:.2f}×" if noise_free > 1e-6 else "–"
             print(f"| {level[0]:g}°, {100 * level[1]:g} cm | {name} | {m['abs_rel']:.4f} | {ratio} | "

@@ -19,6 +19,7 @@
     max_depth: 0.0
     depth_range_mode: fixed       # fixed | auto (planes follow the previous prediction within min..max)
     pose_alignment: false         # runtime; true: align each given pose to the first depth pass (SLAM-level pose error)
+    pose_correction: false        # runtime; true: re-estimate measurement-frame rotation and direction from image features
     # keyframes (DeepVideoMVS rules)
     keyframe_buffer_size: 30      # read-only
     keyframe_pose_distance: 0.1

@@ -13,6 +13,7 @@ import struct
 import cv2
 import numpy as np
 import pytest
+import torch
 from diagnostic_msgs.msg import DiagnosticStatus
 from std_msgs.msg import Header
 
@@ -296,6 +297,42 @@ def test_evaluation_reads_a_16uc1_prediction_as_millimetres():
     evaluator.add_prediction(cv.depth_to_image(np.full((32, 32), 2.2, np.float32), header, "16UC1"))  # 2200 mm
     (frame,) = evaluator.finish().frames
     assert frame.status == "scored" and frame.metrics["abs_rel"] == pytest.approx(0.1, abs=1e-6)
+
+
+def test_pose_correction_gives_the_model_corrected_source_poses_and_the_given_reference(tiny_checkpoint, tiny_model,
+                                                                                         synthetic_stream):
+    from riav_core.pose_correction import correct_poses
+
+    stream = synthetic_stream()
+    wrong = stream.cam_to_world(0)
+    wrong[1, 3] += 0.05  # frame 0's centre 5 cm off vertically: the images show motion along x only
+    calls: list[tuple[torch.Tensor, ...]] = []
+
+    def recorded(images, intrinsics, cam_to_world, **kwargs):
+        calls.append((images.clone(), intrinsics.clone(), cam_to_world.clone()))
+        return tiny_model(images, intrinsics, cam_to_world, **kwargs)
+
+    recorded.variant, recorded.has_confidence, recorded.config = (tiny_model.variant, tiny_model.has_confidence,
+                                                                  tiny_model.config)
+    run = Run(_params(tiny_checkpoint, pose_correction=True, inference_width=160, inference_height=128),
+              recorded, stream)
+    run.pipeline.on_camera_info(stream.camera_info(0))
+    run.pipeline.on_pose(stream.pose(0, wrong))
+    run.pipeline.on_image(stream.image(0))
+    run.feed([1])
+    assert len(calls) == 1 and len(run.of("depth")) == 1
+    images, intrinsics, used = calls[0]
+    given = torch.from_numpy(np.stack([stream.cam_to_world(1), wrong])).float()[None]
+    assert torch.equal(used[0, 0], given[0, 0])                       # the reference pose as given
+    assert torch.equal(used, correct_poses(images, intrinsics, given)[0])
+    offset = lambda c2w: c2w[0, 1, :3, 3] - c2w[0, 0, :3, 3]          # source centre - reference centre
+    assert abs(float(offset(given)[1])) == pytest.approx(0.05, abs=1e-6)
+    assert abs(float(offset(used)[1])) < 0.02  # most of it taken out (a flat wall leaves the prior a say)
+    run.pipeline.update_params(run.pipeline.params.with_changes({"pose_correction": False}))  # runtime
+    run.feed(range(2, 4))
+    assert len(calls) >= 2 and torch.equal(calls[-1][2][0], torch.from_numpy(np.stack(
+        [stream.cam_to_world(3), stream.cam_to_world(2)])).float())   # off: the given poses, bit for bit
+    _params(tiny_checkpoint, pose_correction=True, backend="onnxruntime").validate()  # any backend
 
 
 def test_pose_alignment_reaches_the_model_and_is_refused_where_it_cannot_run(tiny_checkpoint, tiny_model,

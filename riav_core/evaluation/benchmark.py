@@ -42,6 +42,7 @@ from riav_core.evaluation.metrics import METRIC_NAMES, MetricsAccumulator, Metri
 from riav_core.evaluation.plane_sweep import plane_sweep_depth
 from riav_core.model.config import DEFAULT_ITERS
 from riav_core.pose_alignment import PoseAlignmentConfig
+from riav_core.pose_correction import PoseCorrectionConfig, correct_poses
 
 TRAINING_SEED_LIMIT = 10**6  # synthetic training draws seeds below this; the benchmark only at or above it
 CACHE_VERSION = 1  # bump when rendering or the stored layout changes, so stale caches are not reused
@@ -305,6 +306,16 @@ def model_method(model: torch.nn.Module, iters: int = DEFAULT_ITERS, depth_range
     return run
 
 
+def pose_corrected(method: Method, config: PoseCorrectionConfig = PoseCorrectionConfig()) -> Method:
+    """`method` on poses corrected from image features first (riav_core.pose_correction); the correction's time
+    counts in the method's."""
+
+    def run(images: Tensor, intrinsics: Tensor, cam_to_world: Tensor) -> Tensor:
+        return method(images, intrinsics, correct_poses(images, intrinsics, cam_to_world, config)[0])
+
+    return run
+
+
 def plane_sweep_method(depth_range: tuple[float, float] = (0.25, 20.0), num_planes: int = 64, window: int = 7,
                        device: str | torch.device = "cpu") -> Method:
     """The classical baseline on the same depth range, plane count (the model's coarse bins) and poses."""
@@ -395,6 +406,6 @@ def relative_improvement(model_value: float, baseline_value: float) -> float:
 
 __all__ = ["TRAINING_SEED_LIMIT", "BenchmarkConfig", "EvalSample", "EvalSet", "SyntheticBenchmark",
            "RenderedSequence", "build_benchmark", "benchmark_selections", "render_sequence", "select_predictions", "cap_round_robin", "model_method",
-           "plane_sweep_method", "evaluate_method", "latency_stats", "BASELINE_BANDS_M", "largest_baseline",
+           "plane_sweep_method", "pose_corrected", "evaluate_method", "latency_stats", "BASELINE_BANDS_M", "largest_baseline",
            "metrics_by_baseline", "relative_improvement", "METRIC_NAMES",
            "DEFAULT_CACHE_DIR", "renderer_fingerprint", "selection_fingerprint"]

@@ -27,6 +27,7 @@ from riav_core.data.rgbd_folder import FrameRange, parse_frame_range, read_regis
 from riav_core.pose_alignment import PoseAlignmentConfig
 from riav_core.evaluation.benchmark import (DEFAULT_CACHE_DIR, BenchmarkConfig, EvalSet, build_benchmark,
                                             evaluate_method, metrics_by_baseline, model_method, plane_sweep_method,
+                                            pose_corrected,
                                             relative_improvement, renderer_fingerprint, selection_fingerprint)
 from riav_core.evaluation.metrics import METRIC_NAMES
 
@@ -111,6 +112,9 @@ def build_parser(add_sources: SourceHook | None = None) -> argparse.ArgumentPars
     p.add_argument("--pose-alignment", action="store_true",
                    help="model: align each given pose photometrically to the first depth pass before the pose "
                         "net (riav_core.pose_alignment; a guard against SLAM-level pose error)")
+    p.add_argument("--pose-correction", action="store_true",
+                   help="every method: re-estimate each measurement frame's rotation and baseline direction from "
+                        "SIFT matches first (riav_core.pose_correction; the node's pose_correction)")
     p.add_argument("--planes", type=int, help="plane-sweep planes (default: the model's coarse bins, else 64)")
     p.add_argument("--plane-range", type=float, nargs=2, metavar=("MIN", "MAX"),
                    help="depth range of both methods' planes, metres (default: the checkpoint's trained range, "
@@ -202,6 +206,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     plane_range = _plane_range(args, model)
     setup["plane_range"] = list(plane_range)
     setup["pose_alignment"] = bool(args.pose_alignment)
+    setup["pose_correction"] = bool(args.pose_correction)
     planes = args.planes or (model.config.num_bins if model is not None else 64)
     log_progress(args, f"riav-eval: planes {plane_range[0]:g}-{plane_range[1]:g} m; ground truth scored over "
                f"{eval_set.metrics_config.min_depth:g}-{eval_set.metrics_config.max_depth:g} m")
@@ -219,7 +224,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
             if done % step == 0 or done == total:
                 log_progress(args, f"  {name}: {done}/{total} ({time.perf_counter() - start:.0f} s)")
 
-        rows, overall, latency = evaluate_method(methods[name](), eval_set, progress=progress)
+        method = pose_corrected(methods[name]()) if args.pose_correction else methods[name]()
+        rows, overall, latency = evaluate_method(method, eval_set, progress=progress)
         results[name] = {"overall": overall, "latency": latency, "by_baseline": metrics_by_baseline(rows),
                          "rows": rows, "setup": setup, "wall_s": time.perf_counter() - start}
     return results

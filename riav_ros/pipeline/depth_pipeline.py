@@ -50,6 +50,7 @@ from riav_core.auto_plane_range import AutoPlaneRange
 from riav_core.geometry import resize_intrinsics
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
 from riav_core.pose_alignment import PoseAlignmentConfig
+from riav_core.pose_correction import PoseCorrectionConfig, correct_poses
 from riav_core.text import clip_repr
 from riav_ros.pipeline.backend import (DepthBackend, check_device, make_backend, prediction_details,
                                        use_background_exports)
@@ -73,6 +74,8 @@ _RATE_WINDOW_S = 5.0  # rates in diagnostics count the messages of the last 5 s
 INPUT_NAMES = ("image", "camera_info", "pose")
 #: What pose_alignment:=true runs: the alignment at its measured defaults (riav_core.pose_alignment).
 POSE_ALIGNMENT = PoseAlignmentConfig()
+#: What pose_correction:=true runs (riav_core.pose_correction at its measured defaults).
+POSE_CORRECTION = PoseCorrectionConfig()
 
 
 # ------------------------------------------------------------------------------------------- statistics
@@ -726,6 +729,8 @@ class DepthPipeline:
         intrinsics = torch.from_numpy(np.stack([v.K_small for v in views])[None]).to(self.device, torch.float32)
         poses = torch.from_numpy(np.stack([v.cam_to_world for v in views])[None]).to(self.device, torch.float32)
         params, planes = active
+        if params.pose_correction:
+            poses = correct_poses(images, intrinsics, poses, POSE_CORRECTION)[0]
         if params.depth_range_mode == "auto":
             planes = self.auto_range.current(planes)
         if self._learner is not None:  # the newest adopted weights, whole, between two predictions

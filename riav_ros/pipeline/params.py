@@ -123,6 +123,11 @@ class NodeParams:
                               "pose net (riav_core.pose_alignment): a guard against SLAM-level pose error, the same "
                               "depth where the poses are right; 0.4-1.9 s more per prediction at 320x256 on 2 CPU "
                               "threads; torch backend, pose and full variants", runtime=True)
+    pose_correction: bool = _p(False, "Re-estimate each measurement frame's rotation and baseline direction "
+                               "relative to the reference from SIFT matches before the model (riav_core."
+                               "pose_correction; the given poses keep the baseline length): for SLAM or VIO poses "
+                               "off by about a degree; about 0.2 s more per prediction at 320x256; any backend",
+                               runtime=True)
     # -- keyframes (DeepVideoMVS rules) ------------------------------------------------------------
     keyframe_buffer_size: int = _p(30, "Keyframes kept for measurement-frame selection", min=2, max=200, step=1)
     keyframe_pose_distance: float = _p(0.1, "Combined pose distance from the last keyframe that makes a new "

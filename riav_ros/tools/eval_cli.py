@@ -55,7 +55,8 @@ def evaluate_bag(args: argparse.Namespace) -> dict[str, dict[str, Any]] | None:
     width, height = args.size
     values: dict[str, Any] = {"gru_iters": args.gru_iters, "inference_width": width, "inference_height": height,
                               "device": str(core_cli.resolve_device(args.device)),
-                              "pose_alignment": bool(args.pose_alignment)}
+                              "pose_alignment": bool(args.pose_alignment),
+                              "pose_correction": bool(args.pose_correction)}
     checkpoint = args.checkpoint or core_cli.default_checkpoint()
     if checkpoint is not None:
         values["checkpoint"] = str(checkpoint)
