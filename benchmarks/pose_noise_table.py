@@ -14,7 +14,7 @@ With --pose-correction every method is also scored on poses re-estimated from SI
 
 The "exact matches, given poses" row triangulates every pixel's exact correspondences (true depth and poses)
 with the given poses (riav_core.evaluation.exact_matching): the error the poses alone cause a method that
-trusts them, however well it matches. It is 0 without noise, so its ratio column is empty.
+trusts them, however well it matches. It is a bound, not a method, so its ratio column is empty.
 """
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ from riav_core import load_model  # noqa: E402
 from riav_core.evaluation import benchmark as bm  # noqa: E402
 from riav_core.evaluation.exact_matching import evaluate_exact_matching  # noqa: E402
 from riav_core.pose_alignment import PoseAlignmentConfig  # noqa: E402
-from riav_core.pose_correction import correct_poses  # noqa: E402
+from riav_core.pose_correction import correct_poses_from_matches  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from stamp import measurement_stamp  # noqa: E402
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"({time.monotonic() - started:.0f} s)", file=sys.stderr, flush=True)
         results[level][EXACT] = evaluate_exact_matching(frames, frames.metrics_config)
         if args.pose_correction:
-            corrected = [dataclasses.replace(s, cam_to_world=correct_poses(s.images, s.intrinsics, s.cam_to_world)[0])
+            corrected = [dataclasses.replace(s, cam_to_world=correct_poses_from_matches(s.images, s.intrinsics, s.cam_to_world)[0])
                          for s in frames]
             results[level][EXACT_CORRECTED] = evaluate_exact_matching(corrected, frames.metrics_config)
 
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     for level in args.levels:
         for name in [*methods, EXACT, *([EXACT_CORRECTED] if args.pose_correction else [])]:
             m, noise_free = results[level][name], reference[name]["abs_rel"]
-            ratio = f"{m['abs_rel'] / noise_free:.2f}×" if noise_free > 1e-6 else "–"
+            ratio = "–" if name in (EXACT, EXACT_CORRECTED) else f"{m['abs_rel'] / noise_free:.2f}×"
             print(f"| {level[0]:g}°, {100 * level[1]:g} cm | {name} | {m['abs_rel']:.4f} | {ratio} | "
                   f"{m['a1']:.4f} |")
     return 0

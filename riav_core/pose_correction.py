@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["PoseCorrectionConfig", "PairCorrection", "correct_relative_pose", "correct_poses",
+__all__ = ["PoseCorrectionConfig", "PairCorrection", "correct_relative_pose", "correct_poses_from_matches",
            "refine_relative_pose"]
 
 
@@ -186,15 +186,17 @@ def _grey_u8(image: torch.Tensor) -> np.ndarray:
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
-def _features(grey: np.ndarray, config: PoseCorrectionConfig) -> tuple[np.ndarray, np.ndarray | None]:
+Features = tuple[np.ndarray, np.ndarray | None]  # keypoint pixel coordinates [M,2], SIFT descriptors [M,128]
+
+
+def _features(grey: np.ndarray, config: PoseCorrectionConfig) -> Features:
     sift = cv2.SIFT_create(nfeatures=config.features, contrastThreshold=config.contrast_threshold)
     keypoints, descriptors = sift.detectAndCompute(grey, None)
     points = np.array([k.pt for k in keypoints], dtype=np.float64).reshape(-1, 2)
     return points, descriptors
 
 
-def _matches(reference: tuple[np.ndarray, np.ndarray | None], source: tuple[np.ndarray, np.ndarray | None],
-             config: PoseCorrectionConfig) -> tuple[np.ndarray, np.ndarray]:
+def _matches(reference: Features, source: Features, config: PoseCorrectionConfig) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates [M,2] of the ratio-test matches, reference and source."""
     (p_ref, d_ref), (p_src, d_src) = reference, source
     if d_ref is None or d_src is None or len(p_ref) < 2 or len(p_src) < 2:
@@ -224,16 +226,18 @@ def _essential_candidate(x_ref: np.ndarray, x_src: np.ndarray, focal_px: float,
     return R, t.ravel() / np.linalg.norm(t)
 
 
-def correct_relative_pose(reference: torch.Tensor | tuple, source: torch.Tensor | tuple, K_ref: np.ndarray,
-                          K_src: np.ndarray, T: np.ndarray,
-                          config: PoseCorrectionConfig = PoseCorrectionConfig()) -> PairCorrection:
-    """One view pair: images [3,H,W] in [0,1] (or their `_features`), intrinsics [3,3] in pixels, the given
-    reference-to-source pose T [4,4]. Returns the pose to use (see the module docstring)."""
+def correct_relative_pose(reference: torch.Tensor, source: torch.Tensor, K_ref: np.ndarray, K_src: np.ndarray,
+                          T: np.ndarray, config: PoseCorrectionConfig = PoseCorrectionConfig()) -> PairCorrection:
+    """One view pair: images [3,H,W] in [0,1], intrinsics [3,3] in pixels, the given reference-to-source pose
+    T [4,4]. Returns the pose to use (see the module docstring)."""
+    return _correct_pair(_features(_grey_u8(reference), config), _features(_grey_u8(source), config), K_ref,
+                         K_src, T, config)
+
+
+def _correct_pair(reference: Features, source: Features, K_ref: np.ndarray, K_src: np.ndarray, T: np.ndarray,
+                  config: PoseCorrectionConfig) -> PairCorrection:
     T = np.asarray(T, dtype=np.float64)
     K_ref, K_src = np.asarray(K_ref, dtype=np.float64), np.asarray(K_src, dtype=np.float64)
-    unchanged = PairCorrection(T, False, 0, 0.0)
-    reference = reference if isinstance(reference, tuple) else _features(_grey_u8(reference), config)
-    source = source if isinstance(source, tuple) else _features(_grey_u8(source), config)
     pixels_ref, pixels_src = _matches(reference, source, config)
     unchanged = PairCorrection(T, False, len(pixels_ref), 0.0)
     baseline = float(np.linalg.norm(T[:3, 3]))
@@ -270,7 +274,7 @@ def correct_relative_pose(reference: torch.Tensor | tuple, source: torch.Tensor 
     return PairCorrection(pose, True, len(pixels_ref), change)
 
 
-def correct_poses(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
+def correct_poses_from_matches(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
                   config: PoseCorrectionConfig = PoseCorrectionConfig()) -> tuple[torch.Tensor, int]:
     """Every source of a batch: images [B,N,3,H,W] in [0,1], intrinsics [B,N,3,3], cam_to_world [B,N,4,4]
     (reference first) -> (cam_to_world with each source's pose corrected relative to the reference, how many
@@ -283,7 +287,8 @@ def correct_poses(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: 
         reference = _features(_grey_u8(images[b, 0]), config)
         for j in range(1, images.shape[1]):
             given = np.linalg.inv(poses[b, j]) @ poses[b, 0]  # reference-to-source
-            result = correct_relative_pose(reference, images[b, j], K[b, 0], K[b, j], given, config)
+            source = _features(_grey_u8(images[b, j]), config)
+            result = _correct_pair(reference, source, K[b, 0], K[b, j], given, config)
             if result.corrected:
                 out[b, j] = torch.from_numpy(poses[b, 0] @ np.linalg.inv(result.pose)).to(out)
                 corrected += 1

@@ -186,6 +186,15 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("pose_alignment_step_uphill", "pose alignment", "riav_core/pose_alignment.py",
            "            update = -torch.linalg.solve(H, g)", "            update = torch.linalg.solve(H, g)",
            ("test/test_pose_alignment.py",)),
+    Mutant("pose_correction_gate_ignored", "pose correction", "riav_core/pose_correction.py",
+           "or gain < config.min_gain_per_match:", "or gain < -1e9:",
+           ("test/test_pose_correction.py",)),
+    Mutant("pose_correction_length_kept", "pose correction", "riav_core/pose_correction.py",
+           "    length = max(float(direction @ centre_given), 0.25 * baseline)", "    length = baseline",
+           ("test/test_pose_correction.py",)),
+    Mutant("pose_correction_reference_moved", "pose correction", "riav_core/pose_correction.py",
+           "    out = cam_to_world.detach().clone()", "    out = cam_to_world.detach().clone()\n    out[:, 0, :3, 3] += 1e-3",
+           ("test/test_pose_correction.py",)),
 )
 
 

@@ -301,7 +301,7 @@ def test_evaluation_reads_a_16uc1_prediction_as_millimetres():
 
 def test_pose_correction_gives_the_model_corrected_source_poses_and_the_given_reference(tiny_checkpoint, tiny_model,
                                                                                          synthetic_stream):
-    from riav_core.pose_correction import correct_poses
+    from riav_core.pose_correction import correct_poses_from_matches
 
     stream = synthetic_stream()
     wrong = stream.cam_to_world(0)
@@ -324,7 +324,7 @@ def test_pose_correction_gives_the_model_corrected_source_poses_and_the_given_re
     images, intrinsics, used = calls[0]
     given = torch.from_numpy(np.stack([stream.cam_to_world(1), wrong])).float()[None]
     assert torch.equal(used[0, 0], given[0, 0])                       # the reference pose as given
-    assert torch.equal(used, correct_poses(images, intrinsics, given)[0])
+    assert torch.equal(used, correct_poses_from_matches(images, intrinsics, given)[0])
     offset = lambda c2w: c2w[0, 1, :3, 3] - c2w[0, 0, :3, 3]          # source centre - reference centre
     assert abs(float(offset(given)[1])) == pytest.approx(0.05, abs=1e-6)
     assert abs(float(offset(used)[1])) < 0.02  # most of it taken out (a flat wall leaves the prior a say)

@@ -10,7 +10,7 @@ import torch
 
 from riav_core.data import synthetic
 from riav_core.geometry import affine_inverse, pose_from_axis_angle
-from riav_core.pose_correction import (PoseCorrectionConfig, correct_poses, correct_relative_pose,
+from riav_core.pose_correction import (PoseCorrectionConfig, correct_poses_from_matches, correct_relative_pose,
                                        refine_relative_pose)
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
@@ -99,11 +99,11 @@ def test_a_rendered_rooms_rotation_and_direction_are_corrected(room):
     assert result.rotation_change_deg == pytest.approx(_angle_deg(result.pose[:3, :3] @ given[:3, :3].T), abs=1e-3)
 
 
-def test_correct_poses_keeps_the_reference_and_is_deterministic(room):
+def test_correct_poses_from_matches_keeps_the_reference_and_is_deterministic(room):
     images, K, c2w = room
     given = _given(c2w)[None]
-    first, corrected = correct_poses(images[None], K.expand(1, 2, 3, 3), given)
-    second, _ = correct_poses(images[None], K.expand(1, 2, 3, 3), given)
+    first, corrected = correct_poses_from_matches(images[None], K.expand(1, 2, 3, 3), given)
+    second, _ = correct_poses_from_matches(images[None], K.expand(1, 2, 3, 3), given)
     assert corrected == 1 and torch.equal(first, second)
     assert first.dtype == given.dtype and torch.equal(first[0, 0], given[0, 0])
     R_out = (affine_inverse(first[0, 1:2]) @ first[0, 0:1])[0, :3, :3].double().numpy()
@@ -125,7 +125,7 @@ def test_images_without_features_keep_the_given_pose_bit_for_bit(room):
     _, K, c2w = room
     flat = torch.full((1, 2, 3, 256, 320), 0.5)
     given = _given(c2w)[None]
-    out, corrected = correct_poses(flat, K.expand(1, 2, 3, 3), given)
+    out, corrected = correct_poses_from_matches(flat, K.expand(1, 2, 3, 3), given)
     assert corrected == 0 and torch.equal(out, given)
     result = correct_relative_pose(flat[0, 0], flat[0, 1], K.numpy(), K.numpy(), _relative(given[0]))
     assert not result.corrected and result.matches == 0 and np.array_equal(result.pose, _relative(given[0]))

@@ -42,7 +42,7 @@ from riav_core.evaluation.metrics import METRIC_NAMES, MetricsAccumulator, Metri
 from riav_core.evaluation.plane_sweep import plane_sweep_depth
 from riav_core.model.config import DEFAULT_ITERS
 from riav_core.pose_alignment import PoseAlignmentConfig
-from riav_core.pose_correction import PoseCorrectionConfig, correct_poses
+from riav_core.pose_correction import PoseCorrectionConfig, correct_poses_from_matches
 
 TRAINING_SEED_LIMIT = 10**6  # synthetic training draws seeds below this; the benchmark only at or above it
 CACHE_VERSION = 1  # bump when rendering or the stored layout changes, so stale caches are not reused
@@ -311,7 +311,7 @@ def pose_corrected(method: Method, config: PoseCorrectionConfig = PoseCorrection
     counts in the method's."""
 
     def run(images: Tensor, intrinsics: Tensor, cam_to_world: Tensor) -> Tensor:
-        return method(images, intrinsics, correct_poses(images, intrinsics, cam_to_world, config)[0])
+        return method(images, intrinsics, correct_poses_from_matches(images, intrinsics, cam_to_world, config)[0])
 
     return run
 

@@ -50,7 +50,7 @@ from riav_core.auto_plane_range import AutoPlaneRange
 from riav_core.geometry import resize_intrinsics
 from riav_core.keyframes import KeyframeBuffer, KeyframeDecision
 from riav_core.pose_alignment import PoseAlignmentConfig
-from riav_core.pose_correction import PoseCorrectionConfig, correct_poses
+from riav_core.pose_correction import PoseCorrectionConfig, correct_poses_from_matches
 from riav_core.text import clip_repr
 from riav_ros.pipeline.backend import (DepthBackend, check_device, make_backend, prediction_details,
                                        use_background_exports)
@@ -730,7 +730,7 @@ class DepthPipeline:
         poses = torch.from_numpy(np.stack([v.cam_to_world for v in views])[None]).to(self.device, torch.float32)
         params, planes = active
         if params.pose_correction:
-            poses = correct_poses(images, intrinsics, poses, POSE_CORRECTION)[0]
+            poses = correct_poses_from_matches(images, intrinsics, poses, POSE_CORRECTION)[0]
         if params.depth_range_mode == "auto":
             planes = self.auto_range.current(planes)
         if self._learner is not None:  # the newest adopted weights, whole, between two predictions
