@@ -135,23 +135,24 @@ def refine_relative_pose(x_ref: np.ndarray, x_src: np.ndarray, R0: np.ndarray, t
         t = t0 + p[3] * e1 + p[4] * e2
         return _rotation(p[:3]) @ R0, t / np.linalg.norm(t)
 
+    def prior(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return np.concatenate([_axis_angle(R @ R_prior.T) / sigma_r, (t - t_prior) / prior_direction_std])
+
     def residuals(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         R, t = pose(p)
-        prior = np.concatenate([_axis_angle(R @ R_prior.T) / sigma_r, (t - t_prior) / prior_direction_std])
-        return _sampson(R, t, x_ref, x_src) * residual_scale, prior
+        return _sampson(R, t, x_ref, x_src) * residual_scale, prior(R, t)
 
     def cost(p: np.ndarray) -> float:
         R, t = pose(p)
-        prior = np.concatenate([_axis_angle(R @ R_prior.T) / sigma_r, (t - t_prior) / prior_direction_std])
-        return _robust_cost(R, t, x_ref, x_src, residual_scale) + float(np.sum(prior ** 2))
+        return _robust_cost(R, t, x_ref, x_src, residual_scale) + float(np.sum(prior(R, t) ** 2))
 
     p = np.zeros(5)
     current = cost(p)
     step_size = 1e-7
     for _ in range(config.iterations):
-        data, prior = residuals(p)
-        r = np.concatenate([data, prior])
-        weights = np.concatenate([1.0 / (1.0 + data ** 2), np.ones_like(prior)])  # Cauchy IRLS, prior as is
+        data, prior_rows = residuals(p)
+        r = np.concatenate([data, prior_rows])
+        weights = np.concatenate([1.0 / (1.0 + data ** 2), np.ones_like(prior_rows)])  # Cauchy IRLS, prior as is
         J = np.empty((r.size, 5))
         for k in range(5):
             moved = p.copy()
@@ -283,6 +284,8 @@ def correct_poses_from_matches(images: torch.Tensor, intrinsics: torch.Tensor, c
     poses = cam_to_world.detach().double().cpu().numpy()
     K = intrinsics.detach().double().cpu().numpy()
     corrected = 0
+    if not (np.isfinite(poses).all() and np.isfinite(K).all()):
+        return out, 0  # the model's input checks say what is wrong; nothing here to correct
     for b in range(images.shape[0]):
         reference = _features(_grey_u8(images[b, 0]), config)
         for j in range(1, images.shape[1]):

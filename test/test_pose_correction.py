@@ -129,6 +129,12 @@ def test_images_without_features_keep_the_given_pose_bit_for_bit(room):
     assert corrected == 0 and torch.equal(out, given)
     result = correct_relative_pose(flat[0, 0], flat[0, 1], K.numpy(), K.numpy(), _relative(given[0]))
     assert not result.corrected and result.matches == 0 and np.array_equal(result.pose, _relative(given[0]))
+    # Non-finite poses are passed on as they are, for the model's input checks to refuse.
+    images = room[0][None]
+    broken = given.clone()
+    broken[0, 1, 0, 3] = float("nan")
+    out, corrected = correct_poses_from_matches(images, K.expand(1, 2, 3, 3), broken)
+    assert corrected == 0 and torch.equal(out[:, :, :3, :3], broken[:, :, :3, :3]) and out[0, 1, 0, 3].isnan()
 
 
 def test_a_correction_beyond_the_limit_keeps_the_given_pose(room):
