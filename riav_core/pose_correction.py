@@ -26,6 +26,10 @@ import cv2
 import numpy as np
 import torch
 
+from riav_core.geometry import affine_inverse, relative_poses
+
+Features = tuple[np.ndarray, np.ndarray | None]  # keypoint pixel coordinates [M,2], SIFT descriptors [M,128]
+
 __all__ = ["PoseCorrectionConfig", "PairCorrection", "correct_relative_pose", "correct_poses_from_matches",
            "refine_relative_pose"]
 
@@ -187,9 +191,6 @@ def _grey_u8(image: torch.Tensor) -> np.ndarray:
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
-Features = tuple[np.ndarray, np.ndarray | None]  # keypoint pixel coordinates [M,2], SIFT descriptors [M,128]
-
-
 def _features(grey: np.ndarray, config: PoseCorrectionConfig) -> Features:
     sift = cv2.SIFT_create(nfeatures=config.features, contrastThreshold=config.contrast_threshold)
     keypoints, descriptors = sift.detectAndCompute(grey, None)
@@ -276,23 +277,23 @@ def _correct_pair(reference: Features, source: Features, K_ref: np.ndarray, K_sr
 
 
 def correct_poses_from_matches(images: torch.Tensor, intrinsics: torch.Tensor, cam_to_world: torch.Tensor,
-                  config: PoseCorrectionConfig = PoseCorrectionConfig()) -> tuple[torch.Tensor, int]:
+                               config: PoseCorrectionConfig = PoseCorrectionConfig()) -> tuple[torch.Tensor, int]:
     """Every source of a batch: images [B,N,3,H,W] in [0,1], intrinsics [B,N,3,3], cam_to_world [B,N,4,4]
     (reference first) -> (cam_to_world with each source's pose corrected relative to the reference, how many
     were corrected). The reference poses are kept; the result has cam_to_world's dtype and device."""
     out = cam_to_world.detach().clone()
-    poses = cam_to_world.detach().double().cpu().numpy()
+    poses = cam_to_world.detach().double().cpu()
     K = intrinsics.detach().double().cpu().numpy()
-    corrected = 0
-    if not (np.isfinite(poses).all() and np.isfinite(K).all()):
+    if not (torch.isfinite(poses).all() and np.isfinite(K).all()):
         return out, 0  # the model's input checks say what is wrong; nothing here to correct
+    given = relative_poses(poses).numpy()  # reference-to-source [B,N-1,4,4], as the model forms them
+    corrected = 0
     for b in range(images.shape[0]):
         reference = _features(_grey_u8(images[b, 0]), config)
         for j in range(1, images.shape[1]):
-            given = np.linalg.inv(poses[b, j]) @ poses[b, 0]  # reference-to-source
             source = _features(_grey_u8(images[b, j]), config)
-            result = _correct_pair(reference, source, K[b, 0], K[b, j], given, config)
+            result = _correct_pair(reference, source, K[b, 0], K[b, j], given[b, j - 1], config)
             if result.corrected:
-                out[b, j] = torch.from_numpy(poses[b, 0] @ np.linalg.inv(result.pose)).to(out)
+                out[b, j] = (poses[b, 0] @ affine_inverse(torch.from_numpy(result.pose))).to(out)
                 corrected += 1
     return out, corrected
