@@ -85,18 +85,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     stop = StopRequest()
     stop.install()  # for the rest of the process: the node's clean-up disarms it, nothing restores it
-    try:
+    # A signal only sets the event during the imports: a KeyboardInterrupt raised inside a C extension's
+    # initialisation (torch's) can abort the whole process instead of unwinding.
+    with stop.deferred():
         from riav_ros.node.runner import run_node  # rclpy, torch and the model only when the node runs
 
         if wants_lifecycle(argv):
             from riav_ros.node.lifecycle_node import DepthLifecycleNode as node_class
         else:
             from riav_ros.node.depth_node import DepthNode as node_class
+    try:
+        if stop.event.is_set():
+            raise KeyboardInterrupt
         return run_node(node_class, argv, stop)  # handles every signal from its first statement on
-    except (KeyboardInterrupt, ImportError) as err:  # during the imports, or before run_node's first statement
-        # A C extension whose initialisation the signal interrupted reports it as an ImportError.
-        if isinstance(err, ImportError) and stop.received is None:
-            raise
+    except KeyboardInterrupt:  # during the imports, or before run_node's first statement
         stop.disarm()
         print(f"riav-depth-node: interrupted during start-up ({stop.name}); exiting", file=sys.stderr)
         return INTERRUPTED_EXIT_CODE
